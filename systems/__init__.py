@@ -1,0 +1,33 @@
+"""Controlled systems ``x' = f(x, u)``, found by name.
+
+Example:
+    >>> import systems
+    >>> sys = systems.make("paper_eq12", k=0.02)
+    >>> systems.check_system(sys)
+"""
+from .registry import ParameterError, Registry, UnknownNameError
+from .base import Box, System
+
+_REGISTRY: Registry[System] = Registry("system")
+register = _REGISTRY.register
+
+
+def names() -> list[str]:
+    """Registered system names."""
+    return _REGISTRY.names()
+
+
+def make(name: str, **params) -> System:
+    """Build the system registered as ``name`` with its keyword parameters."""
+    return _REGISTRY.make(name, **params)
+
+
+def parameters(name: str) -> dict:
+    return _REGISTRY.parameters(name)
+
+
+from . import paper, classic  # noqa: E402  (registers the built-in systems)
+from .check import SystemCheckError, check_system  # noqa: E402
+
+__all__ = ["Box", "System", "register", "names", "make", "parameters", "check_system",
+           "SystemCheckError", "UnknownNameError", "ParameterError"]

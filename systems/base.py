@@ -1,0 +1,156 @@
+"""The ``System`` interface and the box domain."""
+from __future__ import annotations
+
+import abc
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .expr import TORCH
+from .registry import ParameterError
+
+__all__ = ["Box", "System"]
+
+
+def _as_bounds(values, what: str) -> tuple[float, ...]:
+    try:
+        out = tuple(float(v) for v in np.atleast_1d(np.asarray(values, dtype=float)))
+    except (TypeError, ValueError):
+        raise ParameterError(f"{what} must be a sequence of numbers, got {values!r}") from None
+    return out
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box ``{x : lower <= x <= upper}``.
+
+    Arguments:
+        lower: lower bounds, one per coordinate.
+        upper: upper bounds, one per coordinate; each must exceed its lower bound.
+    """
+
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+
+    def __post_init__(self):
+        lo = _as_bounds(self.lower, "Box lower")
+        hi = _as_bounds(self.upper, "Box upper")
+        object.__setattr__(self, "lower", lo)
+        object.__setattr__(self, "upper", hi)
+        if len(lo) != len(hi):
+            raise ParameterError(f"Box lower has {len(lo)} entries but upper has {len(hi)}; give one pair per coordinate")
+        for i, (a, b) in enumerate(zip(lo, hi)):
+            if not (math.isfinite(a) and math.isfinite(b)) or not a < b:
+                raise ParameterError(
+                    f"Box coordinate {i}: expected finite lower < upper, got lower={a}, upper={b}; "
+                    "swap or widen the bounds")
+
+    @classmethod
+    def symmetric(cls, half_widths: Sequence[float] | float, n: int | None = None) -> "Box":
+        hw = [float(half_widths)] * n if n is not None else [float(h) for h in half_widths]
+        return cls(tuple(-h for h in hw), tuple(hw))
+
+    @property
+    def dim(self) -> int:
+        return len(self.lower)
+
+    def tensors(self, dtype=torch.float64, device=None):
+        lo = torch.tensor(self.lower, dtype=dtype, device=device)
+        hi = torch.tensor(self.upper, dtype=dtype, device=device)
+        return lo, hi
+
+    def volume(self) -> float:
+        return float(np.prod(np.subtract(self.upper, self.lower)))
+
+    def sample(self, n: int, generator: torch.Generator | None = None, dtype=torch.float64, device=None):
+        """Uniform samples, shape ``(n, dim)``."""
+        lo, hi = self.tensors(dtype, device)
+        r = torch.rand(n, self.dim, generator=generator, dtype=dtype)  # CPU generator: same draws on any device
+        return lo + (hi - lo) * r.to(device=lo.device)
+
+    def grid(self, points_per_axis: int, dtype=torch.float64, device=None):
+        """A regular grid including the bounds, shape ``(points_per_axis ** dim, dim)``."""
+        axes = [torch.linspace(a, b, points_per_axis, dtype=dtype, device=device)
+                for a, b in zip(self.lower, self.upper)]
+        mesh = torch.meshgrid(*axes, indexing="ij")
+        return torch.stack([m.reshape(-1) for m in mesh], dim=-1)
+
+    def contains(self, x: torch.Tensor, strict: bool = False) -> torch.Tensor:
+        lo, hi = self.tensors(x.dtype, x.device)
+        if strict:
+            return ((x > lo) & (x < hi)).all(dim=-1)
+        return ((x >= lo) & (x <= hi)).all(dim=-1)
+
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        lo, hi = self.tensors(x.dtype, x.device)
+        return torch.maximum(torch.minimum(x, hi), lo)
+
+
+class System(abc.ABC):
+    """A controlled system ``x' = f(x, u)`` with an equilibrium at ``x = 0, u = 0``.
+
+    Subclasses set ``n_states``, ``n_inputs`` and ``domain`` (a :class:`Box`), optionally
+    ``input_bounds`` (a :class:`Box` or ``None`` for unbounded inputs), and implement
+
+    - ``f(x, u)``: torch, batched over leading dimensions, ``(*, n), (*, m) -> (*, n)``, any
+      float dtype and device;
+    - ``f_symbolic(x, u, ops)``: the same equations written once against the namespace of
+      ``systems.expr`` (``x`` and ``u`` are lists of scalars; return a list of ``n`` scalars).
+
+    ``systems.check_system`` asserts the two agree. Register a subclass with
+    ``@systems.register("name")`` to make it available by name and to the shared tests.
+    """
+
+    n_states: int
+    n_inputs: int
+    domain: Box
+    input_bounds: Box | None = None
+    state_names: tuple[str, ...] = ()
+    input_names: tuple[str, ...] = ()
+
+    @abc.abstractmethod
+    def f(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Dynamics, ``(*, n), (*, m) -> (*, n)``."""
+
+    @abc.abstractmethod
+    def f_symbolic(self, x: list, u: list, ops) -> list:
+        """The same dynamics against an operation namespace; lists of scalars in and out."""
+
+    # -- derived -----------------------------------------------------------------------------
+    @property
+    def name(self) -> str:
+        return getattr(type(self), "registry_name", type(self).__name__)
+
+    def params(self) -> dict:
+        """The constructor parameters of this instance (saved with every run)."""
+        return dict(getattr(self, "_params", {}))
+
+    def f_vector(self, x, u, ops):
+        """``f_symbolic`` on vectors of the namespace ``ops``: ``(*, n), (*, m) -> (*, n)``."""
+        return ops.stack(self.f_symbolic(ops.unstack(x), ops.unstack(u), ops))
+
+    def saturate(self, u: torch.Tensor) -> torch.Tensor:
+        if self.input_bounds is None:
+            return u
+        return self.input_bounds.project(u)
+
+    def linearize(self, dtype=torch.float64) -> tuple[np.ndarray, np.ndarray]:
+        """``(A, B)`` with ``A = df/dx(0, 0)``, ``B = df/du(0, 0)``, by autograd."""
+        x0 = torch.zeros(self.n_states, dtype=dtype)
+        u0 = torch.zeros(self.n_inputs, dtype=dtype)
+        a, b = torch.autograd.functional.jacobian(self.f, (x0, u0))
+        return a.detach().numpy().copy(), b.detach().numpy().copy()
+
+    def closed_loop(self, x: torch.Tensor, controller) -> torch.Tensor:
+        """``f(x, u(x))``, ``(*, n) -> (*, n)``."""
+        return self.f(x, controller(x))
+
+    def f_symbolic_torch(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self.f_vector(x, u, TORCH)
+
+    def __repr__(self):
+        p = ", ".join(f"{k}={v!r}" for k, v in self.params().items())
+        return f"{type(self).__name__}({p})"

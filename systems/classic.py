@@ -1,0 +1,196 @@
+"""Classic benchmarks of the neural Lyapunov control literature."""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .base import Box, System
+from .paper import _positive
+from .registry import ParameterError
+from . import register
+
+__all__ = ["InvertedPendulum", "VanDerPol", "PathFollowing", "RigidBody"]
+
+
+@register("inverted_pendulum")
+class InvertedPendulum(System):
+    r"""Inverted pendulum with torque input (Chang, Roohi, Gao 2019, "Neural Lyapunov Control").
+
+    State ``x = (theta, theta_dot)``, angle from upright, in ``X = (-3, 3)^2``; input torque
+    ``u`` in ``R``::
+
+        theta'     = theta_dot
+        theta_dot' = (m g l sin(theta) - b theta_dot + u) / (m l^2)
+
+    Arguments:
+        m: mass (0.15), l: length (0.5), g: gravity (9.81), b: friction (0.1) — NLC's values.
+
+    References:
+        Y.-C. Chang, N. Roohi, S. Gao. Neural Lyapunov Control. NeurIPS 2019 (pendulum example).
+
+    Version history: v1.
+    """
+
+    n_states = 2
+    n_inputs = 1
+    domain = Box((-3.0, -3.0), (3.0, 3.0))
+    state_names = ("theta", "theta_dot")
+    input_names = ("torque",)
+
+    def __init__(self, m: float = 0.15, l: float = 0.5, g: float = 9.81, b: float = 0.1):
+        self.m, self.l = _positive("inverted_pendulum m", m), _positive("inverted_pendulum l", l)
+        self.g, self.b = float(g), float(b)
+        self._params = {"m": self.m, "l": self.l, "g": self.g, "b": self.b}
+
+    def f(self, x, u):
+        th, om = x[..., 0], x[..., 1]
+        acc = (self.m * self.g * self.l * torch.sin(th) - self.b * om + u[..., 0]) / (self.m * self.l ** 2)
+        return torch.stack(torch.broadcast_tensors(om, acc), dim=-1)
+
+    def f_symbolic(self, x, u, ops):
+        th, om = x
+        (tau,) = u
+        inertia = self.m * self.l ** 2
+        return [om, (self.m * self.g * self.l * ops.sin(th) - self.b * om + tau) * (1.0 / inertia)]
+
+
+@register("van_der_pol")
+class VanDerPol(System):
+    r"""Van der Pol oscillator with a force input on the velocity.
+
+    State ``x = (x1, x2)`` in ``X = (-2, 2)^2``; input ``u`` in ``R``::
+
+        x1' = x2
+        x2' = -x1 + mu (1 - x1^2) x2 + u
+
+    Uncontrolled (``u = 0``), the origin is unstable inside a stable limit cycle for ``mu > 0``.
+
+    Arguments:
+        mu: damping parameter (1.0).
+
+    References:
+        B. van der Pol. On relaxation-oscillations. Phil. Mag. 2(11), 1926; H. K. Khalil,
+        Nonlinear Systems, 3rd ed., Example 2.6.
+
+    Version history: v1.
+    """
+
+    n_states = 2
+    n_inputs = 1
+    domain = Box((-2.0, -2.0), (2.0, 2.0))
+    state_names = ("x1", "x2")
+    input_names = ("u",)
+
+    def __init__(self, mu: float = 1.0):
+        self.mu = float(mu)
+        self._params = {"mu": self.mu}
+
+    def f(self, x, u):
+        x1, x2 = x[..., 0], x[..., 1]
+        return torch.stack(torch.broadcast_tensors(x2, -x1 + self.mu * (1 - x1 * x1) * x2 + u[..., 0]), dim=-1)
+
+    def f_symbolic(self, x, u, ops):
+        x1, x2 = x
+        (u1,) = u
+        return [x2, -x1 + self.mu * (1.0 - x1 * x1) * x2 + u1]
+
+
+@register("path_following")
+class PathFollowing(System):
+    r"""Kinematic path following of a wheeled vehicle on a circle (Chang et al. 2019).
+
+    State ``x = (d_e, theta_e)``: distance and heading error to a path of curvature ``kappa``,
+    in ``X = (-0.8, 0.8)^2``; input ``u``: yaw-rate correction on top of the feed-forward
+    ``v kappa``, in ``R``::
+
+        d_e'     = v sin(theta_e)
+        theta_e' = v kappa + u - v kappa cos(theta_e) / (1 - kappa d_e)
+
+    The feed-forward term makes ``(0, 0)`` an equilibrium with ``u = 0`` (NLC's version keeps
+    it inside the learned controller). ``1 - kappa d_e > 0`` on the domain for ``kappa <= 1``.
+
+    Arguments:
+        v: forward speed (1.0), kappa: path curvature (1.0).
+
+    References:
+        Chang, Roohi, Gao. Neural Lyapunov Control. NeurIPS 2019 (path following);
+        C. Samson. Control of chained systems: application to path following and time-varying
+        point-stabilization of mobile robots. IEEE TAC 40(1), 1995.
+
+    Version history: v1.
+    """
+
+    n_states = 2
+    n_inputs = 1
+    domain = Box((-0.8, -0.8), (0.8, 0.8))
+    state_names = ("d_e", "theta_e")
+    input_names = ("yaw_rate",)
+
+    def __init__(self, v: float = 1.0, kappa: float = 1.0):
+        self.v = _positive("path_following v", v)
+        self.kappa = float(kappa)
+        if abs(self.kappa) * 0.8 >= 1.0:
+            raise ParameterError(f"path_following kappa must satisfy |kappa| * 0.8 < 1 on the domain, got {kappa!r}")
+        self._params = {"v": self.v, "kappa": self.kappa}
+
+    def f(self, x, u):
+        d, th = x[..., 0], x[..., 1]
+        vk = self.v * self.kappa
+        dd = self.v * torch.sin(th)
+        dth = vk + u[..., 0] - vk * torch.cos(th) / (1 - self.kappa * d)
+        return torch.stack(torch.broadcast_tensors(dd, dth), dim=-1)
+
+    def f_symbolic(self, x, u, ops):
+        d, th = x
+        (w,) = u
+        vk = self.v * self.kappa
+        return [self.v * ops.sin(th), vk + w - vk * ops.cos(th) * ops.reciprocal(1.0 - self.kappa * d)]
+
+
+@register("rigid_body")
+class RigidBody(System):
+    r"""Angular-velocity dynamics of a rigid spacecraft (Euler's equations), three torques.
+
+    State ``x = (w1, w2, w3)``, body angular velocity, in ``X = (-1, 1)^3``; input torques
+    ``u`` in ``R^3``::
+
+        J1 w1' = (J2 - J3) w2 w3 + u1
+        J2 w2' = (J3 - J1) w3 w1 + u2
+        J3 w3' = (J1 - J2) w1 w2 + u3
+
+    Arguments:
+        inertia: principal moments ``(J1, J2, J3)`` (default ``(1.0, 0.8, 0.6)``).
+
+    References:
+        C. I. Byrnes, A. Isidori. On the attitude stabilization of rigid spacecraft.
+        Automatica 27(1), 1991; Khalil, Nonlinear Systems, 3rd ed., Exercise 1.8.
+
+    Version history: v1.
+    """
+
+    n_states = 3
+    n_inputs = 3
+    domain = Box((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+    state_names = ("w1", "w2", "w3")
+    input_names = ("u1", "u2", "u3")
+
+    def __init__(self, inertia=(1.0, 0.8, 0.6)):
+        if len(inertia) != 3:
+            raise ParameterError(f"rigid_body inertia must have 3 entries, got {inertia!r}")
+        self.inertia = tuple(_positive("rigid_body inertia", j) for j in inertia)
+        self._params = {"inertia": list(self.inertia)}
+
+    def f_symbolic(self, x, u, ops):
+        w1, w2, w3 = x
+        j1, j2, j3 = self.inertia
+        return [((j2 - j3) * w2 * w3 + u[0]) * (1.0 / j1),
+                ((j3 - j1) * w3 * w1 + u[1]) * (1.0 / j2),
+                ((j1 - j2) * w1 * w2 + u[2]) * (1.0 / j3)]
+
+    def f(self, x, u):
+        w1, w2, w3 = x[..., 0], x[..., 1], x[..., 2]
+        j1, j2, j3 = self.inertia
+        return torch.stack([((j2 - j3) * w2 * w3 + u[..., 0]) / j1,
+                            ((j3 - j1) * w3 * w1 + u[..., 1]) / j2,
+                            ((j1 - j2) * w1 * w2 + u[..., 2]) / j3], dim=-1)

@@ -1,0 +1,81 @@
+"""Name registries shared by systems, V networks, controllers, falsifiers and trainers."""
+from __future__ import annotations
+
+import difflib
+import inspect
+from typing import Callable, Generic, TypeVar
+
+T = TypeVar("T")
+
+__all__ = ["Registry", "UnknownNameError", "ParameterError"]
+
+
+class UnknownNameError(KeyError, ValueError):
+    """An unknown registered name; the message lists the names and the closest match."""
+
+    def __str__(self):  # KeyError would quote the message
+        return str(self.args[0])
+
+
+class ParameterError(TypeError, ValueError):
+    """A parameter that does not exist or has a value of the wrong type or range."""
+
+
+class Registry(Generic[T]):
+    """Names -> factories, with ``make(name, **params)`` that validates the parameters.
+
+    Arguments:
+        kind: what is registered, for messages ("system", "V network", ...).
+    """
+
+    def __init__(self, kind: str):
+        self.kind = kind
+        self._factories: dict[str, Callable[..., T]] = {}
+
+    def register(self, name: str):
+        def deco(factory):
+            if name in self._factories:
+                raise ValueError(f"{self.kind} {name!r} is registered twice")
+            self._factories[name] = factory
+            factory.registry_name = name
+            return factory
+
+        return deco
+
+    def names(self) -> list[str]:
+        return sorted(self._factories)
+
+    def get(self, name: str) -> Callable[..., T]:
+        if not isinstance(name, str):
+            raise ParameterError(f"{self.kind} name must be a string, got {type(name).__name__} {name!r}")
+        try:
+            return self._factories[name]
+        except KeyError:
+            close = difflib.get_close_matches(name, self.names(), n=1, cutoff=0.4)
+            hint = f" Did you mean {close[0]!r}?" if close else ""
+            raise UnknownNameError(
+                f"unknown {self.kind} {name!r}.{hint} Registered: {', '.join(self.names())}."
+            ) from None
+
+    def parameters(self, name: str) -> dict:
+        """Keyword parameters the factory accepts, with their defaults."""
+        sig = inspect.signature(self.get(name))
+        return {k: p.default for k, p in sig.parameters.items()
+                if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)}
+
+    def make(self, name: str, *args, **params) -> T:
+        factory = self.get(name)
+        sig = inspect.signature(factory)
+        accepts_any = any(p.kind == p.VAR_KEYWORD for p in sig.parameters.values())
+        if not accepts_any:
+            allowed = [k for k, p in sig.parameters.items()
+                       if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)]
+            for key in params:
+                if key not in allowed:
+                    close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.5)
+                    hint = f" Did you mean {close[0]!r}?" if close else ""
+                    raise ParameterError(
+                        f"{self.kind} {name!r} has no parameter {key!r}.{hint} "
+                        f"Its parameters: {', '.join(allowed) or '(none)'}."
+                    )
+        return factory(*args, **params)
