@@ -1,0 +1,244 @@
+"""Diagnostics of a learned pair (V, u): spurious equilibria, critical points, trajectories, RoA.
+
+These are the stall signatures of the paper's Section 2.2 (see ``shared/notes/stall.md``):
+roots of ``f(x, u(x))`` other than the origin, critical points of ``V`` away from it, and
+trajectories that stop short of the origin.
+"""
+from __future__ import annotations
+
+import copy
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from systems import Box, System
+
+__all__ = ["grid_local_minima", "local_minima", "critical_points", "closed_loop_equilibria", "simulate",
+           "Trajectories", "estimate_roa_level", "lie_derivative", "Point"]
+
+
+def lie_derivative(vnet, system: System, controller, x: torch.Tensor, create_graph: bool = False):
+    """``(V(x), V'(x) = grad V(x) . f(x, u(x)), f(x, u(x)))``, shapes ``(*,), (*,), (*, n)``."""
+    v, g = vnet.value_and_grad(x, create_graph=create_graph)
+    fx = system.f(x, controller(x))
+    return v, (g * fx).sum(-1), fx
+
+
+@dataclass
+class Point:
+    """A point of interest with its classification (``min``, ``saddle``, ``max``, ``stable``, ...)."""
+
+    x: list
+    kind: str
+    value: float
+    eigenvalues: list
+
+    def as_dict(self):
+        return {"x": self.x, "kind": self.kind, "value": self.value, "eigenvalues": self.eigenvalues}
+
+
+def _dedupe(points: torch.Tensor, tol: float) -> torch.Tensor:
+    kept: list[torch.Tensor] = []
+    for p in points:
+        if all(torch.linalg.norm(p - q) > tol for q in kept):
+            kept.append(p)
+    return torch.stack(kept) if kept else points[:0]
+
+
+def grid_local_minima(vnet, domain: Box, points_per_axis: int = 201, exclude_radius: float = 0.0,
+                      batch: int = 1 << 16) -> torch.Tensor:
+    """Strict discrete local minima of ``V`` on a regular grid (interior points beating all
+    ``3^n - 1`` neighbours), away from the origin by ``exclude_radius``; shape ``(k, n)``."""
+    grid = domain.grid(points_per_axis)
+    with torch.no_grad():
+        vals = torch.cat([vnet(grid[i:i + batch].to(next(vnet.parameters()).dtype)).double()
+                          for i in range(0, len(grid), batch)])
+    n = domain.dim
+    shape = (points_per_axis,) * n
+    V = vals.reshape(shape)
+    inner = tuple(slice(1, -1) for _ in range(n))
+    centre = V[inner]
+    is_min = torch.ones_like(centre, dtype=torch.bool)
+    for offs in itertools.product((-1, 0, 1), repeat=n):
+        if all(o == 0 for o in offs):
+            continue
+        sl = tuple(slice(1 + o, points_per_axis - 1 + o) for o in offs)
+        is_min &= centre < V[sl]
+    idx = is_min.nonzero() + 1
+    coords = grid.reshape(*shape, n)[tuple(idx.T)]
+    if exclude_radius > 0:
+        coords = coords[coords.norm(dim=-1) > exclude_radius]
+    return coords
+
+
+def local_minima(vnet, domain: Box, points_per_axis: int = 201, exclude_radius: float = 1e-2,
+                 max_iter: int = 500) -> list[Point]:
+    """Local minima of ``V`` away from the origin: grid candidates (:func:`grid_local_minima`)
+    refined by L-BFGS-B inside the domain. A narrow curved valley gives discrete grid minima
+    that are not minima of ``V``; refinement slides those down to the origin, so only points
+    that stay away from it (and off the domain boundary) count."""
+    from scipy.optimize import minimize
+
+    net = copy.deepcopy(vnet).double()
+    cands = grid_local_minima(net, domain, points_per_axis, exclude_radius)
+    bounds = list(zip(domain.lower, domain.upper))
+    found = []
+    for c in cands:
+        def fun(z):
+            x = torch.tensor(z, dtype=torch.float64)[None]
+            v, g = net.value_and_grad(x)
+            return float(v[0]), g[0].numpy().astype(float)
+
+        res = minimize(fun, c.numpy(), jac=True, method="L-BFGS-B", bounds=bounds,
+                       options={"maxiter": max_iter, "gtol": 0.0, "ftol": 0.0})
+        x = torch.tensor(res.x, dtype=torch.float64)
+        on_edge = np.any(np.isclose(res.x, domain.lower) | np.isclose(res.x, domain.upper))
+        if x.norm() > exclude_radius and not on_edge:
+            found.append(x)
+    points = []
+    for p in _dedupe(torch.stack(found), 1e-3) if found else []:
+        H = torch.autograd.functional.hessian(lambda z: net(z[None])[0], p)
+        eig = np.linalg.eigvalsh(H.numpy())
+        with torch.no_grad():
+            points.append(Point(p.tolist(), "min", float(net(p[None])[0]), eig.tolist()))
+    return points
+
+
+def _newton_roots(fun, x0: torch.Tensor, domain: Box, iters: int = 60, tol: float = 1e-9):
+    """Damped Gauss-Newton on ``fun: (B, n) -> (B, n)`` from many starts at once."""
+    jac = torch.func.vmap(torch.func.jacrev(lambda z: fun(z[None])[0]))
+    x = x0.clone()
+    lam = 1e-6
+    for _ in range(iters):
+        r = fun(x)
+        J = jac(x)
+        JT = J.transpose(-1, -2)
+        eye = torch.eye(x.shape[-1], dtype=x.dtype)
+        step = torch.linalg.solve(JT @ J + lam * eye, (JT @ r[..., None]))[..., 0]
+        x = domain.project(x - step)
+        if r.norm(dim=-1).max() < tol:
+            break
+    r = fun(x).norm(dim=-1)
+    return x, r, jac(x)
+
+
+def closed_loop_equilibria(system: System, controller, exclude_radius: float = 1e-3,
+                           starts_per_axis: int = 25, tol: float = 1e-7) -> list[Point]:
+    """Roots of ``F(x) = f(x, u(x))`` in the domain other than the origin, deduplicated, with
+    their stability from the eigenvalues of ``dF/dx`` (multi-start damped Gauss-Newton)."""
+    ctrl = copy.deepcopy(controller).double()
+    fun = lambda z: system.f(z, ctrl(z))
+    starts = system.domain.grid(starts_per_axis if system.n_states <= 3 else 6)
+    with torch.no_grad():
+        x, r, J = _newton_roots(fun, starts, system.domain)
+        inside = system.domain.contains(x) & (r < tol) & (x.norm(dim=-1) > exclude_radius)
+        roots, Js = x[inside], J[inside]
+    points = []
+    for p in _dedupe(roots, 1e-4):
+        k = int(((roots - p).norm(dim=-1) < 1e-4).nonzero()[0])
+        eig = np.linalg.eigvals(Js[k].numpy())
+        kind = "stable" if eig.real.max() < 0 else ("unstable" if eig.real.max() > 0 else "marginal")
+        points.append(Point(p.tolist(), kind, 0.0, [complex(e).real for e in eig]))
+    return points
+
+
+def critical_points(vnet, domain: Box, exclude_radius: float = 1e-2, starts_per_axis: int = 25,
+                    tol: float = 1e-7) -> list[Point]:
+    """Critical points of ``V`` (roots of ``grad V``) in the domain away from the origin, each
+    classified by its Hessian (``min``, ``max``, ``saddle``)."""
+    net = copy.deepcopy(vnet).double()
+    grad = lambda z: net.grad(z, create_graph=True)
+    starts = domain.grid(starts_per_axis if domain.dim <= 3 else 6)
+    x, r, H = _newton_roots(grad, starts, domain)
+    x, r, H = x.detach(), r.detach(), H.detach()
+    inside = domain.contains(x) & (r < tol) & (x.norm(dim=-1) > exclude_radius)
+    roots, Hs = x[inside], H[inside]
+    points = []
+    for p in _dedupe(roots, 1e-4):
+        k = int(((roots - p).norm(dim=-1) < 1e-4).nonzero()[0])
+        eig = np.linalg.eigvalsh(0.5 * (Hs[k].numpy() + Hs[k].numpy().T))
+        kind = "min" if eig.min() > 0 else ("max" if eig.max() < 0 else "saddle")
+        with torch.no_grad():
+            val = float(net(p[None])[0])
+        points.append(Point(p.tolist(), kind, val, eig.tolist()))
+    return points
+
+
+@dataclass
+class Trajectories:
+    """Simulated closed-loop trajectories.
+
+    ``states``: ``(steps + 1, B, n)``; ``t``: ``(steps + 1,)``; ``left``: ``(B,)`` whether the
+    trajectory left the domain (it is frozen at its last inside state from then on);
+    ``exit_step``: ``(B,)`` the step it left at (``steps + 1`` if never); ``converged``: ``(B,)``.
+    """
+
+    t: torch.Tensor
+    states: torch.Tensor
+    left: torch.Tensor
+    exit_step: torch.Tensor
+    converged: torch.Tensor
+
+    @property
+    def converged_fraction(self) -> float:
+        return float(self.converged.double().mean())
+
+
+def simulate(system: System, controller, x0: torch.Tensor, t_final: float = 10.0, dt: float = 0.01,
+             converge_tol: float = 1e-2) -> Trajectories:
+    """Batched RK4 of ``x' = f(x, u(x))`` from ``x0: (B, n)``; trajectories stop when they leave
+    the domain. A trajectory converged if it stayed inside and ``||x(T)|| <= converge_tol``."""
+    steps = int(round(t_final / dt))
+    F = lambda z: system.f(z, controller(z))
+    x = x0.clone()
+    out = [x.clone()]
+    alive = system.domain.contains(x)
+    exit_step = torch.full((x.shape[0],), steps + 1, dtype=torch.long)
+    exit_step[~alive] = 0
+    with torch.no_grad():
+        for i in range(steps):
+            k1 = F(x)
+            k2 = F(x + 0.5 * dt * k1)
+            k3 = F(x + 0.5 * dt * k2)
+            k4 = F(x + dt * k3)
+            nxt = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+            ok = system.domain.contains(nxt) & torch.isfinite(nxt).all(-1)
+            newly_left = alive & ~ok
+            exit_step[newly_left] = i + 1
+            alive = alive & ok
+            x = torch.where(alive[:, None], nxt, x)
+            out.append(x.clone())
+    states = torch.stack(out)
+    left = exit_step <= steps
+    converged = ~left & (states[-1].norm(dim=-1) <= converge_tol)
+    return Trajectories(torch.linspace(0, steps * dt, steps + 1), states, left, exit_step, converged)
+
+
+def estimate_roa_level(vnet, system: System, controller, n_samples: int = 200_000, exclude_radius: float = 0.0,
+                       seed: int = 0) -> tuple[float, float]:
+    """Largest ``c`` such that ``{V <= c}`` lies in the domain and ``V' < 0`` on dense samples of
+    it (outside the ball of ``exclude_radius``). An estimate, not a certificate.
+
+    Returns:
+        ``(c, area_fraction)``: the level and the fraction of domain samples with ``V <= c``.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    dtype = next(vnet.parameters()).dtype
+    x = system.domain.sample(n_samples, gen, dtype=dtype)
+    lo, hi = system.domain.tensors(dtype)
+    # points on the boundary: one coordinate pinned to a face
+    b = system.domain.sample(n_samples // 4, gen, dtype=dtype)
+    face = torch.randint(0, system.n_states, (len(b),), generator=gen)
+    side = torch.randint(0, 2, (len(b),), generator=gen).bool()
+    b[torch.arange(len(b)), face] = torch.where(side, hi[face], lo[face])
+    with torch.no_grad():
+        c_boundary = float(vnet(b).min())
+    v, vdot, _ = lie_derivative(vnet, system, controller, x)
+    v, vdot = v.detach(), vdot.detach()
+    bad = (vdot >= 0) & (x.norm(dim=-1) > exclude_radius)
+    c_bad = float(v[bad].min()) if bad.any() else float("inf")
+    c = min(c_boundary, c_bad)
+    frac = float((v < c).double().mean())
+    return c, frac

@@ -1,0 +1,154 @@
+"""Controllers ``u: (*, n) -> (*, m)`` with ``u(0) = 0``, found by name.
+
+``make(name, system, **params)`` builds one for a ``systems.System``; every controller has
+``forward`` (torch) and ``symbolic(x, ops)`` (namespace of ``systems.expr``), and saturates to
+the system's input bounds when it has them (``saturate=False`` turns that off).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from systems import Box, System
+from systems.registry import ParameterError, Registry
+from .lqr import lqr
+from .nets import MLP, check_dim, positive_int
+
+__all__ = ["Controller", "LinearController", "MLPController", "LQRMLPController", "names", "make", "register"]
+
+_REGISTRY: Registry["Controller"] = Registry("controller")
+register = _REGISTRY.register
+
+
+def names() -> list[str]:
+    return _REGISTRY.names()
+
+
+def make(name: str, system: System, **params) -> "Controller":
+    if not isinstance(system, System):
+        raise ParameterError(f"controllers.make needs a systems.System, got {type(system).__name__}")
+    ctrl = _REGISTRY.make(name, system, **params)
+    ctrl.spec = {"name": name, "params": params}
+    return ctrl
+
+
+def parameters(name: str) -> dict:
+    return {k: v for k, v in _REGISTRY.parameters(name).items() if k != "system"}
+
+
+def _hidden(hidden) -> list[int]:
+    try:
+        return [positive_int("controller hidden width", int(h)) for h in hidden]
+    except (TypeError, ValueError):
+        raise ParameterError(f"controller hidden must be a list of positive ints, got {hidden!r}") from None
+
+
+class Controller(nn.Module):
+    """Base class: subclasses implement ``_raw`` and ``_raw_symbolic`` (before saturation)."""
+
+    def __init__(self, system: System, saturate: bool = True):
+        super().__init__()
+        self.n_states, self.n_inputs = system.n_states, system.n_inputs
+        bounds = system.input_bounds if saturate else None
+        self.bounds: Box | None = bounds
+
+    def forward(self, x):
+        check_dim(x, self.n_states, type(self).__name__)
+        u = self._raw(x)
+        if self.bounds is not None:
+            lo, hi = self.bounds.tensors(u.dtype, u.device)
+            u = torch.maximum(torch.minimum(u, hi), lo)
+        return u
+
+    def symbolic(self, x, ops):
+        u = self._raw_symbolic(x, ops)
+        if self.bounds is None:
+            return u
+        parts = ops.unstack(u)
+        return ops.stack([ops.clamp(p, lo, hi) for p, lo, hi in zip(parts, self.bounds.lower, self.bounds.upper)])
+
+
+def _lqr_gain(system: System, Q=None, R=None, linearization=None) -> np.ndarray:
+    A, B = linearization if linearization is not None else system.linearize()
+    return lqr(A, B, Q, R)[0]
+
+
+@register("linear")
+class LinearController(Controller):
+    """``u = -K x``; ``K`` from LQR on the linearisation (Q = R = I) unless given.
+
+    Arguments:
+        K: ``(m, n)`` gain; ``None`` for LQR.
+        trainable: whether ``K`` is a parameter.
+    """
+
+    def __init__(self, system: System, K=None, trainable: bool = True, saturate: bool = True):
+        super().__init__(system, saturate)
+        K = _lqr_gain(system) if K is None else np.asarray(K, float)
+        if K.shape != (self.n_inputs, self.n_states):
+            raise ParameterError(f"linear controller K must have shape ({self.n_inputs}, {self.n_states}), got {K.shape}")
+        self.K = nn.Parameter(torch.tensor(K, dtype=torch.float32), requires_grad=trainable)
+
+    def _raw(self, x):
+        return -x @ self.K.T.to(x.dtype)
+
+    def _raw_symbolic(self, x, ops):
+        return ops.linear(x, -self.K.detach().double().cpu().numpy())
+
+
+@register("mlp")
+class MLPController(Controller):
+    """``u = h(x) - h(0)``, ``h`` a tanh MLP (``bias=False`` gives Wei et al. 2025's bias-free net).
+
+    Arguments:
+        hidden: hidden widths (default ``(16, 16, 16)``).
+        bias: linear layers with biases.
+    """
+
+    def __init__(self, system: System, hidden=(16, 16, 16), bias: bool = True, saturate: bool = True):
+        super().__init__(system, saturate)
+        self.h = MLP([self.n_states, *_hidden(hidden), self.n_inputs], bias=bias, last_bias=False)
+        self._centre = bias
+
+    def _raw(self, x):
+        u = self.h(x)
+        if self._centre:
+            u = u - self.h(torch.zeros(self.n_states, dtype=x.dtype, device=x.device))
+        return u
+
+    def _raw_symbolic(self, x, ops):
+        u = self.h.symbolic(x, ops)
+        if self._centre:
+            u0 = self.h(torch.zeros(1, self.n_states, dtype=self.h.layers[0].weight.dtype))[0]
+            # a constant in any namespace: a zero-weight linear map with bias -u(0)
+            u = u + ops.linear(x, np.zeros((self.n_inputs, self.n_states)), -u0.detach().double().cpu().numpy())
+        return u
+
+
+@register("lqr_mlp")
+class LQRMLPController(Controller):
+    """``u = -K x + h(x)`` (Wei et al. 2023): ``K`` from LQR, ``h`` a bias-free tanh MLP whose
+    last layer starts at zero, so training starts exactly at LQR.
+
+    Arguments:
+        hidden: hidden widths of ``h`` (Wei et al.: ``(16, 16, 16)``).
+        K: LQR gain override; ``linearization``: ``(A, B)`` to compute it from instead of autograd
+            (the paper's stated linearisation, for instance).
+        train_gain: whether ``K`` is trained too (Wei et al.: no).
+    """
+
+    def __init__(self, system: System, hidden=(16, 16, 16), K=None, linearization=None,
+                 train_gain: bool = False, saturate: bool = True):
+        super().__init__(system, saturate)
+        K = _lqr_gain(system, linearization=linearization) if K is None else np.asarray(K, float)
+        if K.shape != (self.n_inputs, self.n_states):
+            raise ParameterError(f"lqr_mlp K must have shape ({self.n_inputs}, {self.n_states}), got {K.shape}")
+        self.K = nn.Parameter(torch.tensor(K, dtype=torch.float32), requires_grad=train_gain)
+        self.h = MLP([self.n_states, *_hidden(hidden), self.n_inputs], bias=False, zero_last=True)
+
+    def _raw(self, x):
+        return -x @ self.K.T.to(x.dtype) + self.h(x)
+
+    def _raw_symbolic(self, x, ops):
+        return ops.linear(x, -self.K.detach().double().cpu().numpy()) + self.h.symbolic(x, ops)

@@ -1,0 +1,65 @@
+"""LQR on the linearisation and quadratic Lyapunov functions of linear closed loops."""
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+
+__all__ = ["lqr", "lyapunov_lmi", "LMIError"]
+
+
+class LMIError(RuntimeError):
+    """The LMI has no solution (the closed loop is not Hurwitz) or no solver could solve it."""
+
+
+def lqr(A, B, Q=None, R=None) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous-time LQR: ``K = R^{-1} B^T S`` with ``S`` the stabilising ARE solution.
+
+    Arguments:
+        A: ``(n, n)``; B: ``(n, m)``; Q: ``(n, n)``, default identity; R: ``(m, m)``, default identity.
+
+    Returns:
+        ``(K, S)`` with ``u = -K x`` and ``A - B K`` Hurwitz.
+    """
+    A, B = np.atleast_2d(np.asarray(A, float)), np.atleast_2d(np.asarray(B, float))
+    n, m = B.shape
+    if A.shape != (n, n):
+        raise ValueError(f"lqr: A must be ({n}, {n}) to match B of shape {B.shape}, got {A.shape}")
+    Q = np.eye(n) if Q is None else np.atleast_2d(np.asarray(Q, float))
+    R = np.eye(m) if R is None else np.atleast_2d(np.asarray(R, float))
+    S = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    K = np.linalg.solve(R, B.T @ S)
+    return K, S
+
+
+def lyapunov_lmi(A, Q=None, eps: float = 1e-8) -> np.ndarray:
+    """``P`` minimising ``trace(P)`` subject to ``A^T P + P A + Q <= 0``, ``P >= eps I`` (cvxpy).
+
+    For Hurwitz ``A`` the minimiser is the solution of ``A^T P + P A = -Q``
+    (``scipy.linalg.solve_continuous_lyapunov``); the LMI form is what extends to robust and
+    local-certificate variants. Solved with CLARABEL, falling back to SCS.
+    """
+    import cvxpy as cp
+
+    A = np.atleast_2d(np.asarray(A, float))
+    n = A.shape[0]
+    Q = np.eye(n) if Q is None else np.atleast_2d(np.asarray(Q, float))
+    if np.max(np.linalg.eigvals(A).real) >= 0:
+        raise LMIError(f"lyapunov_lmi: A is not Hurwitz (eigenvalues {np.linalg.eigvals(A).tolist()}); "
+                       "no quadratic Lyapunov function exists")
+    P = cp.Variable((n, n), symmetric=True)
+    M = A.T @ P + P @ A + Q
+    problem = cp.Problem(cp.Minimize(cp.trace(P)), [0.5 * (M + M.T) << 0, P >> eps * np.eye(n)])
+    errors = []
+    for solver in ("CLARABEL", "SCS"):
+        if solver not in cp.installed_solvers():
+            continue
+        try:
+            problem.solve(solver=solver)
+        except cp.error.SolverError as e:
+            errors.append(f"{solver}: {e}")
+            continue
+        if problem.status in ("optimal", "optimal_inaccurate") and P.value is not None:
+            value = 0.5 * (P.value + P.value.T)
+            return value
+        errors.append(f"{solver}: status {problem.status}")
+    raise LMIError("lyapunov_lmi: no solver found a solution (" + "; ".join(errors) + ")")

@@ -1,0 +1,63 @@
+"""Building blocks shared by V networks and controllers: an MLP that also has a symbolic form."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from systems.registry import ParameterError
+
+__all__ = ["MLP", "check_dim", "positive_int"]
+
+
+def positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ParameterError(f"{name} must be a positive int, got {value!r}")
+    return value
+
+
+def check_dim(x: torch.Tensor, n: int, who: str) -> None:
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{who} expects a torch.Tensor of shape (*, {n}), got {type(x).__name__}")
+    if x.dim() == 0 or x.shape[-1] != n:
+        raise ValueError(f"{who} was built for {n} state(s) and expects shape (*, {n}), got {tuple(x.shape)}; "
+                         f"build it with n_states={x.shape[-1] if x.dim() else '?'} or pass states of size {n}")
+
+
+class MLP(nn.Module):
+    """``tanh`` MLP ``(*, sizes[0]) -> (*, sizes[-1])`` with an identity last layer.
+
+    Arguments:
+        sizes: layer widths, input first.
+        bias: whether the linear layers have biases (``False`` makes the MLP zero at zero).
+        zero_last: initialise the last layer to zero (the MLP starts as the zero function).
+        last_bias: whether the last layer has a bias (default: ``bias``); off where a caller
+            subtracts ``h(0)``, which cancels it.
+    """
+
+    def __init__(self, sizes: Sequence[int], bias: bool = True, zero_last: bool = False, last_bias: bool | None = None):
+        super().__init__()
+        sizes = [positive_int("MLP width", int(s)) for s in sizes]
+        last_bias = bias if last_bias is None else last_bias
+        self.layers = nn.ModuleList(nn.Linear(a, b, bias=bias if i < len(sizes) - 2 else last_bias)
+                                    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])))
+        if zero_last:
+            nn.init.zeros_(self.layers[-1].weight)
+            if self.layers[-1].bias is not None:
+                nn.init.zeros_(self.layers[-1].bias)
+
+    def forward(self, x):
+        for i, layer in enumerate(self.layers):
+            x = layer(x)
+            if i < len(self.layers) - 1:
+                x = torch.tanh(x)
+        return x
+
+    def symbolic(self, x, ops):
+        for i, layer in enumerate(self.layers):
+            b = None if layer.bias is None else layer.bias.detach().double().cpu().numpy()
+            x = ops.linear(x, layer.weight.detach().double().cpu().numpy(), b)
+            if i < len(self.layers) - 1:
+                x = ops.tanh(x)
+        return x

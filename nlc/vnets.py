@@ -1,0 +1,392 @@
+"""Lyapunov-function networks ``V: (*, n) -> (*,)``, found by name.
+
+Every V network is a ``torch.nn.Module`` with
+
+- ``forward(x) -> V`` of shape ``(*,)``, ``V(0) = 0`` exactly;
+- ``grad(x, create_graph=False) -> dV/dx`` of shape ``(*, n)`` (one reverse pass);
+- ``symbolic(x, ops)``: the same function against a namespace of ``systems.expr`` (``x`` a
+  vector), which interval, sympy and dReal back ends evaluate;
+- class flags ``positive_definite`` and ``single_critical_point``: whether the property holds
+  for every value of the parameters (structurally), not whether it holds now.
+
+Example:
+    >>> import nlc.vnets
+    >>> v = nlc.vnets.make("polarnet", 2)
+    >>> v(torch.zeros(3, 2)).shape
+    torch.Size([3])
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from systems.registry import ParameterError, Registry
+from .nets import MLP, check_dim, positive_int
+
+__all__ = ["VNet", "PolarNet", "MonotoneMap", "MLPV", "LyapunovNet", "QuadraticForm", "SumOfTwoETH",
+           "Quadratic", "names", "make", "register"]
+
+_REGISTRY: Registry["VNet"] = Registry("V network")
+register = _REGISTRY.register
+
+
+def names() -> list[str]:
+    return _REGISTRY.names()
+
+
+def make(name: str, n_states: int, **params) -> "VNet":
+    """Build the V network ``name`` for ``n_states`` states; ``params`` are its keyword options."""
+    positive_int("n_states", n_states)
+    net = _REGISTRY.make(name, n_states, **params)
+    net.spec = {"name": name, "n_states": n_states, "params": params}
+    return net
+
+
+def parameters(name: str) -> dict:
+    return {k: v for k, v in _REGISTRY.parameters(name).items() if k != "n_states"}
+
+
+class VNet(nn.Module):
+    """Base class: subclasses implement ``_forward`` (torch) and ``symbolic`` (namespace)."""
+
+    positive_definite: bool = False
+    single_critical_point: bool = False
+
+    def __init__(self, n_states: int):
+        super().__init__()
+        self.n_states = positive_int("n_states", n_states)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        check_dim(x, self.n_states, type(self).__name__)
+        return self._forward(x)
+
+    def _forward(self, x):
+        raise NotImplementedError
+
+    def symbolic(self, x, ops):
+        raise NotImplementedError
+
+    def grad(self, x: torch.Tensor, create_graph: bool = False) -> torch.Tensor:
+        """``dV/dx``, ``(*, n) -> (*, n)``."""
+        return self.value_and_grad(x, create_graph)[1]
+
+    def value_and_grad(self, x: torch.Tensor, create_graph: bool = False):
+        """``(V, dV/dx)``, shapes ``(*,)`` and ``(*, n)``, from one forward and one reverse pass."""
+        with torch.enable_grad():
+            if not x.requires_grad:
+                x = x.detach().requires_grad_(True)
+            v = self(x)
+            (g,) = torch.autograd.grad(v.sum(), x, create_graph=create_graph)
+        if not create_graph:
+            v = v.detach()
+        return v, g
+
+
+# -- PolarNet ---------------------------------------------------------------------------------
+class _Coupling(nn.Module):
+    """One affine coupling layer ``(a, b) -> (a, exp(f_s(a)) * b + f_t(a))`` (paper eq. 6)."""
+
+    def __init__(self, n: int, k: int, keep_low: bool, width: int, depth: int):
+        super().__init__()
+        self.n, self.k, self.keep_low = n, k, keep_low
+        n_keep, n_move = (k, n - k) if keep_low else (n - k, k)
+        hidden = [width] * depth
+        self.f_s = MLP([n_keep, *hidden, n_move], bias=True)
+        self.f_t = MLP([n_keep, *hidden, n_move], bias=False)  # zero at zero: Psi(0) = 0
+
+    def _split(self, y, ops=None):
+        if ops is None:
+            low, high = y[..., : self.k], y[..., self.k:]
+        else:
+            low, high = ops.take(y, range(self.k)), ops.take(y, range(self.k, self.n))
+        return (low, high) if self.keep_low else (high, low)
+
+    def _join(self, keep, moved, ops=None):
+        parts = [keep, moved] if self.keep_low else [moved, keep]
+        return torch.cat(parts, dim=-1) if ops is None else ops.cat(parts)
+
+    def forward(self, y):
+        a, b = self._split(y)
+        return self._join(a, torch.exp(self.f_s(a)) * b + self.f_t(a))
+
+    def inverse(self, z):
+        a, b = self._split(z)
+        return self._join(a, (b - self.f_t(a)) * torch.exp(-self.f_s(a)))
+
+    def symbolic(self, y, ops):
+        a, b = self._split(y, ops)
+        return self._join(a, ops.exp(self.f_s.symbolic(a, ops)) * b + self.f_t.symbolic(a, ops), ops)
+
+
+class MonotoneMap(nn.Module):
+    r"""Strictly increasing, zero-crossing smooth ``psi: R -> R`` (PolarNet's map for ``n = 1``).
+
+    ``psi(x) = e^a x + sum_j e^{c_j} (tanh(e^{w_j} x + b_j) - tanh(b_j))``: every term has the
+    sign of ``x`` and ``psi' >= e^a > 0``, so ``psi`` is a diffeomorphism of ``R`` with
+    ``|psi(x)| >= e^a |x|`` and ``V = psi^2`` is proper with one critical point. Coupling
+    layers need ``n >= 2``; this is their one-dimensional stand-in.
+    """
+
+    def __init__(self, width: int):
+        super().__init__()
+        self.log_slope = nn.Parameter(torch.zeros(()))
+        self.log_amp = nn.Parameter(torch.randn(width) * 0.5 - 1.0)
+        self.log_w = nn.Parameter(torch.randn(width) * 0.5 + 0.5)
+        self.shift = nn.Parameter(torch.randn(width))
+
+    def forward(self, x):  # (*, 1) -> (*, 1)
+        w, amp = self.log_w.exp(), self.log_amp.exp()
+        t = torch.tanh(x * w + self.shift) - torch.tanh(self.shift)
+        return x * self.log_slope.exp() + (t * amp).sum(-1, keepdim=True)
+
+    def inverse(self, z, iters: int = 80):
+        lo = -z.abs() / self.log_slope.exp()
+        hi = z.abs() / self.log_slope.exp()
+        for _ in range(iters):  # bisection: |psi(x)| >= e^a |x| brackets the root
+            mid = 0.5 * (lo + hi)
+            above = self.forward(mid) > z
+            hi, lo = torch.where(above, mid, hi), torch.where(above, lo, mid)
+        return 0.5 * (lo + hi)
+
+    def symbolic(self, x, ops):
+        d = lambda p: p.detach().double().cpu().numpy()
+        w, amp, shift = np.exp(d(self.log_w)), np.exp(d(self.log_amp)), d(self.shift)
+        hidden = ops.tanh(ops.linear(x, w[:, None], shift))
+        out = ops.linear(hidden, amp[None, :], np.array([-(amp * np.tanh(shift)).sum()]))
+        return out + ops.linear(x, np.array([[math.exp(float(d(self.log_slope)))]]))
+
+
+@register("polarnet")
+class PolarNet(VNet):
+    r"""PolarNet: ``V(x) = ||Psi(x)||^2`` with ``Psi`` an affine-coupling flow (paper eq. 6, 14).
+
+    ``Psi`` is ``layers`` coupling layers; the state is split evenly (``k = n // 2``; the larger
+    half is the upper one for odd ``n``) and the kept half alternates, the first layer moving
+    the lower half (eq. 14). ``f_s`` and ``f_t`` are tanh MLPs with ``depth`` hidden layers of
+    ``width`` and an identity last layer; ``f_t`` has no bias, so ``Psi(0) = 0``. ``Psi`` is a
+    diffeomorphism for any finite parameters, hence ``V`` is positive definite, proper and has
+    exactly one critical point (Theorem 2). For ``n = 1`` ``Psi`` is a :class:`MonotoneMap`.
+
+    Arguments:
+        n_states: state dimension ``n``.
+        layers: number of coupling layers ``L`` (paper: 4).
+        width: hidden width of ``f_s``, ``f_t`` (paper: 12).
+        depth: hidden layers of ``f_s``, ``f_t`` (paper: 2).
+
+    References:
+        Zhong et al., PolarNet, Section 3.1 and 4.1.
+    """
+
+    positive_definite = True
+    single_critical_point = True
+
+    def __init__(self, n_states: int, layers: int = 4, width: int = 12, depth: int = 2):
+        super().__init__(n_states)
+        positive_int("polarnet layers", layers), positive_int("polarnet width", width)
+        positive_int("polarnet depth", depth)
+        if n_states == 1:
+            self.flow = nn.ModuleList([MonotoneMap(width)])
+        else:
+            k = n_states // 2
+            self.flow = nn.ModuleList(_Coupling(n_states, k, keep_low=(l % 2 == 1), width=width, depth=depth)
+                                      for l in range(layers))
+
+    def psi(self, x: torch.Tensor) -> torch.Tensor:
+        """``Psi(x)``, ``(*, n) -> (*, n)``."""
+        check_dim(x, self.n_states, "PolarNet.psi")
+        for layer in self.flow:
+            x = layer(x)
+        return x
+
+    def psi_inverse(self, z: torch.Tensor) -> torch.Tensor:
+        """``Psi^{-1}(z)`` (paper eq. 7), ``(*, n) -> (*, n)``."""
+        check_dim(z, self.n_states, "PolarNet.psi_inverse")
+        for layer in reversed(self.flow):
+            z = layer.inverse(z)
+        return z
+
+    def _forward(self, x):
+        z = self.psi(x)
+        return (z * z).sum(-1)
+
+    def symbolic(self, x, ops):
+        for layer in self.flow:
+            x = layer.symbolic(x, ops)
+        return ops.sum(x * x)
+
+
+# -- baselines --------------------------------------------------------------------------------
+@register("mlp")
+class MLPV(VNet):
+    r"""Plain MLP candidate ``V(x) = h(x) - h(0)`` (Chang et al. 2019 style; paper Sec. 4.2 (i)).
+
+    ``h`` is a tanh MLP with ``depth`` hidden layers of ``width`` (paper: 3 x 64). Subtracting
+    ``h(0)`` makes ``V(0) = 0`` exactly; positivity is left to the loss (eq. 2).
+    """
+
+    def __init__(self, n_states: int, width: int = 64, depth: int = 3):
+        super().__init__(n_states)
+        self.h = MLP([n_states, *[positive_int("mlp width", width)] * positive_int("mlp depth", depth), 1],
+                     last_bias=False)
+
+    def _forward(self, x):
+        h0 = self.h(torch.zeros(self.n_states, dtype=x.dtype, device=x.device))
+        return (self.h(x) - h0).squeeze(-1)
+
+    def symbolic(self, x, ops):
+        h0 = float(self.h(torch.zeros(1, self.n_states, dtype=self.h.layers[0].weight.dtype)).item())
+        return ops.sum(self.h.symbolic(x, ops)) - h0
+
+
+@register("lyapunov_net")
+class LyapunovNet(VNet):
+    r"""Lyapunov-Net: ``V(x) = |h(x) - h(0)| + gamma ||x||^2`` (Gaby et al. 2022; paper Sec. 4.2 (ii)).
+
+    Arguments:
+        width, depth: hidden layers of ``h`` (paper: 3 x 64, tanh).
+        gamma: weight of the quadratic term (paper: 1e-2).
+    """
+
+    positive_definite = True
+
+    def __init__(self, n_states: int, width: int = 64, depth: int = 3, gamma: float = 1e-2):
+        super().__init__(n_states)
+        if not (isinstance(gamma, (int, float)) and gamma > 0):
+            raise ParameterError(f"lyapunov_net gamma must be a number > 0, got {gamma!r}")
+        self.gamma = float(gamma)
+        self.h = MLP([n_states, *[positive_int("width", width)] * positive_int("depth", depth), 1], last_bias=False)
+
+    def _forward(self, x):
+        h0 = self.h(torch.zeros(self.n_states, dtype=x.dtype, device=x.device))
+        return (self.h(x) - h0).abs().squeeze(-1) + self.gamma * (x * x).sum(-1)
+
+    def symbolic(self, x, ops):
+        h0 = float(self.h(torch.zeros(1, self.n_states, dtype=self.h.layers[0].weight.dtype)).item())
+        return ops.abs(ops.sum(self.h.symbolic(x, ops)) - h0) + self.gamma * ops.sum(x * x)
+
+
+@register("quadratic_form")
+class QuadraticForm(VNet):
+    r"""Wei et al. 2025: ``V(x) = beta/2 x^T x + 1/2 ||phi(x)||^2``, ``phi`` a bias-free tanh MLP.
+
+    Arguments:
+        width, depth: hidden layers of ``phi`` (paper: 3 x 64), whose last layer is linear
+            with ``out_features`` outputs.
+        beta: weight of the quadratic term (paper: 1e-6; Wei et al.'s code: 0.1).
+    """
+
+    positive_definite = True
+
+    def __init__(self, n_states: int, width: int = 64, depth: int = 3, out_features: int = 64, beta: float = 1e-6):
+        super().__init__(n_states)
+        if not (isinstance(beta, (int, float)) and beta > 0):
+            raise ParameterError(f"quadratic_form beta must be a number > 0, got {beta!r}")
+        self.beta = float(beta)
+        self.phi = MLP([n_states, *[positive_int("width", width)] * positive_int("depth", depth),
+                        positive_int("out_features", out_features)], bias=False)
+
+    def _forward(self, x):
+        p = self.phi(x)
+        return 0.5 * self.beta * (x * x).sum(-1) + 0.5 * (p * p).sum(-1)
+
+    def symbolic(self, x, ops):
+        p = self.phi.symbolic(x, ops)
+        return 0.5 * self.beta * ops.sum(x * x) + 0.5 * ops.sum(p * p)
+
+
+class _ETHLayer(nn.Module):
+    """Richards et al. 2018 layer: ``W = [G1^T G1 + eps I; G2]`` has full column rank."""
+
+    def __init__(self, d_in: int, d_out: int, eps: float):
+        super().__init__()
+        if d_out < d_in:
+            raise ParameterError(f"sos_eth widths must not decrease, got a layer {d_in} -> {d_out}")
+        self.eps = eps
+        self.g1 = nn.Parameter(torch.randn(d_in, d_in) / math.sqrt(d_in))
+        self.g2 = nn.Parameter(torch.randn(d_out - d_in, d_in) / math.sqrt(d_in)) if d_out > d_in else None
+
+    def weight(self):
+        eye = torch.eye(self.g1.shape[1], dtype=self.g1.dtype, device=self.g1.device)
+        square = self.g1.T @ self.g1 + self.eps * eye
+        return square if self.g2 is None else torch.cat([square, self.g2], dim=0)
+
+
+@register("sos_eth")
+class SumOfTwoETH(VNet):
+    r"""Wei et al. 2023 "sum of two ETH": ``V = ||L x||^2 + eps ||x||^2 + ||phi(x)||^2``.
+
+    ``L`` is lower triangular; ``phi`` is a bias-free tanh network whose layers are Richards et
+    al.'s positive-definite construction, so ``phi(x) = 0`` only at ``x = 0``.
+
+    Arguments:
+        widths: layer widths of ``phi`` (non-decreasing, first >= n; default [64, 64, 64]).
+        eps: the ``1e-6`` of both terms.
+    """
+
+    positive_definite = True
+
+    def __init__(self, n_states: int, widths=(64, 64, 64), eps: float = 1e-6):
+        super().__init__(n_states)
+        self.eps = float(eps)
+        sizes = [n_states, *[positive_int("sos_eth width", int(w)) for w in widths]]
+        self.layers = nn.ModuleList(_ETHLayer(a, b, self.eps) for a, b in zip(sizes[:-1], sizes[1:]))
+        self.L = nn.Parameter(torch.eye(n_states) * 0.1)
+
+    def _lower(self):
+        return torch.tril(self.L)
+
+    def _forward(self, x):
+        lx = x @ self._lower().T
+        h = x
+        for layer in self.layers:
+            h = torch.tanh(h @ layer.weight().T)
+        return (lx * lx).sum(-1) + self.eps * (x * x).sum(-1) + (h * h).sum(-1)
+
+    def symbolic(self, x, ops):
+        d = lambda t: t.detach().double().cpu().numpy()
+        lx = ops.linear(x, d(self._lower()))
+        h = x
+        for layer in self.layers:
+            h = ops.tanh(ops.linear(h, d(layer.weight())))
+        return ops.sum(lx * lx) + self.eps * ops.sum(x * x) + ops.sum(h * h)
+
+
+@register("quadratic")
+class Quadratic(VNet):
+    r"""``V(x) = x^T P x`` with ``P = L L^T + eps I`` positive definite (``L`` lower triangular).
+
+    Arguments:
+        P: an initial positive-definite matrix (e.g. ``nlc.lqr.lyapunov_lmi``); identity if omitted.
+        eps: the floor on the eigenvalues of ``P``.
+    """
+
+    positive_definite = True
+    single_critical_point = True
+
+    def __init__(self, n_states: int, P=None, eps: float = 1e-6):
+        super().__init__(n_states)
+        self.eps = float(eps)
+        if P is None:
+            L = torch.eye(n_states)
+        else:
+            P = torch.as_tensor(np.asarray(P, dtype=float))
+            if tuple(P.shape) != (n_states, n_states):
+                raise ParameterError(f"quadratic P must have shape ({n_states}, {n_states}), got {tuple(P.shape)}")
+            try:
+                L = torch.linalg.cholesky(0.5 * (P + P.T) - self.eps * torch.eye(n_states, dtype=P.dtype))
+            except RuntimeError:
+                raise ParameterError("quadratic P must be symmetric positive definite (Cholesky failed)") from None
+        self.L = nn.Parameter(L.float())
+
+    def matrix(self) -> torch.Tensor:
+        L = torch.tril(self.L)
+        return L @ L.T + self.eps * torch.eye(self.n_states, dtype=L.dtype, device=L.device)
+
+    def _forward(self, x):
+        return ((x @ self.matrix()) * x).sum(-1)
+
+    def symbolic(self, x, ops):
+        return ops.sum(x * ops.linear(x, self.matrix().detach().double().cpu().numpy()))

@@ -1,0 +1,102 @@
+"""Every registered controller through the same checks; LQR and the LMI against closed forms."""
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+
+import nlc.controllers as controllers
+import systems
+from nlc.lqr import LMIError, lqr, lyapunov_lmi
+from systems.expr import TORCH
+
+NAMES = controllers.names()
+SYSTEMS = ["paper_eq12", "paper_appendix", "scalar_fig1", "rigid_body"]
+
+
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("system", SYSTEMS)
+def test_shapes_zero_and_symbolic(name, system):
+    sys = systems.make(system)
+    c = controllers.make(name, sys).double()
+    x = sys.domain.sample(50, torch.Generator().manual_seed(0))
+    u = c(x)
+    assert u.shape == (50, sys.n_inputs)
+    assert torch.equal(c(torch.zeros(sys.n_states, dtype=torch.float64)), torch.zeros(sys.n_inputs, dtype=torch.float64))
+    torch.testing.assert_close(c.symbolic(x, TORCH), u)
+    if sys.input_bounds is not None:
+        lo, hi = sys.input_bounds.tensors()
+        big = c(x * 100)
+        assert ((big >= lo) & (big <= hi)).all()
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_gradients_reach_trainable_parameters(name):
+    sys = systems.make("paper_eq12")
+    c = controllers.make(name, sys).double()
+    x = torch.randn(64, 2, dtype=torch.float64)
+    c(x).pow(2).sum().backward()
+    trainable = [(n, p) for n, p in c.named_parameters() if p.requires_grad]
+    assert trainable
+    for n, p in trainable:
+        if name == "lqr_mlp" and n != "h.layers.3.weight":
+            continue  # the MLP starts with a zero last layer: only that layer has a gradient at step 0
+        assert p.grad is not None and p.grad.abs().sum() > 0, n
+
+
+def test_lqr_mlp_starts_at_lqr():
+    sys = systems.make("paper_eq12")
+    A, B = sys.linearize()
+    K, _ = lqr(A, B)
+    c = controllers.make("lqr_mlp", sys).double()
+    x = torch.randn(20, 2, dtype=torch.float64)
+    torch.testing.assert_close(c(x), -x @ torch.tensor(K).T, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("a,b,q,r", [(1.0, 2.0, 3.0, 0.5), (-2.0, 1.0, 1.0, 1.0), (0.0, 0.5, 2.0, 4.0)])
+def test_scalar_lqr_closed_form(a, b, q, r):
+    K, S = lqr([[a]], [[b]], [[q]], [[r]])
+    s = (a + math.sqrt(a * a + b * b * q / r)) * r / (b * b)
+    assert S[0, 0] == pytest.approx(s, rel=1e-10)
+    assert K[0, 0] == pytest.approx(b * s / r, rel=1e-10)
+
+
+def test_lqr_on_paper_eq12_is_hurwitz():
+    sys = systems.make("paper_eq12")
+    A, B = sys.linearize()
+    K, _ = lqr(A, B)
+    assert np.linalg.eigvals(A - B @ K).real.max() < 0
+    A, B = sys.paper_linearization()
+    K, _ = lqr(A, B)
+    assert np.linalg.eigvals(A - B @ K).real.max() < 0
+
+
+@pytest.mark.parametrize("system", ["paper_eq12", "inverted_pendulum", "rigid_body"])
+def test_lmi_matches_scipy_lyapunov(system):
+    sys = systems.make(system)
+    A, B = sys.linearize()
+    K, _ = lqr(A, B)
+    Acl = A - B @ K
+    P = lyapunov_lmi(Acl)
+    P_ref = scipy.linalg.solve_continuous_lyapunov(Acl.T, -np.eye(len(A)))
+    np.testing.assert_allclose(P, P_ref, rtol=1e-4, atol=1e-6)
+    assert np.linalg.eigvalsh(P).min() > 0
+
+
+def test_lmi_rejects_unstable():
+    with pytest.raises(LMIError, match="not Hurwitz"):
+        lyapunov_lmi(np.array([[1.0, 0.0], [0.0, -1.0]]))
+
+
+def test_controller_for_wrong_state_size():
+    c = controllers.make("mlp", systems.make("paper_eq12"))
+    with pytest.raises(ValueError, match=r"expects shape \(\*, 2\), got \(3, 3\)"):
+        c(torch.zeros(3, 3))
+
+
+def test_unknown_controller_and_parameter():
+    with pytest.raises(KeyError, match="Did you mean 'lqr_mlp'"):
+        controllers.make("lqr_mpl", systems.make("paper_eq12"))
+    with pytest.raises(TypeError, match="no parameter 'hiden'.*Did you mean 'hidden'"):
+        controllers.make("mlp", systems.make("paper_eq12"), hiden=(4,))

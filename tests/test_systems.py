@@ -1,0 +1,117 @@
+"""Every registered system goes through check_system; plus numbers against the paper."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import systems
+from systems.paper import fig1_roots
+
+
+@pytest.mark.parametrize("name", systems.names())
+def test_check_system(name):
+    systems.check_system(systems.make(name))
+
+
+@pytest.mark.parametrize("name", systems.names())
+def test_docstring_is_a_spec(name):
+    doc = type(systems.make(name)).__doc__
+    assert doc and "References" in doc and "State" in doc
+
+
+def test_paper_eq12_linearisation_matches_equation():
+    A, B = systems.make("paper_eq12").linearize()
+    np.testing.assert_allclose(A, [[0, 1], [math.pi / 2, 0]], atol=1e-12)
+    # eq. (12) itself gives dx2/du2 = 50 g(0) - 1/10 = -0.1
+    np.testing.assert_allclose(B, [[0, 0], [10, -0.1]], atol=1e-12)
+
+
+def test_paper_eq12_stated_linearisation():
+    sys = systems.make("paper_eq12", u2_damping=0.5)
+    A, B = sys.linearize()
+    A_paper, B_paper = sys.paper_linearization()
+    np.testing.assert_allclose(A, [[0, 1], [math.pi / 2, 0]], atol=1e-12)
+    np.testing.assert_allclose(B, [[0, 0], [10, -0.5]], atol=1e-12)
+    np.testing.assert_allclose(A, A_paper, atol=1e-12)
+    np.testing.assert_allclose(B, B_paper, atol=1e-12)
+
+
+def test_g_is_c1_at_k():
+    sys = systems.make("paper_eq12", k=0.02)
+    for k in (0.02, -0.02):
+        h = 1e-7
+        xs = torch.tensor([k - h, k, k + h], dtype=torch.float64, requires_grad=True)
+        g = sys.g(xs)
+        (dg,) = torch.autograd.grad(g.sum(), xs)
+        assert abs(g[0].item() - g[2].item()) < 3e-7  # continuous
+        assert abs(dg[0].item() - dg[2].item()) < 1e-4  # derivative continuous: both ~ sign(k)
+        assert abs(abs(dg[1].item()) - 1.0) < 1e-4
+    x = torch.tensor([0.01, 0.5], dtype=torch.float64)
+    np.testing.assert_allclose(sys.g(x), [0.01 * 0.01 / 0.04, 0.5 - 0.01])
+
+
+def test_fig1_roots_are_critical_points_of_bad_v():
+    P, Q = fig1_roots()
+    d = lambda x: 2 * x + np.pi * np.sin(2 * np.pi * x)
+    assert 0 < P < Q and abs(d(P)) < 1e-12 and abs(d(Q)) < 1e-12
+    xs = np.linspace(1e-4, P - 1e-6, 10000)
+    assert np.all(d(xs) > 0)  # P is the first positive root
+    sys = systems.make("scalar_fig1")
+    f = sys.f(torch.tensor([[P], [Q]], dtype=torch.float64), torch.zeros(2, 1, dtype=torch.float64))
+    assert torch.allclose(f, torch.zeros_like(f), atol=1e-12)
+
+
+def test_unknown_name_suggests():
+    with pytest.raises(systems.UnknownNameError, match="Did you mean 'paper_eq12'"):
+        systems.make("paper_eq21")
+
+
+def test_bad_parameter():
+    with pytest.raises(systems.ParameterError, match="no parameter 'kk'.*Did you mean 'k'"):
+        systems.make("paper_eq12", kk=0.1)
+    with pytest.raises(systems.ParameterError, match="k must be a finite number > 0"):
+        systems.make("paper_eq12", k=-1)
+
+
+def test_box_validation():
+    with pytest.raises(systems.ParameterError, match="lower < upper"):
+        systems.Box((0.0,), (0.0,))
+    with pytest.raises(systems.ParameterError, match="1 entries but upper has 2"):
+        systems.Box((0.0,), (1.0, 2.0))
+
+
+class _Broken(systems.System):
+    n_states, n_inputs = 2, 1
+    domain = systems.Box((-1.0, -1.0), (1.0, 1.0))
+
+    def __init__(self, mode):
+        self.mode = mode
+
+    def f(self, x, u):
+        out = torch.stack([x[..., 1], -x[..., 0] + u[..., 0]], -1)
+        if self.mode == "shape":
+            return out[..., :1]
+        if self.mode == "offset":
+            return out + 0.1
+        if self.mode == "nan":
+            return torch.where(x[..., :1] > 0.5, torch.full_like(out, float("nan")), out)
+        return out
+
+    def f_symbolic(self, x, u, ops):
+        if self.mode == "symbolic":
+            return [x[1], x[0] + u[0]]
+        return [x[1], -x[0] + u[0]]
+
+
+@pytest.mark.parametrize("mode,match", [
+    ("shape", "must return shape"), ("offset", r"f\(0, 0\) must be 0"), ("nan", "not finite at x="),
+    ("symbolic", "f_symbolic and f disagree at x="),
+])
+def test_check_system_rejects_broken_systems(mode, match):
+    with pytest.raises(systems.SystemCheckError, match=match):
+        systems.check_system(_Broken(mode))
+
+
+def test_check_system_accepts_user_system():
+    systems.check_system(_Broken("ok"))
