@@ -54,6 +54,16 @@ class MLP(nn.Module):
                 x = torch.tanh(x)
         return x
 
+    def jvp(self, x, dx):
+        """Forward mode: ``(h(x), Dh(x) dx)``; ``dx`` has the shape of ``x``."""
+        for i, layer in enumerate(self.layers):
+            x = layer(x)
+            dx = dx @ layer.weight.T
+            if i < len(self.layers) - 1:
+                x = torch.tanh(x)
+                dx = torch.ops.aten.tanh_backward(dx, x)  # dx * (1 - x^2), one fused kernel
+        return x, dx
+
     def symbolic(self, x, ops):
         for i, layer in enumerate(self.layers):
             b = None if layer.bias is None else layer.bias.detach().double().cpu().numpy()

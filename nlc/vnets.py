@@ -73,6 +73,12 @@ class VNet(nn.Module):
         """``dV/dx``, ``(*, n) -> (*, n)``."""
         return self.value_and_grad(x, create_graph)[1]
 
+    def value_and_lie(self, x: torch.Tensor, direction: torch.Tensor):
+        """``(V(x), dV/dx . direction)``, shapes ``(*,)``, ``(*,)``; differentiable in ``x``,
+        ``direction`` and the parameters (the Lie derivative ``V'`` when ``direction = f``)."""
+        v, g = self.value_and_grad(x, create_graph=True)
+        return v, (g * direction).sum(-1)
+
     def value_and_grad(self, x: torch.Tensor, create_graph: bool = False):
         """``(V, dV/dx)``, shapes ``(*,)`` and ``(*, n)``, from one forward and one reverse pass."""
         with torch.enable_grad():
@@ -111,6 +117,14 @@ class _Coupling(nn.Module):
     def forward(self, y):
         a, b = self._split(y)
         return self._join(a, torch.exp(self.f_s(a)) * b + self.f_t(a))
+
+    def jvp(self, y, dy):
+        a, b = self._split(y)
+        da, db = self._split(dy)
+        s, ds = self.f_s.jvp(a, da)
+        t, dt = self.f_t.jvp(a, da)
+        e = torch.exp(s)
+        return self._join(a, e * b + t), self._join(da, e * (ds * b + db) + dt)
 
     def inverse(self, z):
         a, b = self._split(z)
@@ -211,6 +225,16 @@ class PolarNet(VNet):
     def _forward(self, x):
         z = self.psi(x)
         return (z * z).sum(-1)
+
+    def value_and_lie(self, x, direction):
+        # forward mode through the flow: V' = 2 Psi . (DPsi f), one pass instead of a double backward
+        check_dim(x, self.n_states, "PolarNet")
+        if self.n_states == 1:
+            return super().value_and_lie(x, direction)
+        z, dz = x, direction
+        for layer in self.flow:
+            z, dz = layer.jvp(z, dz)
+        return (z * z).sum(-1), 2 * (z * dz).sum(-1)
 
     def symbolic(self, x, ops):
         for layer in self.flow:

@@ -1,0 +1,203 @@
+"""The falsifier interface: a problem in, a result (counterexamples, status, statistics) out.
+
+Falsifiers know systems and networks only through small interfaces: a system has ``f(x, u)``
+and ``domain``; a V network has ``value_and_grad(x, create_graph)`` and the flag
+``positive_definite``; a controller is a callable ``(*, n) -> (*, m)``.
+"""
+from __future__ import annotations
+
+import enum
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from systems import Box
+from systems.registry import ParameterError, Registry
+
+__all__ = ["Status", "Region", "Condition", "Problem", "Result", "Falsifier", "register", "make", "names",
+           "dedupe"]
+
+
+class Status(str, enum.Enum):
+    """What a falsifier or verifier concluded; the value is a readable message."""
+
+    VERIFIED = "verified"                    # a sound method proved that no violation exists
+    COUNTEREXAMPLES = "counterexamples"      # violations were found (points attached)
+    NONE_FOUND = "none_found"                # searched within budget, found nothing: proves nothing
+    BUDGET_EXHAUSTED = "budget_exhausted"    # stopped by the budget before the search was complete
+    UNKNOWN = "unknown"                      # a sound method could neither prove nor refute
+    UNAVAILABLE = "unavailable"              # the solver is not installed or failed to run
+
+    def __str__(self):
+        return self.value
+
+
+@dataclass(frozen=True)
+class Region:
+    """The box ``domain`` minus the open ball of ``exclude_radius`` around the origin,
+    optionally intersected with the sublevel set ``{V <= level}``."""
+
+    domain: Box
+    exclude_radius: float = 0.1
+    level: float | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.domain, Box):
+            raise ParameterError(f"Region domain must be a systems.Box, got {type(self.domain).__name__}")
+        r = self.exclude_radius
+        if not isinstance(r, (int, float)) or not math.isfinite(r) or r < 0:
+            raise ParameterError(f"exclude_radius must be a number >= 0, got {r!r}")
+        if r >= min(min(-a, b) for a, b in zip(self.domain.lower, self.domain.upper)):
+            raise ParameterError(f"exclude_radius={r} leaves no room inside the domain {self.domain}; use a smaller radius")
+        if self.level is not None and not self.level > 0:
+            raise ParameterError(f"level must be > 0 or None, got {self.level!r}")
+
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        """Onto the box, then radially out of the ball."""
+        x = self.domain.project(x)
+        if self.exclude_radius > 0:
+            norm = x.norm(dim=-1, keepdim=True)
+            inside = norm < self.exclude_radius
+            safe = torch.where(norm > 0, norm, torch.ones_like(norm))
+            ray = torch.where(norm > 0, x / safe, torch.ones_like(x) / math.sqrt(x.shape[-1]))
+            x = torch.where(inside, ray * self.exclude_radius, x)
+            x = self.domain.project(x)
+        return x
+
+    def sample(self, n: int, generator: torch.Generator, dtype=torch.float64) -> torch.Tensor:
+        """Uniform samples of the box outside the ball (rejection), shape ``(n, dim)``."""
+        out, have = [], 0
+        while have < n:
+            x = self.domain.sample(max(2 * (n - have), 64), generator, dtype=dtype)
+            x = x[x.norm(dim=-1) >= self.exclude_radius]
+            out.append(x)
+            have += len(x)
+        return torch.cat(out)[:n]
+
+    def contains(self, x: torch.Tensor) -> torch.Tensor:
+        return self.domain.contains(x) & (x.norm(dim=-1) >= self.exclude_radius)
+
+
+@dataclass(frozen=True)
+class Condition:
+    """A violation is ``V'(x) + margin + margin_rate ||x||^2 >= 0``, or, when
+    ``check_positivity``, ``V(x) <= 0`` (the canonical Lyapunov risk of eq. 2 needs both)."""
+
+    margin: float = 0.0
+    margin_rate: float = 0.0
+    check_positivity: bool = False
+
+
+@dataclass
+class Problem:
+    """What to falsify: ``system``, ``vnet``, ``controller`` on ``region`` under ``condition``."""
+
+    system: Any
+    vnet: Any
+    controller: Any
+    region: Region
+    condition: Condition = field(default_factory=Condition)
+    seed: int = 0
+
+    def __post_init__(self):
+        n = self.system.n_states
+        if getattr(self.vnet, "n_states", n) != n:
+            raise ParameterError(f"the V network is built for {self.vnet.n_states} states but the system has {n}; "
+                                 f"build it with n_states={n}")
+        if getattr(self.controller, "n_inputs", self.system.n_inputs) != self.system.n_inputs:
+            raise ParameterError(f"the controller has {self.controller.n_inputs} inputs but the system has "
+                                 f"{self.system.n_inputs}")
+        if self.region.domain.dim != n:
+            raise ParameterError(f"the region has dimension {self.region.domain.dim} but the system has {n} states")
+
+    @property
+    def dtype(self):
+        return next(self.vnet.parameters()).dtype
+
+    def violation(self, x: torch.Tensor, create_graph: bool = False) -> torch.Tensor:
+        """``(*, n) -> (*,)``: ``>= 0`` exactly where the condition is violated. Differentiable
+        in ``x`` (and in the parameters with ``create_graph``)."""
+        fx = self.system.f(x, self.controller(x))
+        v, vdot = self.vnet.value_and_lie(x, fx)
+        c = self.condition
+        out = vdot + c.margin + c.margin_rate * (x * x).sum(-1)
+        if c.check_positivity:
+            out = torch.maximum(out, -v)
+        if self.region.level is not None:
+            out = torch.where(v <= self.region.level, out, torch.full_like(out, -math.inf))
+        return out
+
+
+@dataclass
+class Result:
+    """What a falsifier found. ``points``: ``(k, n)``; ``violations``: ``(k,)`` (each >= 0)."""
+
+    status: Status
+    points: torch.Tensor
+    violations: torch.Tensor
+    stats: dict = field(default_factory=dict)
+    message: str = ""
+
+    @property
+    def found(self) -> bool:
+        return len(self.points) > 0
+
+    def summary(self) -> dict:
+        return {"status": str(self.status), "n_counterexamples": len(self.points),
+                "worst_violation": float(self.violations.max()) if self.found else None,
+                "message": self.message, **self.stats}
+
+
+class Falsifier:
+    """Base class: ``__call__(problem, warm_starts=None) -> Result``."""
+
+    sound = False  # whether "verified" may be returned
+
+    def __call__(self, problem: Problem, warm_starts: torch.Tensor | None = None) -> Result:
+        t0 = time.perf_counter()
+        result = self._run(problem, warm_starts)
+        result.stats.setdefault("wall_time_s", time.perf_counter() - t0)
+        if result.status == Status.VERIFIED and not self.sound:
+            raise AssertionError(f"{type(self).__name__} is not sound and may not return 'verified'")
+        return result
+
+    def _run(self, problem: Problem, warm_starts):
+        raise NotImplementedError
+
+
+def dedupe(points: torch.Tensor, values: torch.Tensor, tol: float, max_points: int | None = None):
+    """Keep the worst point per cell of side ``tol`` (voxel hashing), worst first."""
+    if len(points) == 0:
+        return points, values
+    order = torch.argsort(values, descending=True)
+    points, values = points[order], values[order]
+    cells = torch.floor(points / tol).long()
+    _, inverse = torch.unique(cells, dim=0, return_inverse=True)
+    first = torch.full((int(inverse.max()) + 1,), len(points), dtype=torch.long)
+    first.scatter_reduce_(0, inverse, torch.arange(len(points)), reduce="amin")
+    keep = torch.sort(first).values
+    points, values = points[keep], values[keep]
+    if max_points is not None:
+        points, values = points[:max_points], values[:max_points]
+    return points, values
+
+
+_REGISTRY: Registry[Falsifier] = Registry("falsifier")
+register = _REGISTRY.register
+
+
+def names() -> list[str]:
+    return _REGISTRY.names()
+
+
+def make(name: str, **params) -> Falsifier:
+    f = _REGISTRY.make(name, **params)
+    f.spec = {"name": name, "params": params}
+    return f
+
+
+def parameters(name: str) -> dict:
+    return _REGISTRY.parameters(name)

@@ -1,0 +1,162 @@
+"""Typed, frozen configuration: one dataclass per component, nested in ``RunConfig``.
+
+``RunConfig.from_dict`` validates every key and value (unknown keys get "did you mean");
+``to_dict`` is what is saved beside every result.
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from systems.registry import ParameterError
+
+__all__ = ["ComponentConfig", "LossConfig", "LoopConfig", "RunConfig", "ConfigError"]
+
+
+class ConfigError(ParameterError):
+    """A configuration key or value that is not valid; the message names the setting."""
+
+
+@dataclass(frozen=True)
+class ComponentConfig:
+    """A registered component by ``name`` with its keyword ``params``."""
+
+    name: str
+    params: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """The Lyapunov risk. ``kind="auto"`` uses the canonical risk (eq. 2) for V networks that
+    are not positive definite by construction and the reduced risk (eq. 5) otherwise.
+    A point counts as violating when ``V' + margin + margin_rate ||x||^2 >= 0``."""
+
+    kind: str = "auto"
+    margin: float = 0.0
+    margin_rate: float = 0.1
+    decay_rate: float = 0.0
+
+    def validate(self):
+        if self.kind not in ("auto", "canonical", "reduced"):
+            raise ConfigError(f"loss.kind must be 'auto', 'canonical' or 'reduced', got {self.kind!r}")
+        for k in ("margin", "margin_rate", "decay_rate"):
+            _number(f"loss.{k}", getattr(self, k), minimum=0.0)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The learner/falsifier loop (see ``nlc.loop``)."""
+
+    iterations: int = 30
+    steps_per_iteration: int = 200
+    batch_size: int = 1024
+    n_initial: int = 4096
+    lr_v: float = 3e-3
+    lr_u: float = 3e-3
+    exclude_radius: float = 0.1
+    jitter_copies: int = 4
+    jitter_scale: float = 0.01
+    max_data: int = 200_000
+    final_check_factor: int = 4
+    grad_clip: float = 10.0
+
+    def validate(self):
+        for k in ("iterations", "steps_per_iteration", "batch_size", "n_initial", "final_check_factor", "max_data"):
+            _integer(f"loop.{k}", getattr(self, k), minimum=1)
+        _integer("loop.jitter_copies", self.jitter_copies, minimum=0)
+        for k in ("lr_v", "lr_u", "grad_clip"):
+            _number(f"loop.{k}", getattr(self, k), minimum=0.0, strict=True)
+        _number("loop.exclude_radius", self.exclude_radius, minimum=0.0)
+        _number("loop.jitter_scale", self.jitter_scale, minimum=0.0)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything a run needs; saved as ``config.json`` in the run directory."""
+
+    system: ComponentConfig = ComponentConfig("paper_eq12")
+    vnet: ComponentConfig = ComponentConfig("polarnet")
+    controller: ComponentConfig = ComponentConfig("lqr_mlp")
+    falsifier: ComponentConfig = ComponentConfig("pgd")
+    loss: LossConfig = LossConfig()
+    loop: LoopConfig = LoopConfig()
+    trainer: str = "cegis"
+    seed: int = 0
+    device: str = "cpu"
+    dtype: str = "float32"
+    out: str = "runs"
+    figures: bool = True
+
+    def validate(self) -> "RunConfig":
+        self.loss.validate()
+        self.loop.validate()
+        _integer("seed", self.seed, minimum=0)
+        if self.dtype not in ("float32", "float64"):
+            raise ConfigError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if not isinstance(self.device, str) or not (self.device == "cpu" or self.device.startswith("cuda")):
+            raise ConfigError(f"device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "RunConfig":
+        return _build(cls, data, "").validate()
+
+    def replace(self, **changes) -> "RunConfig":
+        return dataclasses.replace(self, **changes)
+
+
+def _number(name, value, minimum=None, strict=False):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{name} must be a finite number, got {value!r}")
+    if minimum is not None and (value < minimum or (strict and value == minimum)):
+        raise ConfigError(f"{name} must be {'>' if strict else '>='} {minimum}, got {value!r}")
+
+
+def _integer(name, value, minimum=None):
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"{name} must be an integer, got {value!r}")
+    if minimum is not None and value < minimum:
+        raise ConfigError(f"{name} must be >= {minimum}, got {value!r}")
+
+
+def _build(cls, data: Any, prefix: str):
+    if cls is ComponentConfig:
+        if isinstance(data, str):
+            return ComponentConfig(data)
+        if not isinstance(data, dict) or "name" not in data:
+            raise ConfigError(f"{prefix.rstrip('.')} must be a name or {{'name': ..., 'params': {{...}}}}, got {data!r}")
+        extra = set(data) - {"name", "params"}
+        if extra:
+            raise ConfigError(f"{prefix.rstrip('.')} has unknown key(s) {sorted(extra)}; expected 'name' and 'params'")
+        params = data.get("params", {}) or {}
+        if not isinstance(params, dict):
+            raise ConfigError(f"{prefix}params must be a mapping, got {params!r}")
+        return ComponentConfig(str(data["name"]), dict(params))
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'} must be a mapping, got {data!r}")
+    known = {f.name: f for f in fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        if key not in known:
+            close = difflib.get_close_matches(key, list(known), n=1, cutoff=0.5)
+            hint = f" Did you mean {prefix}{close[0]!r}?" if close else ""
+            raise ConfigError(f"unknown config key {prefix}{key!r}.{hint} Valid keys: {', '.join(known)}")
+        ftype = known[key].type
+        sub = {"ComponentConfig": ComponentConfig, "LossConfig": LossConfig, "LoopConfig": LoopConfig}.get(
+            ftype if isinstance(ftype, str) else getattr(ftype, "__name__", ""))
+        if sub is not None:
+            kwargs[key] = _build(sub, value, f"{prefix}{key}.")
+        else:
+            default = known[key].default
+            if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            if isinstance(default, (bool, int, float, str)) and not isinstance(value, type(default)):
+                raise ConfigError(f"{prefix}{key} must be of type {type(default).__name__}, got {value!r}")
+            kwargs[key] = value
+    return cls(**kwargs)

@@ -1,0 +1,162 @@
+"""``python -m nlc.run``: train a controller and a Lyapunov function, falsify, write a run directory.
+
+Exit codes: 0 the run finished (whatever its status; see summary.json), 2 a usage or
+configuration error, 3 a runtime failure (diverged training, unavailable solver), 130
+interrupted (Ctrl-C; the checkpoint is kept and the resume command printed).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_USAGE, EXIT_RUNTIME, EXIT_INTERRUPTED = 0, 2, 3, 130
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse's own errors: same exit code as ours
+        self.print_usage(sys.stderr)
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m nlc.run", description=__doc__.split("\n\n")[0],
+                epilog="Exit codes: 0 finished, 2 usage/config error, 3 runtime failure, 130 interrupted.")
+    p.add_argument("--system", help="registered system (see --list)")
+    p.add_argument("--vnet", help="registered V network")
+    p.add_argument("--controller", help="registered controller")
+    p.add_argument("--falsifier", help="registered falsifier")
+    p.add_argument("--trainer", help="training recipe (cegis)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--iterations", type=int, help="loop iterations (budget)")
+    p.add_argument("--steps", type=int, dest="steps_per_iteration", help="training steps per iteration")
+    p.add_argument("--device", help="cpu or cuda")
+    p.add_argument("--dtype", choices=["float32", "float64"])
+    p.add_argument("--out", help="folder for run directories (default runs/)")
+    p.add_argument("--config", help="JSON or YAML file with any settings; flags override it")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one setting, e.g. --set loop.lr_v=1e-3 --set vnet.params.width=16")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its last checkpoint")
+    p.add_argument("--list", action="store_true", help="list registered components and exit")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def _load_file(path: str) -> dict:
+    from .config import ConfigError
+    f = Path(path)
+    if not f.is_file():
+        raise ConfigError(f"--config {path}: no such file")
+    text = f.read_text()
+    try:
+        if f.suffix in (".yaml", ".yml"):
+            import yaml
+            data = yaml.safe_load(text)
+        else:
+            data = json.loads(text)
+    except Exception as e:
+        raise ConfigError(f"--config {path}: cannot parse ({type(e).__name__}: {e})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"--config {path}: expected a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def _set(data: dict, dotted: str, value):
+    keys = dotted.split(".")
+    d = data
+    for k in keys[:-1]:
+        cur = d.get(k)
+        if isinstance(cur, str):
+            cur = {"name": cur}
+        d[k] = cur if isinstance(cur, dict) else {}
+        d = d[k]
+    d[keys[-1]] = value
+
+
+def config_from_args(args) -> "RunConfig":
+    from .config import ConfigError, RunConfig
+    data = RunConfig().to_dict()
+    if args.config:
+        for k, v in _load_file(args.config).items():
+            if isinstance(v, dict) and isinstance(data.get(k), dict) and k not in ("system", "vnet", "controller", "falsifier"):
+                data[k] = {**data[k], **v}
+            else:
+                data[k] = v
+    for comp in ("system", "vnet", "controller", "falsifier"):
+        name = getattr(args, comp)
+        if name is not None:
+            data[comp] = {"name": name, "params": {}}
+    for key in ("trainer", "seed", "device", "dtype", "out"):
+        if getattr(args, key) is not None:
+            data[key] = getattr(args, key)
+    for key in ("iterations", "steps_per_iteration"):
+        if getattr(args, key) is not None:
+            data["loop"][key] = getattr(args, key)
+    if args.no_figures:
+        data["figures"] = False
+    for item in args.set:
+        if "=" not in item:
+            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            v = json.loads(v)
+        except json.JSONDecodeError:
+            pass
+        _set(data, k, v)
+    return RunConfig.from_dict(data)
+
+
+def _list():
+    import falsifiers, systems
+    from . import controllers, vnets
+    print("systems:     ", ", ".join(systems.names()))
+    print("V networks:  ", ", ".join(vnets.names()))
+    print("controllers: ", ", ".join(controllers.names()))
+    print("falsifiers:  ", ", ".join(falsifiers.names()))
+    print("trainers:     cegis")
+
+
+def _print_summary(res):
+    s = res.summary
+    print(f"status: {s['status']}   iterations: {s['iterations']}   wall time: {s['wall_time_s']:.1f} s")
+    print(f"counterexamples per iteration: {s['counterexamples_per_iteration']}")
+    print(f"spurious closed-loop equilibria: {len(s['spurious_equilibria'])}   "
+          f"critical points of V away from 0: {len(s['critical_points'])}")
+    print(f"trajectories converging: {s['converged_fraction'] * s['n_trajectories']:.0f}/{s['n_trajectories']}   "
+          f"estimated RoA level: {s['roa_level_estimate']}  (area fraction {s['roa_area_fraction_estimate']:.3f})")
+    print(f"run directory: {res.run_dir}")
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    if args.list:
+        _list()
+        return EXIT_OK
+    from systems.registry import ParameterError
+    from .loop import Interrupted, TrainingDiverged, synthesise
+    try:
+        if args.resume:
+            res = synthesise(resume=args.resume, progress=not args.quiet)
+        else:
+            res = synthesise(config_from_args(args), progress=not args.quiet)
+    except (ParameterError, KeyError, ValueError, TypeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except TrainingDiverged as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_RUNTIME
+    except Interrupted as e:
+        print(f"\n{e}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (RuntimeError, ImportError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_RUNTIME
+    _print_summary(res)
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())
