@@ -142,7 +142,7 @@ class ScipyLBFGS(Falsifier):
             v = problem.violation(x)
             v = torch.where(torch.isfinite(v), v, torch.full_like(v, -1e6))
             (g,) = torch.autograd.grad(v.sum(), x)
-            return -float(v.sum()), -g.double().numpy().ravel()
+            return -float(v.detach().sum()), -g.double().numpy().ravel()
 
         bounds = [(lo, hi) for _ in range(shape[0]) for lo, hi in zip(region.domain.lower, region.domain.upper)]
         res = minimize(fun, x0.numpy().ravel(), jac=True, method="L-BFGS-B", bounds=bounds,

@@ -55,6 +55,7 @@ class RunResult:
 def build(config: RunConfig):
     """``(system, vnet, controller, falsifier)`` from a config; networks seeded by ``config.seed``."""
     system = systems.make(config.system.name, **config.system.params)
+    systems.check_system(system, n_points=64, sympy_points=0)  # a broken user system fails here, not mid-run
     torch.manual_seed(config.seed)
     dtype = getattr(torch, config.dtype)
     vnet = vnets.make(config.vnet.name, system.n_states, **config.vnet.params).to(config.device, dtype)
@@ -232,12 +233,13 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
                 gv.append(_grad_norm(vnet.parameters()))
                 gu.append(_grad_norm(ctrl.parameters()))
                 torch.nn.utils.clip_grad_norm_(list(vnet.parameters()) + list(ctrl.parameters()), config.loop.grad_clip)
-                if not math.isfinite(float(loss)) or not all(math.isfinite(g) for g in (gv[-1], gu[-1])):
+                loss_value = float(loss.detach())
+                if not math.isfinite(loss_value) or not all(math.isfinite(g) for g in (gv[-1], gu[-1])):
                     raise TrainingDiverged(
-                        f"the loss became {float(loss)} at iteration {it}; the last good checkpoint "
+                        f"the loss became {loss_value} at iteration {it}; the last good checkpoint "
                         f"(iteration {it - 1 if it else 'none'}) is in {run_path}. Lower loop.lr_v / loop.lr_u.")
                 opt.step()
-                losses.append(float(loss))
+                losses.append(loss_value)
             problem = falsifiers.Problem(system, vnet, ctrl, region, condition, seed=config.seed * 100_003 + it)
             result = falsifier(problem, warm)
             final_check = False
@@ -330,12 +332,13 @@ def initial_states(system, per_axis: int = 6, fraction: float = 0.8) -> torch.Te
 
 def _summarise(config, system, vnet, ctrl, history, status, wall, run_path) -> dict:
     net64 = vnet
-    eqs = analysis.closed_loop_equilibria(system, ctrl, exclude_radius=1e-3)
-    crit = analysis.critical_points(net64, system.domain, exclude_radius=config.loop.exclude_radius / 2) \
-        if system.n_states <= 2 else []
+    eqs = analysis.closed_loop_equilibria(system, ctrl, exclude_radius=1e-3, starts_per_axis=15)
+    crit = analysis.critical_points(net64, system.domain, exclude_radius=config.loop.exclude_radius / 2,
+                                    starts_per_axis=15) if system.n_states <= 2 else []
     x0 = initial_states(system).to(next(ctrl.parameters()).dtype)
     traj = analysis.simulate(system, ctrl, x0, t_final=10.0, dt=0.01)
-    level, area = analysis.estimate_roa_level(vnet, system, ctrl, exclude_radius=config.loop.exclude_radius)
+    level, area = analysis.estimate_roa_level(vnet, system, ctrl, n_samples=50_000,
+                                              exclude_radius=config.loop.exclude_radius)
     stall = _stall_signature(history)
     summary = {
         "status": status, "iterations": len(history), "wall_time_s": wall,

@@ -131,11 +131,15 @@ def _print_summary(res):
 
 
 def main(argv=None) -> int:
-    args = parser().parse_args(argv)
+    try:
+        args = parser().parse_args(argv)
+    except SystemExit as e:  # --help (0) or a usage error (2), already printed by argparse
+        return int(e.code or 0)
     if args.list:
         _list()
         return EXIT_OK
     from systems.registry import ParameterError
+    from systems import SystemCheckError  # noqa: F401  (a ValueError: exit 2 below)
     from .loop import Interrupted, TrainingDiverged, synthesise
     try:
         if args.resume:

@@ -1,0 +1,145 @@
+"""Every registered falsifier through the same checks, plus PGD's strength on a thin violation."""
+import math
+
+import pytest
+import torch
+
+import falsifiers
+import nlc.controllers as controllers
+import nlc.vnets as vnets
+import systems
+from falsifiers import Condition, Problem, Region, Status
+
+NAMES = falsifiers.names()
+SMALL = {"pgd": {"n_starts": 256, "steps": 30}, "sampling": {"n_samples": 4000}, "scipy": {"n_starts": 32, "max_iter": 50}}
+
+
+class Spiral(systems.System):
+    """Test system x' = (a(x) I + S) x with V = ||x||^2: V' = 2 a(x) ||x||^2 (S skew)."""
+
+    n_states, n_inputs = 2, 1
+    domain = systems.Box((-1.0, -1.0), (1.0, 1.0))
+
+    def __init__(self, bump_centre=(0.5, 0.3), bump_width2=0.5, threshold=1e-7):
+        self.c, self.w2, self.thr = bump_centre, bump_width2, threshold
+
+    def a(self, x):
+        d2 = (x[..., 0] - self.c[0]) ** 2 + (x[..., 1] - self.c[1]) ** 2
+        # a < 0 everywhere except a tiny disc (radius ~ sqrt(2 w2 thr / 0.1)) around the centre
+        return 0.1 * (torch.exp(-d2 / self.w2) - 1.0) + 0.1 * self.thr
+
+    def f(self, x, u):
+        a = self.a(x)
+        return torch.stack([a * x[..., 0] - x[..., 1], a * x[..., 1] + x[..., 0]], -1) + 0 * u
+
+    def f_symbolic(self, x, u, ops):
+        d2 = (x[0] - self.c[0]) * (x[0] - self.c[0]) + (x[1] - self.c[1]) * (x[1] - self.c[1])
+        a = 0.1 * (ops.exp(d2 * (-1.0 / self.w2)) - 1.0) + 0.1 * self.thr
+        return [a * x[0] - x[1], a * x[1] + x[0]]
+
+
+def _problem(seed=0, **kw):
+    sys = Spiral(**kw)
+    v = vnets.make("quadratic", 2).double()
+    u = controllers.make("linear", sys, K=[[0.0, 0.0]]).double()
+    return Problem(sys, v, u, Region(sys.domain, 0.1), Condition(), seed=seed)
+
+
+def _stable_problem():
+    sys = systems.make("paper_eq12")
+    A, B = sys.linearize()
+    u = controllers.make("linear", sys).double()
+    from nlc.lqr import lyapunov_lmi
+    P = lyapunov_lmi(A - B @ u.K.detach().double().numpy())
+    v = vnets.make("quadratic", 2, P=P).double()
+    # small region where the linearisation dominates: no violation of V' < 0
+    return Problem(sys, v, u, Region(systems.Box((-0.05, -0.05), (0.05, 0.05)), 0.01), Condition())
+
+
+def test_test_system_is_valid():
+    systems.check_system(Spiral())
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_finds_a_broad_violation(name):
+    prob = _problem(bump_width2=0.5, threshold=0.2)  # violation on a disc of radius ~0.3
+    res = falsifiers.make(name, **SMALL[name])(prob)
+    assert res.status == Status.COUNTEREXAMPLES
+    assert res.points.shape[1] == 2 and len(res.points) == len(res.violations) > 0
+    assert (res.violations >= 0).all()
+    # every reported point really violates, and lies in the region
+    assert (prob.violation(res.points).detach() >= 0).all()
+    assert prob.region.contains(res.points).all()
+    assert res.stats["evaluations"] > 0 and res.stats["wall_time_s"] >= 0
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_nothing_found_is_not_verified(name):
+    res = falsifiers.make(name, **SMALL[name])(_stable_problem())
+    assert res.status == Status.NONE_FOUND
+    assert len(res.points) == 0
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_deterministic_per_seed(name):
+    a = falsifiers.make(name, **SMALL[name])(_problem(seed=3, threshold=0.2))
+    b = falsifiers.make(name, **SMALL[name])(_problem(seed=3, threshold=0.2))
+    assert torch.equal(a.points, b.points)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_unknown_parameter(name):
+    with pytest.raises(TypeError, match="has no parameter 'nonsense'"):
+        falsifiers.make(name, nonsense=1)
+
+
+def test_pgd_finds_a_sliver_uniform_sampling_misses():
+    prob = _problem(threshold=1e-7)  # violating disc of radius ~1e-3 (area fraction ~1e-6)
+    pgd = falsifiers.make("pgd", n_starts=200, steps=50)
+    res = pgd(prob)
+    budget = res.stats["evaluations"]
+    assert res.status == Status.COUNTEREXAMPLES
+    assert torch.allclose(res.points[0], torch.tensor([0.5, 0.3], dtype=torch.float64), atol=2e-3)
+    uniform = falsifiers.make("sampling", n_samples=10 * budget)(prob)
+    assert uniform.status == Status.NONE_FOUND
+
+
+def test_warm_starts_are_used():
+    prob = _problem(threshold=1e-7)
+    warm = torch.tensor([[0.5, 0.3]], dtype=torch.float64)
+    res = falsifiers.make("pgd", n_starts=1, steps=5)(prob, warm)
+    assert res.status == Status.COUNTEREXAMPLES
+
+
+def test_region_validation():
+    box = systems.Box((-1.0, -1.0), (1.0, 1.0))
+    with pytest.raises(ValueError, match="exclude_radius must be a number >= 0, got -0.1"):
+        Region(box, -0.1)
+    with pytest.raises(ValueError, match="leaves no room"):
+        Region(box, 2.0)
+
+
+def test_problem_rejects_wrong_sizes():
+    sys = systems.make("paper_eq12")
+    with pytest.raises(ValueError, match="built for 3 states but the system has 2"):
+        Problem(sys, vnets.make("polarnet", 3), controllers.make("mlp", sys), Region(sys.domain))
+    other = controllers.make("mlp", systems.make("inverted_pendulum"))
+    with pytest.raises(ValueError, match="controller has 1 inputs but the system has 2"):
+        Problem(sys, vnets.make("polarnet", 2), other, Region(sys.domain))
+
+
+def test_positivity_condition_for_non_pd_networks():
+    prob = _problem(threshold=-1.0)  # V' < 0 everywhere
+    v = vnets.make("mlp", 2).double()
+    with torch.no_grad():
+        for p in v.parameters():
+            p.copy_(torch.randn_like(p))
+    prob.vnet = v
+    prob.condition = Condition(check_positivity=True)
+    x = prob.region.sample(2000, torch.Generator().manual_seed(0))
+    viol = prob.violation(x).detach()
+    vx, g = v.value_and_grad(x)
+    vdot = (g * prob.system.f(x, torch.zeros(len(x), 1, dtype=x.dtype))).sum(-1)
+    expected = (vx <= 0) | (vdot >= 0)
+    assert (vx <= 0).any() and (vdot < 0).any()
+    assert torch.equal(viol >= 0, expected)

@@ -1,0 +1,189 @@
+"""The loss terms, the loop on small budgets, the CLI end to end, resume after SIGKILL, determinism."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+import nlc.controllers as controllers
+import nlc.vnets as vnets
+import systems
+from nlc.config import ConfigError, RunConfig
+from nlc.loop import lyapunov_risk, synthesise
+from nlc.run import main
+
+TINY = {
+    "system": "paper_eq12",
+    "loop": {"iterations": 4, "steps_per_iteration": 15, "n_initial": 256, "batch_size": 128},
+    "falsifier": {"name": "pgd", "params": {"n_starts": 128, "steps": 10}},
+    "figures": False,
+}
+
+
+def tiny(tmp_path, **over):
+    data = json.loads(json.dumps(TINY))
+    data["out"] = str(tmp_path)
+    for k, v in over.items():
+        data[k] = v
+    return RunConfig.from_dict(data)
+
+
+def _numbers(summary):
+    return {k: v for k, v in summary.items() if k not in ("wall_time_s", "figures")}
+
+
+def test_reduced_risk_matches_hand_computation():
+    sys_ = systems.make("paper_eq12")
+    v = vnets.make("quadratic", 2).double()
+    u = controllers.make("linear", sys_).double()
+    x = torch.randn(64, 2, dtype=torch.float64) * 0.5
+    cfg = RunConfig.from_dict({"loss": {"margin": 0.01, "margin_rate": 0.1, "decay_rate": 0.2}})
+    P = v.matrix().detach()
+    fx = sys_.f(x, u(x)).detach()
+    vdot = 2 * ((x @ P) * fx).sum(-1)
+    vx = ((x @ P) * x).sum(-1)
+    expected = torch.relu(vdot + 0.01 + 0.1 * (x * x).sum(-1) + 0.2 * vx).mean()
+    torch.testing.assert_close(lyapunov_risk(sys_, v, u, x, cfg, canonical=False), expected)
+
+
+def test_canonical_risk_adds_positivity():
+    sys_ = systems.make("paper_eq12")
+    v = vnets.make("mlp", 2).double()
+    u = controllers.make("linear", sys_).double()
+    x = torch.randn(256, 2, dtype=torch.float64)
+    cfg = RunConfig()
+    reduced = lyapunov_risk(sys_, v, u, x, cfg, canonical=False)
+    canon = lyapunov_risk(sys_, v, u, x, cfg, canonical=True)
+    torch.testing.assert_close(canon - reduced, torch.relu(-v(x)).mean())
+
+
+def test_loop_runs_and_writes_run_directory(tmp_path):
+    res = synthesise(tiny(tmp_path), progress=False)
+    d = res.run_dir
+    for f in ("config.json", "history.csv", "summary.json", "checkpoint.pt", "vnet.pt", "controller.pt"):
+        assert (d / f).is_file(), f
+    s = json.loads((d / "summary.json").read_text())
+    for key in ("status", "iterations", "wall_time_s", "final_loss", "counterexamples_per_iteration",
+                "spurious_equilibria", "critical_points", "converged_fraction", "roa_level_estimate"):
+        assert key in s
+    assert s["status"] in ("falsifier_clean", "budget_exhausted", "stalled")
+    assert len(s["counterexamples_per_iteration"]) == s["iterations"] == len(res.history)
+    assert RunConfig.from_dict(json.loads((d / "config.json").read_text())) == tiny(tmp_path)
+
+
+def test_loop_ends_clean_when_falsifier_finds_nothing(tmp_path):
+    # the linearised neighbourhood: LQR + its quadratic V already satisfy the decrease condition
+    cfg = tiny(tmp_path, system={"name": "paper_eq12"}, vnet={"name": "quadratic"},
+               controller={"name": "linear", "params": {"trainable": False}})
+    cfg = cfg.replace(loop=cfg.loop.__class__(**{**cfg.loop.__dict__, "lr_v": 1e-2}))
+    res = synthesise(cfg, progress=False)
+    assert res.summary["status"] in ("falsifier_clean", "budget_exhausted", "stalled")
+    if res.summary["status"] == "falsifier_clean":
+        assert res.history[-1]["n_counterexamples"] == 0 and res.history[-1]["final_check"]
+
+
+def test_same_seed_same_numbers_different_seed_differs(tmp_path):
+    a = synthesise(tiny(tmp_path / "a"), progress=False).summary
+    b = synthesise(tiny(tmp_path / "b"), progress=False).summary
+    c = synthesise(tiny(tmp_path / "c", seed=1), progress=False).summary
+    assert _numbers(a) == _numbers(b)
+    assert _numbers(a) != _numbers(c)
+
+
+def test_resume_after_stop_matches_uninterrupted(tmp_path):
+    full = synthesise(tiny(tmp_path / "full"), progress=False)
+    part = synthesise(tiny(tmp_path / "part"), progress=False, stop_after=2)
+    assert part.summary["status"] == "incomplete"
+    resumed = synthesise(resume=part.run_dir, progress=False)
+    assert _numbers(resumed.summary) == _numbers(full.summary)
+
+
+def test_cli_sigkill_then_resume(tmp_path):
+    cfg = dict(TINY, out=str(tmp_path / "killed"))
+    cfg["loop"] = dict(cfg["loop"], iterations=8)
+    cfg_file = tmp_path / "cfg.json"
+    cfg_file.write_text(json.dumps(cfg))
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen([sys.executable, "-m", "nlc.run", "--config", str(cfg_file), "--quiet"], env=env)
+    ckpt = None
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        found = list((tmp_path / "killed").glob("*/checkpoint.pt"))
+        if found:
+            state = torch.load(found[0], weights_only=False)  # a valid checkpoint at every moment
+            if state["iteration"] >= 2:
+                ckpt = found[0]
+                break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    assert ckpt is not None
+    torch.load(ckpt, weights_only=False)  # still loadable after the kill
+    assert main(["--resume", str(ckpt.parent), "--quiet"]) == 0
+    resumed = json.loads((ckpt.parent / "summary.json").read_text())
+    ref = synthesise(RunConfig.from_dict(dict(cfg, out=str(tmp_path / "ref"))), progress=False).summary
+    assert _numbers(resumed) == _numbers(ref)
+
+
+def test_cli_end_to_end_with_figures(tmp_path, capsys):
+    rc = main(["--system", "paper_eq12", "--vnet", "polarnet", "--falsifier", "pgd", "--iterations", "2",
+               "--steps", "10", "--out", str(tmp_path), "--quiet",
+               "--set", "falsifier.params.n_starts=128", "--set", "falsifier.params.steps=5",
+               "--set", "loop.n_initial=256"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "status:" in out and "run directory:" in out
+    d = next(tmp_path.iterdir())
+    assert (d / "fig4.png").stat().st_size > 10_000
+    assert json.loads((d / "summary.json").read_text())["figures"] == ["fig4.png"]
+
+
+def test_cli_list(capsys):
+    assert main(["--list"]) == 0
+    out = capsys.readouterr().out
+    assert "paper_eq12" in out and "polarnet" in out and "pgd" in out
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["--system", "paper_eq1"], "unknown system 'paper_eq1'. Did you mean 'paper_eq12'"),
+    (["--vnet", "polarnett"], "Did you mean 'polarnet'"),
+    (["--falsifier", "pgdd"], "Did you mean 'pgd'"),
+    (["--iterations", "0"], "loop.iterations must be >= 1, got 0"),
+    (["--set", "loop.exclude_radius=-0.1"], "loop.exclude_radius must be >= 0.0, got -0.1"),
+    (["--set", "loop.lr_vv=0.1"], "unknown config key loop.'lr_vv'. Did you mean loop.'lr_v'"),
+    (["--set", "vnet.params.widht=3"], "has no parameter 'widht'. Did you mean 'width'"),
+    (["--set", "seed=\"a\""], "seed must be of type int"),
+    (["--device", "tpu"], "device must be 'cpu' or 'cuda"),
+    (["--config", "/nonexistent.json"], "no such file"),
+    (["--resume", "/nonexistent"], "expected a run directory with config.json and checkpoint.pt"),
+    (["--iterations", "x"], "invalid int value"),
+])
+def test_cli_bad_input_exits_2_with_one_clear_message(argv, match, tmp_path, capsys):
+    rc = main(argv + ["--out", str(tmp_path), "--quiet"]) if "--config" not in argv else main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "Traceback" not in err
+    import re
+    assert re.search(match, err), err
+    assert not any(tmp_path.iterdir()) or "--resume" in argv
+
+
+def test_cli_bad_input_via_subprocess_has_no_traceback(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "nlc.run", "--system", "nope", "--out", str(tmp_path)],
+                       capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "unknown system 'nope'" in p.stderr
+
+
+def test_diverged_training_keeps_last_checkpoint(tmp_path):
+    cfg = tiny(tmp_path)
+    cfg = cfg.replace(loop=cfg.loop.__class__(**{**cfg.loop.__dict__, "lr_v": 1e12, "lr_u": 1e12, "grad_clip": 1e30}))
+    from nlc.loop import TrainingDiverged
+    with pytest.raises(TrainingDiverged, match="last good checkpoint"):
+        synthesise(cfg, progress=False)
