@@ -1,0 +1,77 @@
+"""Analysis against references: known equilibria, scipy's ODE solver, a known critical point set."""
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.integrate import solve_ivp
+
+import nlc.controllers as controllers
+import systems
+from nlc.analysis import closed_loop_equilibria, critical_points, estimate_roa_level, simulate
+from systems.paper import fig1_roots
+
+
+def test_scalar_fig1_spurious_equilibria_with_zero_controller():
+    sys = systems.make("scalar_fig1")
+    u = controllers.make("linear", sys, K=[[0.0]]).double()  # u = 0 at P and Q (everywhere)
+    eqs = closed_loop_equilibria(sys, u)
+    P, Q = fig1_roots()
+    xs = sorted(p.x[0] for p in eqs)
+    assert xs == pytest.approx([P, Q], abs=1e-8)
+    kinds = {round(p.x[0], 4): p.kind for p in eqs}
+    assert kinds[round(P, 4)] == "unstable" and kinds[round(Q, 4)] == "stable"  # f' = -P(P-Q) > 0 at P
+
+
+def test_no_spurious_equilibria_under_strong_feedback():
+    sys = systems.make("scalar_fig1")
+    u = controllers.make("linear", sys, K=[[5.0]]).double()
+    assert closed_loop_equilibria(sys, u) == []
+
+
+def test_rk4_matches_solve_ivp():
+    sys = systems.make("paper_eq12")
+    u = controllers.make("linear", sys).double()
+    x0 = torch.tensor([[0.3, -0.2], [-0.5, 0.4]], dtype=torch.float64)
+    tr = simulate(sys, u, x0, t_final=2.0, dt=0.001)
+    F = lambda t, z: sys.f(torch.tensor(z)[None], u(torch.tensor(z)[None]))[0].detach().numpy()
+    for i in range(2):
+        ref = solve_ivp(F, (0, 2.0), x0[i].numpy(), rtol=1e-10, atol=1e-12, t_eval=[0.5, 1.0, 2.0])
+        got = tr.states[[500, 1000, 2000], i].numpy()
+        np.testing.assert_allclose(got, ref.y.T, atol=1e-7)
+
+
+def test_trajectories_stop_at_the_domain_boundary():
+    sys = systems.make("van_der_pol")
+    u = controllers.make("linear", sys, K=[[0.0, 0.0]]).double()  # unstable origin
+    tr = simulate(sys, u, torch.tensor([[0.01, 0.0], [1.9, 1.9]], dtype=torch.float64), t_final=20.0)
+    assert not tr.converged.any()
+    assert sys.domain.contains(tr.states.reshape(-1, 2)).all()
+
+
+def test_critical_points_of_the_fig1_candidate():
+    from nlc.vnets import VNet
+
+    class BadV(VNet):
+        def __init__(self):
+            super().__init__(1)
+            self.dummy = torch.nn.Parameter(torch.zeros((), dtype=torch.float64))
+
+        def _forward(self, x):
+            return systems.make("scalar_fig1").bad_v(x) + 0 * self.dummy
+
+    pts = critical_points(BadV(), systems.Box((0.05,), (1.2,)), exclude_radius=0.05)
+    P, Q = fig1_roots()
+    got = {round(p.x[0], 6): p.kind for p in pts}
+    assert got == {round(P, 6): "max", round(Q, 6): "min"}
+
+
+def test_roa_estimate_for_a_known_quadratic():
+    # x' = -x with V = ||x||^2 on (-1, 1)^2: V' < 0 everywhere, largest sublevel set inside: c = 1
+    sys = systems.make("rigid_body", inertia=(1.0, 1.0, 1.0))
+    u = controllers.make("linear", sys, K=np.eye(3).tolist(), trainable=False).double()
+    from nlc.vnets import make
+    v = make("quadratic", 3).double()
+    c, frac = estimate_roa_level(v, sys, u, n_samples=200_000)
+    assert c == pytest.approx(1.0, abs=2e-2)
+    assert frac == pytest.approx(4 / 3 * math.pi / 8, abs=1e-2)
