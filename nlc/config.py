@@ -32,17 +32,20 @@ class ComponentConfig:
 class LossConfig:
     """The Lyapunov risk. ``kind="auto"`` uses the canonical risk (eq. 2) for V networks that
     are not positive definite by construction and the reduced risk (eq. 5) otherwise.
-    A point counts as violating when ``V' + margin + margin_rate ||x||^2 >= 0``."""
+    A point counts as violating when ``V' + margin + margin_rate ||x||^2 >= 0``.
+    ``lower_bound_rate`` adds ``mean relu(rate ||x||^2 - V)``: it keeps V from flattening into
+    a valley that reaches the domain boundary (then no sublevel set fits in the domain)."""
 
     kind: str = "auto"
     margin: float = 0.0
-    margin_rate: float = 0.1
+    margin_rate: float = 0.01
     decay_rate: float = 0.0
+    lower_bound_rate: float = 0.0
 
     def validate(self):
         if self.kind not in ("auto", "canonical", "reduced"):
             raise ConfigError(f"loss.kind must be 'auto', 'canonical' or 'reduced', got {self.kind!r}")
-        for k in ("margin", "margin_rate", "decay_rate"):
+        for k in ("margin", "margin_rate", "decay_rate", "lower_bound_rate"):
             _number(f"loss.{k}", getattr(self, k), minimum=0.0)
 
 
@@ -62,11 +65,16 @@ class LoopConfig:
     max_data: int = 200_000
     final_check_factor: int = 4
     grad_clip: float = 10.0
+    pretrain_steps: int = 500
+    pretrain_target: str = "lqr"
 
     def validate(self):
         for k in ("iterations", "steps_per_iteration", "batch_size", "n_initial", "final_check_factor", "max_data"):
             _integer(f"loop.{k}", getattr(self, k), minimum=1)
         _integer("loop.jitter_copies", self.jitter_copies, minimum=0)
+        _integer("loop.pretrain_steps", self.pretrain_steps, minimum=0)
+        if self.pretrain_target not in ("lqr", "norm"):
+            raise ConfigError(f"loop.pretrain_target must be 'lqr' or 'norm', got {self.pretrain_target!r}")
         for k in ("lr_v", "lr_u", "grad_clip"):
             _number(f"loop.{k}", getattr(self, k), minimum=0.0, strict=True)
         _number("loop.exclude_radius", self.exclude_radius, minimum=0.0)

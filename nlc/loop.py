@@ -9,6 +9,7 @@ A checkpoint is written atomically after every iteration, so ``resume`` continue
 """
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import math
@@ -74,10 +75,48 @@ def lyapunov_risk(system, vnet, ctrl, x, config: RunConfig, canonical: bool):
     v, vdot = vnet.value_and_lie(x, fx)
     c = config.loss
     risk = torch.relu(vdot + c.margin + c.margin_rate * (x * x).sum(-1) + c.decay_rate * v).mean()
+    if c.lower_bound_rate:
+        risk = risk + torch.relu(c.lower_bound_rate * (x * x).sum(-1) - v).mean()
     if canonical:
         v0 = vnet(torch.zeros(1, system.n_states, dtype=x.dtype, device=x.device))
         risk = risk + torch.relu(-v).mean() + (v0 * v0).sum()
     return risk
+
+
+def pretrain_v(system, vnet, ctrl, config: RunConfig, gen: torch.Generator) -> float:
+    """Fit V by MSE to a quadratic before the loop (Wei et al. 2023 fit 0.1 ||x||^2).
+
+    ``pretrain_target="lqr"``: ``x^T P x`` with ``P`` the LMI Lyapunov matrix of the closed
+    loop linearised at the origin (``nlc.lqr.lyapunov_lmi``), scaled to ``max = 1`` on the
+    box corners; ``"norm"``: ``0.1 ||x||^2``. Returns the final MSE.
+    """
+    import numpy as np
+    from .lqr import lyapunov_lmi
+
+    dtype = next(vnet.parameters()).dtype
+    if config.loop.pretrain_target == "lqr":
+        x0 = torch.zeros(system.n_states, dtype=torch.float64)
+        c64 = copy.deepcopy(ctrl).double()
+        A = torch.autograd.functional.jacobian(lambda z: system.f(z, c64(z)), x0).numpy()
+        try:
+            P = lyapunov_lmi(A)
+        except Exception:  # the linearised closed loop is not Hurwitz: fall back to the norm
+            P = 0.1 * np.eye(system.n_states)
+        corner = np.array(system.domain.upper)
+        P = P / max(float(corner @ P @ corner), 1e-12)
+    else:
+        P = 0.1 * np.eye(system.n_states)
+    P = torch.tensor(P, dtype=dtype)
+    opt = torch.optim.Adam(vnet.parameters(), lr=config.loop.lr_v)
+    err = float("nan")
+    for _ in range(config.loop.pretrain_steps):
+        x = system.domain.sample(config.loop.batch_size, gen, dtype=dtype)
+        loss = ((vnet(x) - ((x @ P) * x).sum(-1)) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        err = float(loss.detach())
+    return err
 
 
 def _grad_norm(params) -> float:
@@ -197,6 +236,8 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
         run_path = Path(run_dir) if run_dir is not None else _new_run_dir(config)
         run_path.mkdir(parents=True, exist_ok=True)
         _atomic_write_text(json.dumps(config.to_dict(), indent=2), run_path / "config.json")
+        if config.loop.pretrain_steps:
+            pretrain_v(system, vnet, ctrl, config, gen)
         data = region.sample(config.loop.n_initial, gen, dtype=dtype)
         history, start, warm, t_used, status = [], 0, None, 0.0, None
     else:

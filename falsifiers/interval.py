@@ -1,0 +1,488 @@
+"""Interval arithmetic in float64 with outward rounding, and Taylor jets over intervals.
+
+``Interval(lo, hi)`` holds two float64 tensors of any (broadcastable) shape; every operation
+widens its result outward by one ulp per rounding step (``torch.nextafter``), and the
+transcendental functions by a further few ulp, so every result encloses the exact value of the
+operation on every point of its arguments. ``INTERVAL`` is the ``systems.expr`` namespace over
+intervals, so any system, V network or controller written against that namespace is bounded
+without code of its own.
+
+``Jet`` carries a value with its gradient (and optionally Hessian) with respect to the ``n``
+state coordinates, over intervals: evaluated on a box, it encloses the derivatives of the
+function over the box — what the mean-value form and the local certificate need.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+__all__ = ["Interval", "INTERVAL", "Jet", "JetOps"]
+
+_INF = math.inf
+_TRANSCENDENTAL_ULPS = 4  # libm tanh/exp/sin are faithful to a few ulp; widen by more than that
+_EPS = float(np.finfo(np.float64).eps)
+_TINY = float(np.finfo(np.float64).tiny)
+
+
+def _down(x):
+    return torch.nextafter(x, torch.full_like(x, -_INF))
+
+
+def _up(x):
+    return torch.nextafter(x, torch.full_like(x, _INF))
+
+
+def _widen(lo, hi, ulps: int):
+    pad_lo = lo.abs() * (ulps * _EPS) + _TINY
+    pad_hi = hi.abs() * (ulps * _EPS) + _TINY
+    return lo - pad_lo, hi + pad_hi
+
+
+def _t(x, like=None):
+    if isinstance(x, torch.Tensor):
+        return x.to(torch.float64)
+    return torch.as_tensor(x, dtype=torch.float64)
+
+
+class Interval:
+    """A tensor of closed intervals ``[lo, hi]`` (float64)."""
+
+    __array_priority__ = 1000  # numpy scalars defer to our __radd__ etc.
+
+    def __init__(self, lo, hi=None):
+        lo = _t(lo)
+        hi = lo if hi is None else _t(hi)
+        self.lo, self.hi = torch.broadcast_tensors(lo, hi)
+
+    @classmethod
+    def point(cls, x):
+        x = _t(x)
+        return cls(x, x)
+
+    # -- shape ---------------------------------------------------------------------------------
+    @property
+    def shape(self):
+        return self.lo.shape
+
+    def __getitem__(self, idx):
+        return Interval(self.lo[idx], self.hi[idx])
+
+    def unsqueeze(self, dim):
+        return Interval(self.lo.unsqueeze(dim), self.hi.unsqueeze(dim))
+
+    def sum(self, dim):
+        # a sum of k terms rounds k times: widen by k ulp of the magnitude
+        k = self.lo.shape[dim]
+        lo, hi = self.lo.sum(dim), self.hi.sum(dim)
+        mag = torch.maximum(self.lo.abs(), self.hi.abs()).sum(dim)
+        pad = mag * (k * _EPS) + _TINY
+        return Interval(lo - pad, hi + pad)
+
+    def width(self):
+        return self.hi - self.lo
+
+    def mid(self):
+        return 0.5 * (self.lo + self.hi)
+
+    def mag(self):
+        return torch.maximum(self.lo.abs(), self.hi.abs())
+
+    def contains(self, x) -> torch.Tensor:
+        x = _t(x)
+        return (self.lo <= x) & (x <= self.hi)
+
+    def hull(self, other: "Interval") -> "Interval":
+        return Interval(torch.minimum(self.lo, other.lo), torch.maximum(self.hi, other.hi))
+
+    def __repr__(self):
+        return f"Interval(lo={self.lo}, hi={self.hi})"
+
+    # -- arithmetic ------------------------------------------------------------------------------
+    @staticmethod
+    def _lift(other):
+        return other if isinstance(other, Interval) else Interval.point(other)
+
+    def __add__(self, other):
+        o = self._lift(other)
+        return Interval(_down(self.lo + o.lo), _up(self.hi + o.hi))
+
+    __radd__ = __add__
+
+    def __neg__(self):
+        return Interval(-self.hi, -self.lo)
+
+    def __sub__(self, other):
+        o = self._lift(other)
+        return Interval(_down(self.lo - o.hi), _up(self.hi - o.lo))
+
+    def __rsub__(self, other):
+        return self._lift(other) - self
+
+    def __mul__(self, other):
+        if not isinstance(other, Interval):
+            c = _t(other)
+            a, b = self.lo * c, self.hi * c
+            return Interval(_down(torch.minimum(a, b)), _up(torch.maximum(a, b)))
+        p = torch.stack(torch.broadcast_tensors(self.lo * other.lo, self.lo * other.hi,
+                                                self.hi * other.lo, self.hi * other.hi))
+        return Interval(_down(p.min(0).values), _up(p.max(0).values))
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, other):
+        if isinstance(other, Interval):
+            return self * INTERVAL.reciprocal(other)
+        c = float(other)
+        if c == 0:
+            raise ZeroDivisionError("interval division by zero")
+        a, b = self.lo / c, self.hi / c
+        return Interval(_down(torch.minimum(a, b)), _up(torch.maximum(a, b)))
+
+
+def _monotone(fn, x: Interval, increasing=True, ulps=_TRANSCENDENTAL_ULPS):
+    a, b = fn(x.lo), fn(x.hi)
+    lo, hi = (a, b) if increasing else (b, a)
+    lo, hi = _widen(lo, hi, ulps)
+    return Interval(lo, hi)
+
+
+def _periodic_extrema(x: Interval, phase: float):
+    """Whether ``x`` contains ``phase + 2 pi k`` for some integer ``k`` (with a safety margin)."""
+    two_pi = 2 * math.pi
+    k = torch.ceil((x.lo - phase) / two_pi - 1e-12)
+    return phase + two_pi * k <= x.hi + 1e-12
+
+
+class IntervalOps:
+    """The ``systems.expr`` namespace over :class:`Interval` (scalars ``(B,)``, vectors ``(B, k)``)."""
+
+    name = "interval"
+
+    @staticmethod
+    def exp(x):
+        out = _monotone(torch.exp, x)
+        return Interval(torch.clamp(out.lo, min=0.0), out.hi)
+
+    @staticmethod
+    def tanh(x):
+        out = _monotone(torch.tanh, x)
+        return Interval(torch.clamp(out.lo, min=-1.0), torch.clamp(out.hi, max=1.0))
+
+    @staticmethod
+    def sqrt(x):
+        if (x.lo < 0).any():
+            raise ValueError("interval sqrt of an interval reaching below 0")
+        out = _monotone(torch.sqrt, x)
+        return Interval(torch.clamp(out.lo, min=0.0), out.hi)
+
+    @staticmethod
+    def sin(x):
+        a, b = torch.sin(x.lo), torch.sin(x.hi)
+        lo, hi = _widen(torch.minimum(a, b), torch.maximum(a, b), _TRANSCENDENTAL_ULPS)
+        full = x.width() >= 2 * math.pi
+        hi = torch.where(full | _periodic_extrema(x, math.pi / 2), torch.ones_like(hi), hi)
+        lo = torch.where(full | _periodic_extrema(x, -math.pi / 2), -torch.ones_like(lo), lo)
+        return Interval(torch.clamp(lo, min=-1.0), torch.clamp(hi, max=1.0))
+
+    @staticmethod
+    def cos(x):
+        a, b = torch.cos(x.lo), torch.cos(x.hi)
+        lo, hi = _widen(torch.minimum(a, b), torch.maximum(a, b), _TRANSCENDENTAL_ULPS)
+        full = x.width() >= 2 * math.pi
+        hi = torch.where(full | _periodic_extrema(x, 0.0), torch.ones_like(hi), hi)
+        lo = torch.where(full | _periodic_extrema(x, math.pi), -torch.ones_like(lo), lo)
+        return Interval(torch.clamp(lo, min=-1.0), torch.clamp(hi, max=1.0))
+
+    @staticmethod
+    def abs(x):
+        lo = torch.where(x.lo > 0, x.lo, torch.where(x.hi < 0, -x.hi, torch.zeros_like(x.lo)))
+        return Interval(lo, x.mag())
+
+    @staticmethod
+    def square(x):
+        sq = Interval(*torch.broadcast_tensors(x.lo * x.lo, x.hi * x.hi))
+        lo = torch.where((x.lo <= 0) & (x.hi >= 0), torch.zeros_like(sq.lo), torch.minimum(sq.lo, sq.hi))
+        return Interval(torch.clamp(_down(lo), min=0.0), _up(torch.maximum(sq.lo, sq.hi)))
+
+    @staticmethod
+    def reciprocal(x):
+        if ((x.lo <= 0) & (x.hi >= 0)).any():
+            raise ValueError("interval reciprocal of an interval containing 0")
+        return Interval(_down(1.0 / x.hi), _up(1.0 / x.lo))
+
+    @staticmethod
+    def lt(a, b):
+        """Three-valued ``a < b``: a pair of masks ``(surely, possibly)``."""
+        a = Interval._lift(a)
+        b = Interval._lift(b)
+        return (a.hi < b.lo, a.lo < b.hi)
+
+    @staticmethod
+    def where(cond, a, b):
+        surely, possibly = cond
+        a, b = Interval._lift(a), Interval._lift(b)
+        h = a.hull(b)
+        lo = torch.where(surely, a.lo, torch.where(possibly, h.lo, b.lo))
+        hi = torch.where(surely, a.hi, torch.where(possibly, h.hi, b.hi))
+        return Interval(lo, hi)
+
+    @staticmethod
+    def clamp(a, lo, hi):
+        return Interval(torch.clamp(a.lo, lo, hi), torch.clamp(a.hi, lo, hi))
+
+    @staticmethod
+    def stack(items):
+        ref = next(i for i in items if isinstance(i, Interval))
+        items = [i if isinstance(i, Interval) else Interval.point(torch.full_like(ref.lo, float(i))) for i in items]
+        los = torch.broadcast_tensors(*[i.lo for i in items])
+        his = torch.broadcast_tensors(*[i.hi for i in items])
+        return Interval(torch.stack(los, -1), torch.stack(his, -1))
+
+    @staticmethod
+    def unstack(v):
+        return [v[..., i] for i in range(v.shape[-1])]
+
+    @staticmethod
+    def linear(v, weight, bias=None):
+        return linear_along(v, weight, bias, axis=-1)
+
+    @staticmethod
+    def cat(vectors):
+        return Interval(torch.cat([v.lo for v in vectors], -1), torch.cat([v.hi for v in vectors], -1))
+
+    @staticmethod
+    def take(v, indices):
+        idx = list(indices)
+        return Interval(v.lo[..., idx], v.hi[..., idx])
+
+    @staticmethod
+    def sum(v):
+        return v.sum(-1)
+
+
+def linear_along(v: Interval, weight, bias=None, axis: int = -1) -> Interval:
+    """``W v + b`` applied along ``axis`` of an interval tensor (centre-radius form).
+
+    Rounding: the centre product and the radius product each carry at most ``(k + 2) eps``
+    relative error of ``|W| (|c| + r)``; that bound is added to the radius."""
+    W = torch.as_tensor(np.asarray(weight, dtype=np.float64))
+    lo, hi = v.lo.movedim(axis, -1), v.hi.movedim(axis, -1)
+    c, r = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    r = _up(torch.maximum(hi - c, c - lo))  # covers both ends although c itself is rounded
+    absW = W.abs()
+    center = c @ W.T
+    radius = r @ absW.T
+    k = W.shape[1]
+    err = ((c.abs() + r) @ absW.T) * ((k + 2) * _EPS) + _TINY
+    rad = radius + err
+    if bias is not None:
+        b = torch.as_tensor(np.asarray(bias, dtype=np.float64))
+        center = center + b
+        rad = rad + (center.abs() + b.abs()) * _EPS
+    rad = rad * (1 + 4 * _EPS)
+    out = Interval(center - rad, center + rad)
+    return Interval(out.lo.movedim(-1, axis), out.hi.movedim(-1, axis))
+
+
+INTERVAL = IntervalOps()
+
+
+# -- jets --------------------------------------------------------------------------------------
+class Jet:
+    """Value with gradient (and Hessian when ``order == 2``) over the ``n`` state coordinates.
+
+    ``v``: Interval of shape ``S``; ``g``: ``S + (n,)``; ``h``: ``S + (n, n)`` or ``None``.
+    For vectors, ``S = (B, k)`` and the component axis is the last axis of ``S``.
+    """
+
+    __array_priority__ = 1000
+
+    def __init__(self, v: Interval, g: Interval, h: Interval | None = None):
+        self.v, self.g, self.h = v, g, h
+
+    @classmethod
+    def variables(cls, box: Interval, order: int = 2) -> "Jet":
+        """The identity jet on a box ``(B, n)``: value the box, gradient ``I``, Hessian 0."""
+        B, n = box.shape
+        eye = torch.eye(n, dtype=torch.float64).expand(B, n, n)
+        g = Interval(eye, eye)
+        h = Interval.point(torch.zeros(B, n, n, n, dtype=torch.float64)) if order == 2 else None
+        return cls(box, g, h)
+
+    @property
+    def order(self):
+        return 1 if self.h is None else 2
+
+    def _const(self, c):
+        zero_g = Interval.point(torch.zeros_like(self.g.lo))
+        zero_h = None if self.h is None else Interval.point(torch.zeros_like(self.h.lo))
+        val = c if isinstance(c, Interval) else Interval.point(torch.full_like(self.v.lo, float(c)))
+        return Jet(val, zero_g, zero_h)
+
+    def _lift(self, other):
+        return other if isinstance(other, Jet) else self._const(other)
+
+    def __getitem__(self, idx):
+        # idx selects along the value axes; applies to g and h with their trailing axes kept
+        if not (isinstance(idx, tuple) and idx[0] is Ellipsis):
+            raise IndexError("Jet supports x[..., i] indexing only")
+        tail = idx[1:]
+        g = self.g[(Ellipsis, *tail, slice(None))]
+        h = None if self.h is None else self.h[(Ellipsis, *tail, slice(None), slice(None))]
+        return Jet(self.v[idx], g, h)
+
+    def __add__(self, other):
+        o = self._lift(other)
+        return Jet(self.v + o.v, self.g + o.g, None if self.h is None else self.h + o.h)
+
+    __radd__ = __add__
+
+    def __neg__(self):
+        return Jet(-self.v, -self.g, None if self.h is None else -self.h)
+
+    def __sub__(self, other):
+        return self + (-self._lift(other))
+
+    def __rsub__(self, other):
+        return self._lift(other) - self
+
+    def __mul__(self, other):
+        if not isinstance(other, Jet):
+            c = other
+            return Jet(self.v * c, self.g * c, None if self.h is None else self.h * c)
+        a, b = self, other
+        v = a.v * b.v
+        g = a.g * b.v.unsqueeze(-1) + b.g * a.v.unsqueeze(-1)
+        h = None
+        if a.h is not None:
+            outer = a.g.unsqueeze(-1) * b.g.unsqueeze(-2)
+            outer_t = b.g.unsqueeze(-1) * a.g.unsqueeze(-2)
+            h = a.h * b.v.unsqueeze(-1).unsqueeze(-1) + b.h * a.v.unsqueeze(-1).unsqueeze(-1) + outer + outer_t
+        return Jet(v, g, h)
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, c):
+        return self * (1.0 / float(c))
+
+    def unary(self, f0: Interval, f1: Interval, f2: Interval | None) -> "Jet":
+        g = self.g * f1.unsqueeze(-1)
+        h = None
+        if self.h is not None:
+            h = self.g.unsqueeze(-1) * self.g.unsqueeze(-2) * f2.unsqueeze(-1).unsqueeze(-1) \
+                + self.h * f1.unsqueeze(-1).unsqueeze(-1)
+        return Jet(f0, g, h)
+
+
+class JetOps:
+    """The ``systems.expr`` namespace over :class:`Jet` of intervals."""
+
+    name = "interval-jet"
+    I = INTERVAL
+
+    def tanh(self, x):
+        t = self.I.tanh(x.v)
+        d1 = 1.0 - self.I.square(t)
+        return x.unary(t, d1, -2.0 * t * d1 if x.h is not None else None)
+
+    def exp(self, x):
+        e = self.I.exp(x.v)
+        return x.unary(e, e, e)
+
+    def sin(self, x):
+        s, c = self.I.sin(x.v), self.I.cos(x.v)
+        return x.unary(s, c, -s)
+
+    def cos(self, x):
+        s, c = self.I.sin(x.v), self.I.cos(x.v)
+        return x.unary(c, -s, -c)
+
+    def abs(self, x):
+        a = self.I.abs(x.v)
+        one = torch.ones_like(x.v.lo)
+        sign = Interval(torch.where(x.v.lo > 0, one, -one), torch.where(x.v.hi < 0, -one, one))
+        out = x.unary(a, sign, Interval.point(torch.zeros_like(x.v.lo)))
+        if out.h is not None:
+            # the gradient jumps at the kink: no finite Hessian encloses it there, and the
+            # centred form that integrates the Hessian must not be used on such boxes
+            kink = ((x.v.lo <= 0) & (x.v.hi >= 0))[..., None, None].expand_as(out.h.lo)
+            inf = torch.full_like(out.h.lo, math.inf)
+            out.h = Interval(torch.where(kink, -inf, out.h.lo), torch.where(kink, inf, out.h.hi))
+        return out
+
+    def square(self, x):
+        return x * x
+
+    def sqrt(self, x):
+        s = self.I.sqrt(x.v)
+        d1 = 0.5 * self.I.reciprocal(s)
+        return x.unary(s, d1, -0.5 * d1 * self.I.reciprocal(x.v) if x.h is not None else None)
+
+    def reciprocal(self, x):
+        r = self.I.reciprocal(x.v)
+        r2 = self.I.square(r)
+        return x.unary(r, -r2, 2.0 * r2 * r if x.h is not None else None)
+
+    def lt(self, a, b):
+        av = a.v if isinstance(a, Jet) else a
+        bv = b.v if isinstance(b, Jet) else b
+        return self.I.lt(av, bv)
+
+    def where(self, cond, a, b):
+        ref = a if isinstance(a, Jet) else b
+        a, b = ref._lift(a), ref._lift(b)
+        surely, possibly = cond
+        w = lambda p, q, extra: self.I.where((_bcast(surely, extra), _bcast(possibly, extra)), p, q)
+        h = None if a.h is None else w(a.h, b.h, 2)
+        return Jet(w(a.v, b.v, 0), w(a.g, b.g, 1), h)
+
+    def clamp(self, a, lo, hi):
+        return self.where(self.lt(a, lo), lo, self.where(self.lt(hi, a), hi, a))
+
+    def stack(self, items):
+        ref = next(i for i in items if isinstance(i, Jet))
+        items = [ref._lift(i) for i in items]
+        v = self.I.stack([i.v for i in items])
+        g = _stack_axis([i.g for i in items], -2)
+        h = None if ref.h is None else _stack_axis([i.h for i in items], -3)
+        return Jet(v, g, h)
+
+    def unstack(self, x):
+        return [x[..., i] for i in range(x.v.shape[-1])]
+
+    def linear(self, x, weight, bias=None):
+        v = linear_along(x.v, weight, bias, axis=-1)
+        g = linear_along(x.g, weight, None, axis=-2)
+        h = None if x.h is None else linear_along(x.h, weight, None, axis=-3)
+        return Jet(v, g, h)
+
+    def cat(self, xs):
+        v = Interval(torch.cat([x.v.lo for x in xs], -1), torch.cat([x.v.hi for x in xs], -1))
+        g = Interval(torch.cat([x.g.lo for x in xs], -2), torch.cat([x.g.hi for x in xs], -2))
+        h = None if xs[0].h is None else Interval(torch.cat([x.h.lo for x in xs], -3),
+                                                  torch.cat([x.h.hi for x in xs], -3))
+        return Jet(v, g, h)
+
+    def take(self, x, indices):
+        idx = list(indices)
+        g = Interval(x.g.lo[..., idx, :], x.g.hi[..., idx, :])
+        h = None if x.h is None else Interval(x.h.lo[..., idx, :, :], x.h.hi[..., idx, :, :])
+        return Jet(x.v[..., idx], g, h)
+
+    def sum(self, x):
+        h = None if x.h is None else x.h.sum(-3)
+        return Jet(x.v.sum(-1), x.g.sum(-2), h)
+
+
+def _bcast(mask, extra):
+    for _ in range(extra):
+        mask = mask.unsqueeze(-1)
+    return mask
+
+
+def _stack_axis(items, axis):
+    los = torch.broadcast_tensors(*[i.lo for i in items])
+    his = torch.broadcast_tensors(*[i.hi for i in items])
+    return Interval(torch.stack(los, axis), torch.stack(his, axis))

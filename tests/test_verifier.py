@@ -1,0 +1,142 @@
+"""Soundness of interval arithmetic, jets and the branch-and-bound verifier."""
+import math
+
+import pytest
+import torch
+
+import falsifiers
+import nlc.controllers as controllers
+import nlc.vnets as vnets
+import systems
+from falsifiers import Condition, Problem, Region, Status
+from falsifiers.interval import INTERVAL, Interval, Jet, JetOps
+from falsifiers.verify import bound_value, bound_violation
+from nlc.lqr import lyapunov_lmi
+
+GEN = lambda s=0: torch.Generator().manual_seed(s)
+
+
+def _random_boxes(n_boxes, scale, gen, centre_scale=2.0):
+    c = (torch.rand(n_boxes, generator=gen, dtype=torch.float64) - 0.5) * 2 * centre_scale
+    w = torch.rand(n_boxes, generator=gen, dtype=torch.float64) * scale
+    return Interval(c - w, c + w)
+
+
+def _inside(x: Interval, samples):
+    return x.lo[:, None] + (x.hi - x.lo)[:, None] * samples
+
+
+UNARY = {
+    "exp": (INTERVAL.exp, torch.exp, 2.0), "tanh": (INTERVAL.tanh, torch.tanh, 3.0),
+    "sin": (INTERVAL.sin, torch.sin, 10.0), "cos": (INTERVAL.cos, torch.cos, 10.0),
+    "abs": (INTERVAL.abs, torch.abs, 2.0), "square": (INTERVAL.square, lambda x: x * x, 2.0),
+}
+
+
+@pytest.mark.parametrize("name", sorted(UNARY))
+def test_unary_operations_enclose_1e6_samples(name):
+    op, ref, centre = UNARY[name]
+    gen = GEN(1)
+    X = _random_boxes(10_000, 1.5, gen, centre)
+    x = _inside(X, torch.rand(10_000, 100, generator=gen, dtype=torch.float64))
+    Y = op(X)
+    y = ref(x)
+    assert ((y >= Y.lo[:, None]) & (y <= Y.hi[:, None])).all()
+
+
+def test_binary_operations_and_linear_enclose_samples():
+    gen = GEN(2)
+    A, B = _random_boxes(10_000, 1.0, gen), _random_boxes(10_000, 1.0, gen)
+    s = torch.rand(10_000, 100, generator=gen, dtype=torch.float64)
+    t = torch.rand(10_000, 100, generator=gen, dtype=torch.float64)
+    a, b = _inside(A, s), _inside(B, t)
+    for Y, y in [(A + B, a + b), (A - B, a - b), (A * B, a * b), (A * 3.7, a * 3.7), (2.0 - A, 2.0 - a)]:
+        assert ((y >= Y.lo[:, None]) & (y <= Y.hi[:, None])).all()
+    W = torch.randn(5, 3, generator=gen, dtype=torch.float64).numpy()
+    V = Interval(torch.stack([A.lo[:3000], B.lo[:3000], A.lo[3000:6000]], -1),
+                 torch.stack([A.hi[:3000], B.hi[:3000], A.hi[3000:6000]], -1))
+    v = V.lo[:, None] + (V.hi - V.lo)[:, None] * torch.rand(3000, 50, 3, generator=gen, dtype=torch.float64)
+    Y = INTERVAL.linear(V, W, bias=[0.1, -0.2, 0.3, 0.0, 1.0])
+    y = v @ torch.tensor(W).T + torch.tensor([0.1, -0.2, 0.3, 0.0, 1.0])
+    assert ((y >= Y.lo[:, None]) & (y <= Y.hi[:, None])).all()
+
+
+def test_where_encloses_both_branches_when_undecided():
+    X = Interval(torch.tensor([-1.0, 0.5, 2.0], dtype=torch.float64), torch.tensor([1.0, 0.6, 3.0], dtype=torch.float64))
+    Y = INTERVAL.where(INTERVAL.lt(X, torch.tensor([0.0, 1.5, 1.5], dtype=torch.float64)), X * 0.0 + 10.0, X)
+    assert Y.lo.tolist()[0] <= -1.0 and Y.hi.tolist()[0] >= 10.0  # undecided: hull
+    assert 9.99 < Y.lo[1] <= 10.0 <= Y.hi[1] < 10.01  # surely true
+    assert Y.lo[2] <= 2.0 and Y.hi[2] >= 3.0 and Y.hi[2] < 3.01  # surely false
+
+
+@pytest.mark.parametrize("name", vnets.names())
+def test_jet_gradient_and_hessian_contain_autograd_at_points(name):
+    torch.manual_seed(0)
+    v = vnets.make(name, 2).double()
+    x = torch.randn(64, 2, dtype=torch.float64) * 0.7
+    J = v.symbolic(Jet.variables(Interval(x, x), order=2), JetOps())
+    g = v.grad(x)
+    H = torch.func.vmap(torch.func.hessian(lambda z: v(z[None])[0]))(x)
+    assert ((g >= J.g.lo - 1e-12) & (g <= J.g.hi + 1e-12)).all()
+    if name != "lyapunov_net":  # |.| has no Hessian at its kink; elsewhere autograd agrees
+        assert ((H >= J.h.lo - 1e-9) & (H <= J.h.hi + 1e-9)).all()
+
+
+CASES = [("paper_eq12", "polarnet", "lqr_mlp"), ("paper_eq12", "quadratic_form", "mlp"),
+         ("paper_appendix", "sos_eth", "mlp"), ("path_following", "lyapunov_net", "linear"),
+         ("rigid_body", "polarnet", "lqr_mlp"), ("scalar_fig1", "mlp", "mlp"), ("inverted_pendulum", "quadratic", "lqr_mlp")]
+
+
+@pytest.mark.parametrize("system,vnet,ctrl", CASES)
+def test_violation_bounds_enclose_sampled_values(system, vnet, ctrl):
+    torch.manual_seed(0)
+    sys_ = systems.make(system)
+    v = vnets.make(vnet, sys_.n_states).double()
+    u = controllers.make(ctrl, sys_).double()
+    prob = Problem(sys_, v, u, Region(sys_.domain, 0.1), Condition(margin=0.01, margin_rate=0.1))
+    gen = GEN(3)
+    n = sys_.n_states
+    c = sys_.domain.sample(1000, gen)
+    w = torch.rand(1000, n, generator=gen, dtype=torch.float64) * 0.05
+    lo, hi = sys_.domain.project(c - w), sys_.domain.project(c + w)
+    x = lo[:, None] + (hi - lo)[:, None] * torch.rand(1000, 150, n, generator=gen, dtype=torch.float64)
+    xf = x.reshape(-1, n)
+    vio = prob.violation(xf).detach().reshape(1000, 150)
+    val = v(xf).detach().reshape(1000, 150)
+    for mv in (True, False):
+        upper, V = bound_violation(prob, lo, hi, mean_value=mv)
+        assert (vio <= upper[:, None]).all()
+        assert ((val >= V.lo[:, None]) & (val <= V.hi[:, None])).all()
+    Vb = bound_value(prob, lo, hi)
+    assert ((val >= Vb.lo[:, None]) & (val <= Vb.hi[:, None])).all()
+
+
+def _linear_quadratic(box=0.1, radius=0.01):
+    sys_ = systems.make("paper_eq12")
+    A, B = sys_.linearize()
+    u = controllers.make("linear", sys_).double()
+    P = lyapunov_lmi(A - B @ u.K.detach().double().numpy())
+    v = vnets.make("quadratic", 2, P=P).double()
+    return Problem(sys_, v, u, Region(systems.Box((-box, -box), (box, box)), radius), Condition())
+
+
+def test_known_stable_case_is_verified():
+    res = falsifiers.make("interval")(_linear_quadratic())
+    assert res.status == Status.VERIFIED, res.message
+    assert res.stats["boxes"] > 0
+
+
+def test_tiny_violation_is_never_verified_and_is_found():
+    from tests.test_falsifiers import _problem
+    prob = _problem(threshold=1e-7)  # violating disc of radius ~1e-3 around (0.5, 0.3)
+    res = falsifiers.make("interval", time_limit=60)(prob)
+    assert res.status == Status.COUNTEREXAMPLES, res.message
+    assert (res.points - torch.tensor([0.5, 0.3], dtype=torch.float64)).norm(dim=-1).max() < 2e-3
+    assert (prob.violation(res.points).detach() >= 0).all()
+
+
+def test_budget_gives_unknown_not_verified():
+    assert falsifiers.make("interval")(_linear_quadratic(box=0.3)).status == Status.VERIFIED
+    res = falsifiers.make("interval", max_boxes=10, initial_splits=2)(_linear_quadratic(box=0.3))
+    assert res.status == Status.UNKNOWN
+    assert res.unproved.shape[1:] == (2, 2) and len(res.unproved) > 0
