@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 import torch
 
@@ -30,7 +31,7 @@ from systems.registry import ParameterError
 from .base import Falsifier, Problem, Result, Status, register
 from .interval import INTERVAL, Interval, Jet, JetOps
 
-__all__ = ["IntervalVerifier", "bound_violation", "bound_value"]
+__all__ = ["IntervalVerifier", "bound_violation", "bound_value", "branch_and_bound", "BranchAndBound"]
 
 _JET = JetOps()
 
@@ -43,9 +44,20 @@ def _closed_loop(problem: Problem, x):
 
 
 def bound_value(problem: Problem, lo: torch.Tensor, hi: torch.Tensor) -> Interval:
-    """An enclosure of ``V`` on the boxes ``[lo, hi]``: shape ``(B,)``."""
+    """An enclosure of ``V`` on the boxes ``[lo, hi]``, shape ``(B,)``: the natural enclosure
+    intersected with the centred form ``V(c) + [grad V](X) . (X - c)`` (V is Lipschitz)."""
     X = Jet.variables(Interval(lo, hi), order=1)
-    return problem.vnet.symbolic(X, _JET).v
+    J = problem.vnet.symbolic(X, _JET)
+    c = 0.5 * (lo + hi)
+    Vc = problem.vnet.symbolic(Interval(c, c), INTERVAL)
+    spread = None
+    for j in range(lo.shape[-1]):
+        d = J.g[..., j] * Interval(lo[..., j] - c[..., j], hi[..., j] - c[..., j])
+        spread = d if spread is None else spread + d
+    centred = Vc + spread
+    lo_b = torch.maximum(J.v.lo, torch.nan_to_num(centred.lo, nan=-math.inf))
+    hi_b = torch.minimum(J.v.hi, torch.nan_to_num(centred.hi, nan=math.inf))
+    return Interval(lo_b, hi_b)
 
 
 def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, mean_value: bool = True):
@@ -106,6 +118,101 @@ def _positive(name, value, kind=int):
     return kind(value)
 
 
+@dataclass
+class BranchAndBound:
+    """What :func:`branch_and_bound` found: ``complete`` when every box was decided."""
+
+    complete: bool
+    stop_reason: str | None
+    unproved: torch.Tensor
+    points: torch.Tensor | None
+    values: torch.Tensor | None
+    stats: dict
+
+
+def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBound:
+    """Split the region's box until ``decide(lo, hi) -> (B,) bool`` holds on every box that
+    meets the region (boxes inside the excluded ball are skipped).
+
+    ``confirm(points) -> (points, values)`` receives the centres of undecided boxes and returns
+    those that provably break the property; the search stops once ``max_points`` are found.
+    ``settings`` supplies ``max_boxes, time_limit, batch, min_width, initial_splits, max_points``.
+    """
+    s = settings or IntervalVerifier()
+    t0 = time.perf_counter()
+    dlo, dhi = region.domain.tensors(torch.float64)
+    n = len(dlo)
+    k = s.initial_splits
+    edges = [torch.linspace(float(a), float(b), k + 1, dtype=torch.float64) for a, b in zip(dlo, dhi)]
+    idx = torch.cartesian_prod(*[torch.arange(k)] * n).reshape(-1, n)
+    lo = torch.stack([edges[i][idx[:, i]] for i in range(n)], -1)
+    hi = torch.stack([edges[i][idx[:, i] + 1] for i in range(n)], -1)
+    stack = [(lo, hi)]
+    processed = proved = 0
+    min_w = s.min_width * (dhi - dlo)
+    found, found_val, unknown = [], [], []
+    r = region.exclude_radius
+    stop_reason = None
+    with torch.no_grad():
+        while stack:
+            if processed >= s.max_boxes:
+                stop_reason = "max_boxes"
+                break
+            if time.perf_counter() - t0 > s.time_limit:
+                stop_reason = "time_limit"
+                break
+            lo, hi = stack.pop()
+            if len(lo) > s.batch:
+                stack.append((lo[s.batch:], hi[s.batch:]))
+                lo, hi = lo[:s.batch], hi[:s.batch]
+            processed += len(lo)
+            far = torch.maximum(lo.abs(), hi.abs()).norm(dim=-1)
+            outside = ~(far < r)  # boxes wholly inside the open ball need no proof
+            proved += int((~outside).sum())
+            lo, hi = lo[outside], hi[outside]
+            if not len(lo):
+                continue
+            ok = decide(lo, hi)
+            proved += int(ok.sum())
+            lo, hi = lo[~ok], hi[~ok]
+            if not len(lo):
+                continue
+            centre = 0.5 * (lo + hi)
+            if confirm is not None:
+                pts, vals = confirm(centre)
+                if len(pts):
+                    found.append(pts)
+                    found_val.append(vals)
+                    if sum(len(p) for p in found) >= s.max_points:
+                        stop_reason = "counterexamples"
+                        break
+            width = hi - lo
+            splittable = (width > min_w).any(-1)
+            if (~splittable).any():
+                unknown.append(torch.stack([lo[~splittable], hi[~splittable]], 1))
+            lo, hi, width = lo[splittable], hi[splittable], width[splittable]
+            if not len(lo):
+                continue
+            axis = torch.argmax(width / (dhi - dlo), dim=-1)
+            mid = centre[splittable].gather(1, axis[:, None])[:, 0]
+            rows = torch.arange(len(lo))
+            hi_left, lo_right = hi.clone(), lo.clone()
+            hi_left[rows, axis] = mid
+            lo_right[rows, axis] = mid
+            stack.append((torch.cat([lo, lo_right]), torch.cat([hi_left, hi])))
+    remaining = [torch.stack([a, b], 1) for a, b in stack] + unknown
+    unproved = torch.cat(remaining) if remaining else torch.zeros(0, 2, n, dtype=torch.float64)
+    stats = {"boxes": processed, "evaluations": processed, "proved_boxes": proved, "unproved_boxes": int(len(unproved)),
+             "wall_time_s": time.perf_counter() - t0}
+    if found:
+        pts, vals = torch.cat(found), torch.cat(found_val)
+        order = torch.argsort(vals, descending=True)[: s.max_points]
+        return BranchAndBound(False, stop_reason or "counterexamples", unproved, pts[order], vals[order], stats)
+    if stop_reason is None and unknown:
+        stop_reason = "min_width"
+    return BranchAndBound(stop_reason is None, stop_reason, unproved, None, None, stats)
+
+
 @register("interval")
 class IntervalVerifier(Falsifier):
     """Interval branch and bound; the only built-in method that may answer ``verified``.
@@ -133,94 +240,30 @@ class IntervalVerifier(Falsifier):
         self.max_points = _positive("interval max_points", max_points)
 
     def _run(self, problem: Problem, warm_starts=None) -> Result:
-        t0 = time.perf_counter()
         region = problem.region
-        dlo, dhi = region.domain.tensors(torch.float64)
-        n = len(dlo)
-        k = self.initial_splits
-        edges = [torch.linspace(float(a), float(b), k + 1, dtype=torch.float64) for a, b in zip(dlo, dhi)]
-        idx = torch.cartesian_prod(*[torch.arange(k)] * n).reshape(-1, n)
-        lo = torch.stack([edges[i][idx[:, i]] for i in range(n)], -1)
-        hi = torch.stack([edges[i][idx[:, i] + 1] for i in range(n)], -1)
-        stack = [(lo, hi)]
-        pending = len(lo)
-        processed = proved = 0
-        min_w = self.min_width * (dhi - dlo)
-        cex, cex_val, unknown = [], [], []
-        r = region.exclude_radius
         check_pos = problem.condition.check_positivity
-        stop_reason = None
-        with torch.no_grad():
-            while stack:
-                if processed >= self.max_boxes:
-                    stop_reason = "max_boxes"
-                    break
-                if time.perf_counter() - t0 > self.time_limit:
-                    stop_reason = "time_limit"
-                    break
-                lo, hi = stack.pop()
-                if len(lo) > self.batch:
-                    stack.append((lo[self.batch:], hi[self.batch:]))
-                    lo, hi = lo[:self.batch], hi[:self.batch]
-                pending -= len(lo)
-                processed += len(lo)
-                far = torch.maximum(lo.abs(), hi.abs()).norm(dim=-1)
-                outside_ball = ~(far < r)  # boxes wholly inside the open ball need no proof
-                lo, hi = lo[outside_ball], hi[outside_ball]
-                proved += int((~outside_ball).sum())
-                if not len(lo):
-                    continue
-                upper, value = bound_violation(problem, lo, hi, self.mean_value)
-                ok = upper < 0
-                if check_pos:
-                    near = torch.clamp(torch.maximum(lo, -hi), min=0).norm(dim=-1)  # distance to origin
-                    ok = ok & (value.lo > 0) & (near > 0)
-                if region.level is not None:
-                    ok = ok | (value.lo > region.level)
-                proved += int(ok.sum())
-                lo, hi = lo[~ok], hi[~ok]
-                if not len(lo):
-                    continue
-                centre = 0.5 * (lo + hi)
-                found, fval = self._confirm(problem, centre)
-                if len(found):
-                    cex.append(found)
-                    cex_val.append(fval)
-                    if sum(len(c) for c in cex) >= self.max_points:
-                        stop_reason = "counterexamples"
-                        break
-                width = hi - lo
-                splittable = (width > min_w).any(-1)
-                if (~splittable).any():
-                    unknown.append(torch.stack([lo[~splittable], hi[~splittable]], 1))
-                lo, hi, width = lo[splittable], hi[splittable], width[splittable]
-                if not len(lo):
-                    continue
-                axis = torch.argmax(width / (dhi - dlo), dim=-1)
-                mid = centre[splittable].gather(1, axis[:, None])[:, 0]
-                rows = torch.arange(len(lo))
-                hi_left = hi.clone()
-                hi_left[rows, axis] = mid
-                lo_right = lo.clone()
-                lo_right[rows, axis] = mid
-                stack.append((torch.cat([lo, lo_right]), torch.cat([hi_left, hi])))
-                pending += 2 * len(lo)
-        stats = {"boxes": processed, "proved_boxes": proved, "pending_boxes": pending,
-                 "wall_time_s": time.perf_counter() - t0}
-        if cex:
-            pts, vals = torch.cat(cex), torch.cat(cex_val)
-            order = torch.argsort(vals, descending=True)[: self.max_points]
-            return Result(Status.COUNTEREXAMPLES, pts[order], vals[order], stats,
+
+        def decide(lo, hi):
+            upper, value = bound_violation(problem, lo, hi, self.mean_value)
+            ok = upper < 0
+            if check_pos:
+                near = torch.clamp(torch.maximum(lo, -hi), min=0).norm(dim=-1)  # distance to the origin
+                ok = ok & (value.lo > 0) & (near > 0)
+            if region.level is not None:
+                ok = ok | (value.lo > region.level)
+            return ok
+
+        out = branch_and_bound(region, decide, lambda pts: self._confirm(problem, pts), self)
+        n = region.domain.dim
+        if out.points is not None:
+            return Result(Status.COUNTEREXAMPLES, out.points, out.values, out.stats,
                           "violations proved by interval evaluation at the points")
-        remaining = [torch.stack([lo, hi], 1) for lo, hi in stack] + unknown
-        if stop_reason is None and not unknown:
-            return Result(Status.VERIFIED, torch.zeros(0, n, dtype=torch.float64), torch.zeros(0, dtype=torch.float64),
-                          stats, "every box proved")
-        boxes = torch.cat(remaining) if remaining else torch.zeros(0, 2, n, dtype=torch.float64)
-        stats["unproved_boxes"] = int(len(boxes))
+        if out.complete:
+            return Result(Status.VERIFIED, torch.zeros(0, n, dtype=torch.float64),
+                          torch.zeros(0, dtype=torch.float64), out.stats, "every box proved")
         res = Result(Status.UNKNOWN, torch.zeros(0, n, dtype=torch.float64), torch.zeros(0, dtype=torch.float64),
-                     stats, f"stopped by {stop_reason or 'min_width'} with {len(boxes)} unproved boxes")
-        res.unproved = boxes
+                     out.stats, f"stopped by {out.stop_reason} with {len(out.unproved)} unproved boxes")
+        res.unproved = out.unproved
         return res
 
     @staticmethod

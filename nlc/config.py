@@ -57,9 +57,9 @@ class LoopConfig:
     steps_per_iteration: int = 200
     batch_size: int = 1024
     n_initial: int = 4096
-    lr_v: float = 3e-3
-    lr_u: float = 3e-3
-    exclude_radius: float = 0.1
+    lr_v: float = 1e-3
+    lr_u: float = 1e-3
+    exclude_radius: float = 0.02
     jitter_copies: int = 4
     jitter_scale: float = 0.01
     max_data: int = 200_000
@@ -87,8 +87,10 @@ class RunConfig:
 
     system: ComponentConfig = ComponentConfig("paper_eq12")
     vnet: ComponentConfig = ComponentConfig("polarnet")
-    controller: ComponentConfig = ComponentConfig("lqr_mlp")
+    controller: ComponentConfig = ComponentConfig("mlp")
     falsifier: ComponentConfig = ComponentConfig("pgd")
+    verifier: str = "interval"
+    verify_time_limit: float = 120.0
     loss: LossConfig = LossConfig()
     loop: LoopConfig = LoopConfig()
     trainer: str = "cegis"
@@ -102,6 +104,9 @@ class RunConfig:
         self.loss.validate()
         self.loop.validate()
         _integer("seed", self.seed, minimum=0)
+        if self.verifier not in ("interval", "none"):
+            raise ConfigError(f"verifier must be 'interval' or 'none', got {self.verifier!r}")
+        _number("verify_time_limit", self.verify_time_limit, minimum=0.0, strict=True)
         if self.dtype not in ("float32", "float64"):
             raise ConfigError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         if not isinstance(self.device, str) or not (self.device == "cpu" or self.device.startswith("cuda")):

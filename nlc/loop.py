@@ -4,7 +4,9 @@ Each iteration trains V and the controller for ``steps_per_iteration`` Adam step
 set, runs the falsifier on the region (box minus the ball of ``exclude_radius``), and adds its
 counterexamples plus jittered copies (Fossil-style) to the data. When the falsifier comes back
 clean, a final check with ``final_check_factor`` times its budget decides: clean again ends the
-loop as ``falsifier_clean`` (not certified: nothing was proved), otherwise training goes on.
+loop as ``falsifier_clean`` — nothing proved yet — and the verifier (``nlc.certify``) runs:
+``certified`` when it proves the certificate, its counterexamples back into the data when it
+refutes it (and iterations remain), ``unknown`` when it can do neither in its time limit.
 A checkpoint is written atomically after every iteration, so ``resume`` continues a killed run.
 """
 from __future__ import annotations
@@ -24,11 +26,13 @@ import torch
 import falsifiers
 import systems
 from . import analysis, controllers, vnets
+from .certify import certify
 from .config import ConfigError, RunConfig
 
 __all__ = ["synthesise", "RunResult", "TrainingDiverged", "build", "lyapunov_risk", "Interrupted"]
 
 FORMAT_VERSION = 1
+SIM_TIME = 50.0  # seconds of simulated closed loop for the converged fraction (slow decays need it)
 
 
 class TrainingDiverged(RuntimeError):
@@ -240,6 +244,7 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
             pretrain_v(system, vnet, ctrl, config, gen)
         data = region.sample(config.loop.n_initial, gen, dtype=dtype)
         history, start, warm, t_used, status = [], 0, None, 0.0, None
+        certificate = None
     else:
         vnet.load_state_dict(state["vnet"])
         ctrl.load_state_dict(state["controller"])
@@ -248,12 +253,14 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
         torch.set_rng_state(state["torch_rng"])
         data, history, start, warm = state["data"], state["history"], state["iteration"], state["warm"]
         t_used, status = state["wall_time_s"], state["status"]
+        certificate = state.get("certificate")
 
     def checkpoint(iteration, status):
         _atomic_save({"format": FORMAT_VERSION, "vnet": vnet.state_dict(), "controller": ctrl.state_dict(),
                       "optimizer": opt.state_dict(), "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
                       "data": data, "history": history, "iteration": iteration, "warm": warm,
-                      "wall_time_s": t_used, "status": status}, run_path / "checkpoint.pt")
+                      "wall_time_s": t_used, "status": status, "certificate": certificate},
+                     run_path / "checkpoint.pt")
         _write_history(history, run_path / "history.csv")
 
     bar = _Progress(config.loop.iterations, progress)
@@ -312,6 +319,20 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
             it += 1
             if not len(pts):
                 status = "falsifier_clean"
+                if config.verifier == "interval":
+                    cert = certify(system, vnet, ctrl, time_limit=config.verify_time_limit)
+                    history[-1]["verifier_status"] = cert.status
+                    history[-1]["verifier_boxes"] = cert.boxes
+                    history[-1]["verifier_time_s"] = cert.wall_time_s
+                    certificate = cert.as_dict()
+                    if cert.certified:
+                        status = "certified"
+                    elif cert.counterexamples is not None and len(cert.counterexamples) and it < config.loop.iterations:
+                        new = cert.counterexamples.to(dtype)
+                        data = torch.cat([data, region.project(new)])[-config.loop.max_data:]
+                        warm, status = new, None  # the verifier's counterexamples go back into the data
+                    else:
+                        status = cert.status if cert.status == "counterexamples" else "unknown"
             t_used = time.perf_counter() - t_start
             checkpoint(it, status)
             bar.update(it, f"loss {history[-1]['loss']:.3g} cex {len(pts)}")
@@ -324,6 +345,11 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
     if status is None:
         status = "stalled" if _stall_signature(history)["stalled"] else "budget_exhausted"
     summary = _summarise(config, system, vnet, ctrl, history, status, t_used, run_path)
+    summary["certified"] = status == "certified"
+    summary["certificate"] = certificate
+    if certificate is not None:
+        summary.update({"certified_level": certificate["level"], "certified_area_fraction": certificate["area_fraction"],
+                        "verifier_boxes": certificate["boxes"], "verifier_time_s": certificate["wall_time_s"]})
     checkpoint(it, status)
     _atomic_write_text(json.dumps(summary, indent=2), run_path / "summary.json")
     torch.save(vnet.state_dict(), run_path / "vnet.pt")
@@ -377,7 +403,7 @@ def _summarise(config, system, vnet, ctrl, history, status, wall, run_path) -> d
     crit = analysis.critical_points(net64, system.domain, exclude_radius=config.loop.exclude_radius / 2,
                                     starts_per_axis=15) if system.n_states <= 2 else []
     x0 = initial_states(system).to(next(ctrl.parameters()).dtype)
-    traj = analysis.simulate(system, ctrl, x0, t_final=10.0, dt=0.01)
+    traj = analysis.simulate(system, ctrl, x0, t_final=SIM_TIME, dt=0.01)
     level, area = analysis.estimate_roa_level(vnet, system, ctrl, n_samples=50_000,
                                               exclude_radius=config.loop.exclude_radius)
     stall = _stall_signature(history)
@@ -408,7 +434,8 @@ def _write_history(history: list, path: Path):
         return
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(history[0]))
+        keys = list(dict.fromkeys(k for h in history for k in h))  # later rows may add verifier columns
+        w = csv.DictWriter(fh, fieldnames=keys)
         w.writeheader()
         w.writerows(history)
     os.replace(tmp, path)

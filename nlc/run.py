@@ -29,6 +29,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", help="registered controller")
     p.add_argument("--falsifier", help="registered falsifier")
     p.add_argument("--trainer", help="training recipe (cegis)")
+    p.add_argument("--verifier", choices=["interval", "none"], help="verifier run when the falsifier is clean (interval)")
     p.add_argument("--seed", type=int)
     p.add_argument("--iterations", type=int, help="loop iterations (budget)")
     p.add_argument("--steps", type=int, dest="steps_per_iteration", help="training steps per iteration")
@@ -89,7 +90,7 @@ def config_from_args(args) -> "RunConfig":
         name = getattr(args, comp)
         if name is not None:
             data[comp] = {"name": name, "params": {}}
-    for key in ("trainer", "seed", "device", "dtype", "out"):
+    for key in ("trainer", "verifier", "seed", "device", "dtype", "out"):
         if getattr(args, key) is not None:
             data[key] = getattr(args, key)
     for key in ("iterations", "steps_per_iteration"):
@@ -127,6 +128,10 @@ def _print_summary(res):
           f"critical points of V away from 0: {len(s['critical_points'])}")
     print(f"trajectories converging: {s['converged_fraction'] * s['n_trajectories']:.0f}/{s['n_trajectories']}   "
           f"estimated RoA level: {s['roa_level_estimate']}  (area fraction {s['roa_area_fraction_estimate']:.3f})")
+    if s.get("certificate"):
+        c = s["certificate"]
+        print(f"verifier: {c['status']} — {c['reason']}; {c['boxes']} boxes, {c['wall_time_s']:.1f} s"
+              + (f"; certified level {c['level']:.4g}, area fraction {c['area_fraction']:.3f}" if c["certified"] else ""))
     print(f"run directory: {res.run_dir}")
 
 

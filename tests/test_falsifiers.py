@@ -11,7 +11,8 @@ import systems
 from falsifiers import Condition, Problem, Region, Status
 
 NAMES = falsifiers.names()
-SMALL = {"pgd": {"n_starts": 256, "steps": 30}, "sampling": {"n_samples": 4000}, "scipy": {"n_starts": 32, "max_iter": 50}}
+SMALL = {"pgd": {"n_starts": 256, "steps": 30}, "sampling": {"n_samples": 4000}, "scipy": {"n_starts": 32, "max_iter": 50},
+         "interval": {"time_limit": 30}}
 
 
 class Spiral(systems.System):
@@ -74,9 +75,10 @@ def test_finds_a_broad_violation(name):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_nothing_found_is_not_verified(name):
-    res = falsifiers.make(name, **SMALL[name])(_stable_problem())
-    assert res.status == Status.NONE_FOUND
+def test_nothing_found_is_verified_only_by_a_sound_method(name):
+    f = falsifiers.make(name, **SMALL[name])
+    res = f(_stable_problem())
+    assert res.status == (Status.VERIFIED if f.sound else Status.NONE_FOUND)
     assert len(res.points) == 0
 
 

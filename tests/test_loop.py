@@ -22,6 +22,7 @@ TINY = {
     "loop": {"iterations": 4, "steps_per_iteration": 15, "n_initial": 256, "batch_size": 128},
     "falsifier": {"name": "pgd", "params": {"n_starts": 128, "steps": 10}},
     "figures": False,
+    "verifier": "none",
 }
 
 
@@ -187,3 +188,18 @@ def test_diverged_training_keeps_last_checkpoint(tmp_path):
     from nlc.loop import TrainingDiverged
     with pytest.raises(TrainingDiverged, match="last good checkpoint"):
         synthesise(cfg, progress=False)
+
+
+def test_card_command_with_defaults_is_certified_and_verify_agrees(tmp_path, capsys):
+    # the README's headline run, with every default: PolarNet on paper_eq12, seed 0 (about a minute)
+    rc = main(["--system", "paper_eq12", "--vnet", "polarnet", "--falsifier", "pgd", "--out", str(tmp_path),
+               "--quiet", "--no-figures"])
+    assert rc == 0
+    d = next(tmp_path.iterdir())
+    s = json.loads((d / "summary.json").read_text())
+    assert s["status"] == "certified" and s["certified"]
+    assert s["certified_level"] > 0 and 0 < s["certified_area_fraction"] < 1
+    assert s["converged_fraction"] == 1.0 and s["spurious_equilibria"] == []
+    from nlc.verify import main as verify_main
+    assert verify_main([str(d)]) == 0
+    assert json.loads((d / "verify.json").read_text())["level"] == pytest.approx(s["certified_level"])

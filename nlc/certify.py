@@ -1,0 +1,215 @@
+"""Certification: a local quadratic certificate at the origin joined to the neural V.
+
+1. Local: ``A`` = Jacobian of ``F(x) = f(x, u(x))`` at 0; ``P`` from the LMI (``nlc.lqr``);
+   interval second-order jets bound the Hessians of ``F`` on ``[-R, R]^n`` by ``M``, so that
+   ``|F(x) - A x| <= (delta + M |x| / 2) |x|`` and ``x^T P x`` decreases on the ball of radius
+   ``rho = (lambda_min(Q) - 2 |P| delta) / (|P| M)`` (capped at ``R``), ``Q = -(A^T P + P A)``.
+   The ellipsoid ``E = {x^T P x <= lambda_min(P) rho^2}`` is then forward invariant and in the
+   region of attraction.
+2. Neural: with ``r_in`` a radius inside ``E`` and ``c1`` an upper bound of ``V`` on
+   ``[-r_in, r_in]^n``, prove ``V > c1`` outside ``E``'s inscribed ball (so ``{V <= c1}`` lies
+   in ``E``) and ``V' < 0`` on ``{V <= c2}`` minus the ball of ``r_in``, with ``c2`` below a
+   sound lower bound of ``V`` on the domain boundary (so ``{V <= c2}`` stays in the domain).
+   Then every trajectory from ``{V <= c2}`` enters ``{V <= c1}`` and converges to the origin.
+
+Floating-point note: the interval bounds are rigorous; the eigenvalues of ``P`` and ``Q`` are
+computed by LAPACK in float64 and used with a relative safety factor of 1e-6.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+from falsifiers import Condition, Problem, Region, Status
+from falsifiers.interval import Interval, Jet, JetOps
+from falsifiers.verify import IntervalVerifier, bound_value, branch_and_bound
+from systems import Box
+from .lqr import LMIError, lyapunov_lmi
+
+__all__ = ["LocalCertificate", "Certificate", "local_certificate", "certify"]
+
+_JET = JetOps()
+_SAFETY = 1 - 1e-6
+
+
+@dataclass
+class LocalCertificate:
+    ok: bool
+    reason: str
+    rho: float = 0.0
+    inner_radius: float = 0.0
+    P: list = field(default_factory=list)
+    hessian_bound: float = math.nan
+
+
+@dataclass
+class Certificate:
+    """The outcome of :func:`certify`; ``certified`` only when every step was proved."""
+
+    certified: bool
+    status: str
+    reason: str
+    local: LocalCertificate
+    level: float | None = None
+    area_fraction: float | None = None
+    inner_level: float | None = None
+    boxes: int = 0
+    wall_time_s: float = 0.0
+    counterexamples: torch.Tensor | None = field(default=None, repr=False)
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("counterexamples")
+        d["n_counterexamples"] = 0 if self.counterexamples is None else len(self.counterexamples)
+        return d
+
+
+def _closed_loop(system, ctrl, x):
+    return system.f_vector(x, ctrl.symbolic(x, _JET), _JET)
+
+
+def local_certificate(system, ctrl, splits: int = 16, radii: int = 30) -> LocalCertificate:
+    """The quadratic certificate at the origin (step 1 of the module docstring)."""
+    c64 = copy.deepcopy(ctrl).cpu().double()
+    n = system.n_states
+    x0 = torch.zeros(n, dtype=torch.float64)
+    A = torch.autograd.functional.jacobian(lambda z: system.f(z, c64(z)), x0).numpy()
+    eig = np.linalg.eigvals(A)
+    if eig.real.max() >= 0:
+        return LocalCertificate(False, f"the closed loop linearised at 0 is not Hurwitz (eigenvalues {np.round(eig, 4).tolist()}): "
+                                       "the origin is not locally exponentially stable")
+    try:
+        P = lyapunov_lmi(A)
+    except LMIError as e:
+        return LocalCertificate(False, str(e))
+    Q = -(A.T @ P + P @ A)
+    lam_q = float(np.linalg.eigvalsh(0.5 * (Q + Q.T)).min()) * _SAFETY
+    p_norm = float(np.linalg.eigvalsh(P).max()) / _SAFETY
+    p_min = float(np.linalg.eigvalsh(P).min()) * _SAFETY
+    if lam_q <= 0:
+        return LocalCertificate(False, "the LMI solution does not make -(A^T P + P A) positive definite")
+    zero = Interval(torch.zeros(1, n, dtype=torch.float64), torch.zeros(1, n, dtype=torch.float64))
+    J0 = _closed_loop(system, c64, Jet.variables(zero, order=1)).g  # (1, n, n): rows F_i
+    At = torch.tensor(A)
+    delta = float(torch.maximum((J0.lo[0] - At).abs(), (J0.hi[0] - At).abs()).pow(2).sum().sqrt())
+    R = float(min(min(-a, b) for a, b in zip(system.domain.lower, system.domain.upper)))
+    best = LocalCertificate(False, "no radius found where the quadratic certificate holds", P=P.tolist())
+    for _ in range(radii):
+        box = Box.symmetric(R, n)
+        edges = torch.linspace(-R, R, splits + 1, dtype=torch.float64)
+        idx = torch.cartesian_prod(*[torch.arange(splits)] * n).reshape(-1, n)
+        lo, hi = edges[idx], edges[idx + 1]
+        F = _closed_loop(system, c64, Jet.variables(Interval(lo, hi), order=2))
+        H = F.h.mag()  # (B, n, n, n): |d^2 F_i / dx_j dx_k| bounds
+        M = float(H.pow(2).sum((-1, -2)).sqrt().max(0).values.pow(2).sum().sqrt())
+        if not math.isfinite(M):
+            R *= 0.7
+            continue
+        margin = lam_q - 2 * p_norm * delta
+        if margin <= 0:
+            return LocalCertificate(False, "the interval Jacobian at 0 is too wide to certify", P=P.tolist())
+        rho = min(R, margin / (p_norm * M) if M > 0 else R) * _SAFETY
+        if rho >= 0.7 * R or rho > best.rho:
+            inner = rho * math.sqrt(p_min / p_norm)
+            best = LocalCertificate(True, "quadratic certificate on the ball of radius rho", rho, inner, P.tolist(), M)
+        if rho >= 0.7 * R:
+            break
+        R *= 0.7
+    return best
+
+
+def _boundary_lower_bound(problem: Problem, splits: int = 64) -> float:
+    """A sound lower bound of V on the boundary of the domain box."""
+    lo_d, hi_d = problem.region.domain.tensors(torch.float64)
+    n = len(lo_d)
+    lows = []
+    for i in range(n):
+        for side in (lo_d[i], hi_d[i]):
+            per = max(2, int(round(splits ** (1 / max(n - 1, 1))))) if n > 1 else 1
+            edges = [torch.linspace(float(lo_d[j]), float(hi_d[j]), per + 1, dtype=torch.float64) for j in range(n)]
+            idx = torch.cartesian_prod(*[torch.arange(per)] * n).reshape(-1, n) if n > 1 else torch.zeros(1, 1, dtype=torch.long)
+            lo = torch.stack([edges[j][idx[:, j]] for j in range(n)], -1)
+            hi = torch.stack([edges[j][idx[:, j] + 1] for j in range(n)], -1)
+            lo[:, i], hi[:, i] = side, side
+            lows.append(bound_value(problem, lo, hi).lo.min())
+    return float(torch.stack(lows).min())
+
+
+def certify(system, vnet, ctrl, time_limit: float = 120.0, max_boxes: int = 2_000_000,
+            level_steps: int = 6) -> Certificate:
+    """Certify asymptotic stability of the origin with region of attraction ``{V <= c2}``.
+
+    The certified level ``c2`` is searched downwards from a sound lower bound of ``V`` on the
+    domain boundary (``level_steps`` halvings) until ``V' < 0`` is proved on the annulus.
+    """
+    t0 = time.perf_counter()
+    v64, c64 = copy.deepcopy(vnet).cpu().double(), copy.deepcopy(ctrl).cpu().double()
+    loc = local_certificate(system, c64)
+    if not loc.ok:
+        return Certificate(False, "unknown", loc.reason, loc, wall_time_s=time.perf_counter() - t0)
+    settings = IntervalVerifier(max_boxes=max_boxes, time_limit=time_limit)
+    base = Problem(system, v64, c64, Region(system.domain, 0.0), Condition())
+    n = system.n_states
+    # c1: half the smallest V sampled on E's inscribed sphere, so {V <= c1} can fit inside E;
+    # r_in: a radius whose box has V below c1 (a sound upper bound), so it lies in {V <= c1}
+    gen = torch.Generator().manual_seed(0)
+    d = torch.randn(4096, n, generator=gen, dtype=torch.float64)
+    sphere = loc.inner_radius * d / d.norm(dim=-1, keepdim=True)
+    with torch.no_grad():
+        c1 = 0.5 * float(v64(sphere).min())
+    r_in = loc.inner_radius
+    for _ in range(80):
+        box_hi = float(bound_value(base, torch.full((1, n), -r_in, dtype=torch.float64),
+                                   torch.full((1, n), r_in, dtype=torch.float64)).hi[0])
+        if box_hi < c1:
+            break
+        r_in *= 0.7
+    else:
+        return Certificate(False, "unknown", "no ball around the origin found inside {V <= c1}", loc,
+                           wall_time_s=time.perf_counter() - t0)
+    # {V <= c1} inside E: V > c1 on the domain outside E's inscribed ball
+    out_e = branch_and_bound(Region(system.domain, loc.inner_radius),
+                             lambda lo, hi: bound_value(base, lo, hi).lo > c1, None, settings)
+    boxes = out_e.stats["boxes"]
+    if not out_e.complete:
+        return Certificate(False, "unknown", f"could not prove V > {c1:.3g} outside the local ellipsoid "
+                           f"({out_e.stop_reason}); V is too flat near the origin for the local certificate",
+                           loc, inner_level=c1, boxes=boxes, wall_time_s=time.perf_counter() - t0)
+    c_boundary = _boundary_lower_bound(base)
+    if c_boundary <= c1:
+        return Certificate(False, "unknown", "V's lower bound on the domain boundary is below the inner level",
+                           loc, inner_level=c1, boxes=boxes, wall_time_s=time.perf_counter() - t0)
+    level = c_boundary * _SAFETY
+    verifier = IntervalVerifier(max_boxes=max_boxes, time_limit=time_limit)
+    last = None
+    for _ in range(level_steps):
+        remaining = time_limit - (time.perf_counter() - t0)
+        if remaining <= 0 or level <= c1:
+            break
+        verifier.time_limit = remaining
+        prob = Problem(system, v64, c64, Region(system.domain, r_in, level=level), Condition())
+        res = verifier(prob)
+        boxes += res.stats["boxes"]
+        last = res
+        if res.status == Status.VERIFIED:
+            gen = torch.Generator().manual_seed(0)
+            x = system.domain.sample(200_000, gen)
+            with torch.no_grad():
+                frac = float((v64(x) <= level).double().mean())
+            return Certificate(True, "certified", "local quadratic certificate + V' < 0 proved on the sublevel annulus",
+                               loc, level, frac, c1, boxes, time.perf_counter() - t0)
+        if res.status == Status.COUNTEREXAMPLES:
+            with torch.no_grad():
+                lower = float(v64(res.points).min())
+            level = min(0.5 * level, lower * _SAFETY) if lower > c1 else 0.5 * level
+        else:
+            level *= 0.5
+    status = "counterexamples" if last is not None and last.status == Status.COUNTEREXAMPLES else "unknown"
+    return Certificate(False, status, "V' < 0 could not be proved on any sublevel annulus tried"
+                       + (f" ({last.message})" if last else ""), loc, None, None, c1, boxes,
+                       time.perf_counter() - t0, None if last is None else last.points)

@@ -1,0 +1,71 @@
+"""The local certificate against closed forms, and certificates checked against simulation."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import nlc.controllers as controllers
+import nlc.vnets as vnets
+import systems
+from nlc.analysis import simulate
+from nlc.certify import certify, local_certificate
+from nlc.lqr import lyapunov_lmi
+from nlc.verify import main as verify_main
+
+
+def test_rigid_body_closed_form():
+    # u = -w: A = -J^{-1}, so A^T P + P A = -I gives P = J / 2, and the gyroscopic term does
+    # no work: (x^T P x)' = -|w|^2 exactly, so the certificate holds on the whole domain ball
+    sys_ = systems.make("rigid_body")
+    u = controllers.make("linear", sys_, K=np.eye(3).tolist()).double()
+    loc = local_certificate(sys_, u)
+    assert loc.ok
+    np.testing.assert_allclose(loc.P, np.diag(sys_.inertia) / 2, rtol=1e-6)
+    assert loc.rho == pytest.approx(1.0, rel=1e-5)
+
+
+@pytest.mark.parametrize("system,K", [("van_der_pol", [[0.0, 0.0]]), ("scalar_fig1", [[-1.0]])])
+def test_unstable_origin_is_not_certified(system, K):
+    sys_ = systems.make(system)
+    u = controllers.make("linear", sys_, K=K).double()
+    loc = local_certificate(sys_, u)
+    assert not loc.ok and "not Hurwitz" in loc.reason
+    v = vnets.make("quadratic", sys_.n_states).double()
+    cert = certify(sys_, v, u, time_limit=10)
+    assert not cert.certified and cert.status == "unknown"
+
+
+def _lqr_pair():
+    sys_ = systems.make("paper_eq12")
+    u = controllers.make("linear", sys_).double()
+    A, B = sys_.linearize()
+    P = lyapunov_lmi(A - B @ u.K.detach().double().numpy())
+    return sys_, vnets.make("quadratic", 2, P=P.tolist()).double(), u, P
+
+
+def test_certified_region_agrees_with_simulation():
+    sys_, v, u, _ = _lqr_pair()
+    cert = certify(sys_, v, u, time_limit=60)
+    assert cert.certified, cert.reason
+    assert 0 < cert.level and 0 < cert.area_fraction < 1
+    # every state sampled in the certified sublevel set converges in simulation
+    x = sys_.domain.sample(20000, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        inside = x[v(x) <= cert.level][:400]
+    assert len(inside) > 100
+    tr = simulate(sys_, u, inside, t_final=30.0, dt=0.01, converge_tol=1e-3)
+    assert tr.converged.all()
+
+
+def test_nlc_verify_cli(tmp_path):
+    sys_, v, u, P = _lqr_pair()
+    cfg = {"system": "paper_eq12", "vnet": {"name": "quadratic", "params": {"P": P.tolist()}},
+           "controller": {"name": "linear", "params": {}}}
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    torch.save(v.float().state_dict(), tmp_path / "vnet.pt")
+    torch.save(u.float().state_dict(), tmp_path / "controller.pt")
+    assert verify_main([str(tmp_path)]) == 0
+    out = json.loads((tmp_path / "verify.json").read_text())
+    assert out["certified"] and out["level"] > 0 and out["boxes"] > 0
+    assert verify_main([str(tmp_path / "missing")]) == 2
