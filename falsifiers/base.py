@@ -156,6 +156,10 @@ class Falsifier:
 
     sound = False  # whether "verified" may be returned
 
+    def unavailable_reason(self) -> str | None:
+        """``None`` when the method can run here, else what to install (checked before a run)."""
+        return None
+
     def __call__(self, problem: Problem, warm_starts: torch.Tensor | None = None) -> Result:
         t0 = time.perf_counter()
         result = self._run(problem, warm_starts)

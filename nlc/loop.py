@@ -226,6 +226,9 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
         raise ConfigError(f"trainer {config.trainer!r} is not available; available: cegis")
 
     system, vnet, ctrl, falsifier = build(config)
+    missing = falsifier.unavailable_reason()
+    if missing:
+        raise RuntimeError(f"falsifier {config.falsifier.name!r} is unavailable: {missing}")
     region = falsifiers.Region(system.domain, config.loop.exclude_radius)
     canonical = config.loss.kind == "canonical" or (config.loss.kind == "auto" and not vnet.positive_definite)
     condition = falsifiers.Condition(config.loss.margin, config.loss.margin_rate, check_positivity=canonical)

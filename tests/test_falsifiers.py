@@ -11,8 +11,23 @@ import systems
 from falsifiers import Condition, Problem, Region, Status
 
 NAMES = falsifiers.names()
+
+
+def _dreal_missing():
+    try:
+        from falsifiers.dreal import import_dreal
+        import_dreal()
+        return None
+    except ImportError as e:
+        return str(e)
+
+
+def needs_solver(name):
+    if name == "dreal" and _dreal_missing():
+        pytest.skip("dReal cannot be imported here (it needs dReal's ibex 2.7.4 libibex.so); "
+                    "its formulas are tested in test_dreal.py without the solver")
 SMALL = {"pgd": {"n_starts": 256, "steps": 30}, "sampling": {"n_samples": 4000}, "scipy": {"n_starts": 32, "max_iter": 50},
-         "interval": {"time_limit": 30}}
+         "interval": {"time_limit": 30}, "dreal": {"timeout": 60}}
 
 
 class Spiral(systems.System):
@@ -63,19 +78,22 @@ def test_test_system_is_valid():
 
 @pytest.mark.parametrize("name", NAMES)
 def test_finds_a_broad_violation(name):
+    needs_solver(name)
     prob = _problem(bump_width2=0.5, threshold=0.2)  # violation on a disc of radius ~0.3
     res = falsifiers.make(name, **SMALL[name])(prob)
     assert res.status == Status.COUNTEREXAMPLES
     assert res.points.shape[1] == 2 and len(res.points) == len(res.violations) > 0
-    assert (res.violations >= 0).all()
-    # every reported point really violates, and lies in the region
-    assert (prob.violation(res.points).detach() >= 0).all()
+    assert name == "dreal" or (res.violations >= 0).all()
+    # every reported point really violates (dReal: points sampled in a delta-sat box), in the region
+    viol = prob.violation(res.points).detach()
+    assert (viol >= 0).any() if name == "dreal" else (viol >= 0).all()
     assert prob.region.contains(res.points).all()
     assert res.stats["evaluations"] > 0 and res.stats["wall_time_s"] >= 0
 
 
 @pytest.mark.parametrize("name", NAMES)
 def test_nothing_found_is_verified_only_by_a_sound_method(name):
+    needs_solver(name)
     f = falsifiers.make(name, **SMALL[name])
     res = f(_stable_problem())
     assert res.status == (Status.VERIFIED if f.sound else Status.NONE_FOUND)
@@ -84,6 +102,7 @@ def test_nothing_found_is_verified_only_by_a_sound_method(name):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_deterministic_per_seed(name):
+    needs_solver(name)
     a = falsifiers.make(name, **SMALL[name])(_problem(seed=3, threshold=0.2))
     b = falsifiers.make(name, **SMALL[name])(_problem(seed=3, threshold=0.2))
     assert torch.equal(a.points, b.points)

@@ -132,6 +132,25 @@ def test_cli_sigkill_then_resume(tmp_path):
     assert _numbers(resumed) == _numbers(ref)
 
 
+def test_ctrl_c_keeps_checkpoint_and_prints_resume_command(tmp_path):
+    cfg = dict(TINY, out=str(tmp_path / "int"))
+    cfg["loop"] = dict(cfg["loop"], iterations=50)
+    cfg_file = tmp_path / "cfg.json"
+    cfg_file.write_text(json.dumps(cfg))
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen([sys.executable, "-m", "nlc.run", "--config", str(cfg_file), "--quiet"], env=env,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None and not list((tmp_path / "int").glob("*/checkpoint.pt")):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    ckpt = next((tmp_path / "int").glob("*/checkpoint.pt"))
+    assert f"python -m nlc.run --resume {ckpt.parent}" in err and "Traceback" not in err
+    assert torch.load(ckpt, weights_only=False)["iteration"] >= 1
+
+
 def test_cli_end_to_end_with_figures(tmp_path, capsys):
     rc = main(["--system", "paper_eq12", "--vnet", "polarnet", "--falsifier", "pgd", "--iterations", "2",
                "--steps", "10", "--out", str(tmp_path), "--quiet",
