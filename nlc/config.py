@@ -73,8 +73,10 @@ class LoopConfig:
             _integer(f"loop.{k}", getattr(self, k), minimum=1)
         _integer("loop.jitter_copies", self.jitter_copies, minimum=0)
         _integer("loop.pretrain_steps", self.pretrain_steps, minimum=0)
-        if self.pretrain_target not in ("lqr", "norm"):
-            raise ConfigError(f"loop.pretrain_target must be 'lqr' or 'norm', got {self.pretrain_target!r}")
+        from .fields import FIELDS
+        allowed = ["lqr", "norm", *(f"field:{k}" for k in FIELDS)]
+        if self.pretrain_target not in allowed:
+            raise ConfigError(f"loop.pretrain_target must be one of {allowed}, got {self.pretrain_target!r}")
         for k in ("lr_v", "lr_u", "grad_clip"):
             _number(f"loop.{k}", getattr(self, k), minimum=0.0, strict=True)
         _number("loop.exclude_radius", self.exclude_radius, minimum=0.0)
@@ -93,7 +95,7 @@ class RunConfig:
     verify_time_limit: float = 120.0
     loss: LossConfig = LossConfig()
     loop: LoopConfig = LoopConfig()
-    trainer: str = "cegis"
+    trainer: ComponentConfig = ComponentConfig("cegis")
     seed: int = 0
     device: str = "cpu"
     dtype: str = "float32"

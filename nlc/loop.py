@@ -111,11 +111,18 @@ def pretrain_v(system, vnet, ctrl, config: RunConfig, gen: torch.Generator) -> f
     else:
         P = 0.1 * np.eye(system.n_states)
     P = torch.tensor(P, dtype=dtype)
-    opt = torch.optim.Adam(vnet.parameters(), lr=config.loop.lr_v)
+    if config.loop.pretrain_target.startswith("field:"):
+        from .fields import field
+        if system.n_states != 2:
+            raise ConfigError(f"pretrain_target {config.loop.pretrain_target} needs 2 states, the system has {system.n_states}")
+        target = field(config.loop.pretrain_target.split(":", 1)[1])
+    else:
+        target = lambda x: ((x @ P) * x).sum(-1)
+    opt = torch.optim.Adam(vnet.parameters(), lr=config.loop.lr_v if not config.loop.pretrain_target.startswith("field:") else 5e-3)
     err = float("nan")
     for _ in range(config.loop.pretrain_steps):
         x = system.domain.sample(config.loop.batch_size, gen, dtype=dtype)
-        loss = ((vnet(x) - ((x @ P) * x).sum(-1)) ** 2).mean()
+        loss = ((vnet(x) - target(x)) ** 2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -222,8 +229,13 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
     if config.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"device {config.device!r} was asked for but torch.cuda.is_available() is False; "
                           "use --device cpu or install a CUDA build of torch")
-    if config.trainer != "cegis":
-        raise ConfigError(f"trainer {config.trainer!r} is not available; available: cegis")
+    from .trainers import TRAINERS, names as trainer_names
+    if config.trainer.name != "cegis":
+        TRAINERS.get(config.trainer.name)  # unknown names: "did you mean"
+        if resume is not None:
+            raise ConfigError("--resume continues cegis runs only; re-run the recipe instead")
+    elif config.trainer.params:
+        raise ConfigError(f"trainer 'cegis' takes its settings from loop.*, got trainer.params {config.trainer.params}")
 
     system, vnet, ctrl, falsifier = build(config)
     missing = falsifier.unavailable_reason()
@@ -243,7 +255,7 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
         run_path = Path(run_dir) if run_dir is not None else _new_run_dir(config)
         run_path.mkdir(parents=True, exist_ok=True)
         _atomic_write_text(json.dumps(config.to_dict(), indent=2), run_path / "config.json")
-        if config.loop.pretrain_steps:
+        if config.loop.pretrain_steps and config.trainer.name == "cegis":  # recipes pre-train their own way
             pretrain_v(system, vnet, ctrl, config, gen)
         data = region.sample(config.loop.n_initial, gen, dtype=dtype)
         history, start, warm, t_used, status = [], 0, None, 0.0, None
@@ -265,6 +277,9 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
                       "wall_time_s": t_used, "status": status, "certificate": certificate},
                      run_path / "checkpoint.pt")
         _write_history(history, run_path / "history.csv")
+
+    if config.trainer.name != "cegis":
+        return _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, run_path, progress)
 
     bar = _Progress(config.loop.iterations, progress)
     t_start = time.perf_counter() - t_used
@@ -347,17 +362,53 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
         return RunResult(run_path, {"status": "incomplete", "iterations": it}, history, system, vnet, ctrl)
     if status is None:
         status = "stalled" if _stall_signature(history)["stalled"] else "budget_exhausted"
-    summary = _summarise(config, system, vnet, ctrl, history, status, t_used, run_path)
+    checkpoint(it, status)
+    return _finish(config, system, vnet, ctrl, history, status, t_used, run_path, certificate,
+                   _stall_signature(history))
+
+
+def _finish(config, system, vnet, ctrl, history, status, wall, run_path, certificate, stall) -> RunResult:
+    summary = _summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall)
     summary["certified"] = status == "certified"
     summary["certificate"] = certificate
     if certificate is not None:
         summary.update({"certified_level": certificate["level"], "certified_area_fraction": certificate["area_fraction"],
                         "verifier_boxes": certificate["boxes"], "verifier_time_s": certificate["wall_time_s"]})
-    checkpoint(it, status)
+    _write_history(history, run_path / "history.csv")
     _atomic_write_text(json.dumps(summary, indent=2), run_path / "summary.json")
     torch.save(vnet.state_dict(), run_path / "vnet.pt")
     torch.save(ctrl.state_dict(), run_path / "controller.pt")
     return RunResult(run_path, summary, history, system, vnet, ctrl)
+
+
+def _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, run_path, progress) -> RunResult:
+    """A recipe of ``nlc.trainers``, then the same final falsifier check and verifier as cegis."""
+    from .trainers import TRAINERS
+
+    t0 = time.perf_counter()
+    bar = _Progress(config.trainer.params.get("outer", config.trainer.params.get("epochs", 200)), progress)
+    history = TRAINERS.make(config.trainer.name, system, vnet, ctrl, gen, progress=bar.update, **config.trainer.params)
+    bar.close()
+    problem = falsifiers.Problem(system, vnet, ctrl, region, condition, seed=config.seed * 100_003 + 1)
+    final = _stronger(config, falsifier)(problem)
+    n_cex = len(final.points)
+    history[-1]["n_counterexamples"] = n_cex
+    history[-1]["worst_violation"] = float(final.violations.max()) if n_cex else None
+    certificate, status = None, None
+    if n_cex == 0:
+        status = "falsifier_clean"
+        if config.verifier == "interval":
+            cert = certify(system, vnet, ctrl, time_limit=config.verify_time_limit)
+            certificate = cert.as_dict()
+            status = "certified" if cert.certified else ("counterexamples" if cert.status == "counterexamples" else "unknown")
+    gmax = max(h["grad_norm"] for h in history) or 1.0
+    ratio = history[-1]["grad_norm"] / gmax
+    zero_loss = history[-1]["final_loss"] == 0.0
+    stall = {"stalled": bool(n_cex and (ratio < 0.05 or zero_loss)), "persisting_rounds": None,
+             "grad_ratio": ratio, "zero_loss_with_counterexamples": bool(n_cex and zero_loss)}
+    if status is None:
+        status = "stalled" if stall["stalled"] else "counterexamples"
+    return _finish(config, system, vnet, ctrl, history, status, time.perf_counter() - t0, run_path, certificate, stall)
 
 
 def _at_counterexamples(system, vnet, ctrl, pts):
@@ -400,7 +451,7 @@ def initial_states(system, per_axis: int = 6, fraction: float = 0.8) -> torch.Te
     return box.sample(per_axis * per_axis, torch.Generator().manual_seed(0))
 
 
-def _summarise(config, system, vnet, ctrl, history, status, wall, run_path) -> dict:
+def _summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall) -> dict:
     net64 = vnet
     eqs = analysis.closed_loop_equilibria(system, ctrl, exclude_radius=1e-3, starts_per_axis=15)
     crit = analysis.critical_points(net64, system.domain, exclude_radius=config.loop.exclude_radius / 2,
@@ -409,11 +460,11 @@ def _summarise(config, system, vnet, ctrl, history, status, wall, run_path) -> d
     traj = analysis.simulate(system, ctrl, x0, t_final=SIM_TIME, dt=0.01)
     level, area = analysis.estimate_roa_level(vnet, system, ctrl, n_samples=50_000,
                                               exclude_radius=config.loop.exclude_radius)
-    stall = _stall_signature(history)
     summary = {
         "status": status, "iterations": len(history), "wall_time_s": wall,
         "final_loss": history[-1]["final_loss"] if history else None,
-        "counterexamples_per_iteration": [h["n_counterexamples"] for h in history],
+        "counterexamples_per_iteration": [h.get("n_counterexamples") for h in history],
+        "trainer": config.trainer.name,
         "spurious_equilibria": [p.as_dict() for p in eqs],
         "critical_points": [p.as_dict() for p in crit],
         "converged_fraction": traj.converged_fraction,

@@ -28,7 +28,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--vnet", help="registered V network")
     p.add_argument("--controller", help="registered controller")
     p.add_argument("--falsifier", help="registered falsifier")
-    p.add_argument("--trainer", help="training recipe (cegis)")
+    p.add_argument("--trainer", help="training recipe: cegis (default), wei2023, wei2025")
     p.add_argument("--verifier", choices=["interval", "none"], help="verifier run when the falsifier is clean (interval)")
     p.add_argument("--seed", type=int)
     p.add_argument("--iterations", type=int, help="loop iterations (budget)")
@@ -117,13 +117,15 @@ def _list():
     print("V networks:  ", ", ".join(vnets.names()))
     print("controllers: ", ", ".join(controllers.names()))
     print("falsifiers:  ", ", ".join(falsifiers.names()))
-    print("trainers:     cegis")
+    from .trainers import names as trainer_names
+    print("trainers:    ", ", ".join(trainer_names()))
 
 
 def _print_summary(res):
     s = res.summary
     print(f"status: {s['status']}   iterations: {s['iterations']}   wall time: {s['wall_time_s']:.1f} s")
-    print(f"counterexamples per iteration: {s['counterexamples_per_iteration']}")
+    cex = [c for c in s["counterexamples_per_iteration"] if c is not None]
+    print(f"counterexamples per {'iteration' if s.get('trainer', 'cegis') == 'cegis' else 'final check'}: {cex}")
     print(f"spurious closed-loop equilibria: {len(s['spurious_equilibria'])}   "
           f"critical points of V away from 0: {len(s['critical_points'])}")
     print(f"trajectories converging: {s['converged_fraction'] * s['n_trajectories']:.0f}/{s['n_trajectories']}   "

@@ -1,0 +1,79 @@
+"""The benchmark harness end to end on quick settings (the full runs are opt-in: -m slow)."""
+import json
+import math
+
+import pytest
+import torch
+
+from benchmarks import fit_fields, synthesis
+from nlc.analysis import critical_points, local_minima
+from nlc.fields import FIELDS
+from nlc.vnets import VNet
+from systems import Box
+from systems.paper import fig1_roots
+
+
+class FieldV(VNet):
+    def __init__(self, fn):
+        super().__init__(2)
+        self.fn = fn
+        self.dummy = torch.nn.Parameter(torch.zeros((), dtype=torch.float64))
+
+    def _forward(self, x):
+        return self.fn(x) + 0 * self.dummy
+
+
+@pytest.mark.parametrize("name,minima", [("a_single_pole", 0), ("b_three_minima", 2), ("c_nine_minima", 8)])
+def test_detectors_count_the_analytic_fields_minima(name, minima):
+    box = Box((-1.0, -1.0), (1.0, 1.0))
+    found = local_minima(FieldV(FIELDS[name]), box, points_per_axis=201, exclude_radius=0.05)
+    assert len(found) == minima
+    P, Q = fig1_roots()
+    for p in found:  # at the closed-form locations {0, +-Q}^2
+        assert all(min(abs(abs(c) - Q), abs(c)) < 1e-6 for c in p.x)
+    if name == "a_single_pole":
+        assert critical_points(FieldV(FIELDS[name]), box, exclude_radius=0.05) == []
+
+
+def test_synthesis_quick_grid_writes_tables_and_skips_finished_cells(tmp_path, capsys):
+    argv = ["--quick", "--out", str(tmp_path), "--systems", "scalar_fig1", "--vnets", "polarnet", "quadratic_form",
+            "--trainers", "cegis", "wei2023", "wei2025", "--verify-time", "5"]
+    assert synthesis.main(argv) == 0
+    table = (tmp_path / "table_scalar_fig1.md").read_text()
+    for vnet in ("polarnet", "quadratic_form"):
+        for trainer in ("cegis", "wei2023", "wei2025"):
+            assert f"| {vnet} | {trainer} |" in table
+    rows = (tmp_path / "results.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 6
+    assert list((tmp_path / "figures").glob("*.png"))
+    capsys.readouterr()
+    assert synthesis.main(argv) == 0
+    assert "0 cells to run (6 already finished)" in capsys.readouterr().out
+
+
+def test_synthesis_on_a_dask_local_cluster(tmp_path):
+    distributed = pytest.importorskip("dask.distributed", reason="dask[distributed] is in the dev extra")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+        argv = ["--quick", "--out", str(tmp_path), "--systems", "scalar_fig1", "--vnets", "polarnet",
+                "--trainers", "cegis", "--verify-time", "5", "--scheduler", cluster.scheduler_address]
+        assert synthesis.main(argv) == 0
+    s = json.loads(next(tmp_path.glob("cells/*/summary.json")).read_text())
+    assert s["status"] in ("certified", "falsifier_clean", "unknown", "budget_exhausted", "stalled", "counterexamples")
+
+
+def test_stress_scenario_starts_from_a_multi_minimum_fit(tmp_path):
+    argv = ["--quick", "--stress", "--out", str(tmp_path), "--systems", "paper_eq12", "--vnets", "polarnet",
+            "quadratic_form", "--trainers", "cegis", "--verify-time", "5"]
+    assert synthesis.main(argv) == 0
+    cfg = json.loads(next(tmp_path.glob("cells/*polarnet*/config.json")).read_text())
+    assert cfg["loop"]["pretrain_target"] == "field:c_nine_minima"
+
+
+def test_fit_fields_quick(tmp_path):
+    assert fit_fields.main(["--quick", "--out", str(tmp_path), "--steps", "60", "--vnets", "polarnet", "mlp"]) == 0
+    table = (tmp_path / "fit_table.md").read_text()
+    assert "| c_nine_minima | polarnet |" in table
+    assert (tmp_path / "fig3.png").stat().st_size > 10_000
+    rows = (tmp_path / "fit_results.csv").read_text().splitlines()
+    polar = [r for r in rows if ",polarnet," in r]
+    assert all(r.split(",")[4] == "0" for r in polar)  # PolarNet never has a minimum away from 0
