@@ -368,7 +368,8 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
 
 
 def _finish(config, system, vnet, ctrl, history, status, wall, run_path, certificate, stall) -> RunResult:
-    summary = _summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall)
+    level = certificate["level"] if certificate and certificate.get("certified") else None
+    summary = _summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall, level)
     summary["certified"] = status == "certified"
     summary["certificate"] = certificate
     if certificate is not None:
@@ -451,7 +452,7 @@ def initial_states(system, per_axis: int = 6, fraction: float = 0.8) -> torch.Te
     return box.sample(per_axis * per_axis, torch.Generator().manual_seed(0))
 
 
-def _summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall) -> dict:
+def _summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall, certified_level=None) -> dict:
     net64 = vnet
     eqs = analysis.closed_loop_equilibria(system, ctrl, exclude_radius=1e-3, starts_per_axis=15)
     crit = analysis.critical_points(net64, system.domain, exclude_radius=config.loop.exclude_radius / 2,
@@ -479,7 +480,8 @@ def _summarise(config, system, vnet, ctrl, history, status, wall, run_path, stal
     if config.figures:
         from .plots import fig4
         summary["figures"] = [str(p.name) for p in fig4(system, vnet, ctrl, traj, crit, eqs, run_path,
-                                                      exclude_radius=config.loop.exclude_radius)]
+                                                      exclude_radius=config.loop.exclude_radius,
+                                                      certified_level=certified_level)]
     return summary
 
 

@@ -10,7 +10,7 @@ __all__ = ["fig4"]
 
 
 def fig4(system, vnet, ctrl, traj, critical, equilibria, out_dir, exclude_radius: float = 0.1,
-         name: str = "fig4.png", title: str | None = None) -> list[Path]:
+         name: str = "fig4.png", title: str | None = None, certified_level: float | None = None) -> list[Path]:
     """Write the Fig. 4 panels for a run; returns the written paths.
 
     (1) contours of V with its critical points (x) and spurious equilibria (o) marked;
@@ -53,7 +53,11 @@ def fig4(system, vnet, ctrl, traj, critical, equilibria, out_dir, exclude_radius
         for p in equilibria:
             ax[0].plot(*p.x, "o", mfc="none", mec="orange", ms=10, mew=2)
         ax[0].plot(0, 0, "*", color="white", ms=10)
-        ax[0].set_title("(1) V(x): x critical points, o spurious equilibria")
+        if certified_level is not None:
+            ax[0].contour(X, Y, V, levels=[certified_level], colors="white", linewidths=2)
+            ax[1].contour(X, Y, V, levels=[certified_level], colors="green", linewidths=1.5, linestyles="--")
+        ax[0].set_title("(1) V(x): x critical points, o spurious equilibria"
+                        + (", white: certified {V <= c}" if certified_level is not None else ""))
         ax[1].streamplot(X, Y, F[:, 0].reshape(g, g), F[:, 1].reshape(g, g), color="0.6", density=1.1, linewidth=0.6)
         s = states.double().numpy()
         for i in range(s.shape[1]):

@@ -201,6 +201,18 @@ def test_cli_bad_input_via_subprocess_has_no_traceback(tmp_path):
     assert p.returncode == 2 and "Traceback" not in p.stderr and "unknown system 'nope'" in p.stderr
 
 
+def test_divergence_after_good_iterations_keeps_their_checkpoint(tmp_path):
+    from nlc.loop import TrainingDiverged
+    part = synthesise(tiny(tmp_path), progress=False, stop_after=2)
+    state = torch.load(part.run_dir / "checkpoint.pt", weights_only=False)
+    state["data"][:] = float("nan")  # poison the data: the next training step is NaN
+    torch.save(state, part.run_dir / "checkpoint.pt")
+    with pytest.raises(TrainingDiverged, match=r"last good checkpoint \(iteration 1\)"):
+        synthesise(resume=part.run_dir, progress=False)
+    state = torch.load(part.run_dir / "checkpoint.pt", weights_only=False)
+    assert state["iteration"] == 2 and all(torch.isfinite(p).all() for p in state["vnet"].values())
+
+
 def test_diverged_training_keeps_last_checkpoint(tmp_path):
     cfg = tiny(tmp_path)
     cfg = cfg.replace(loop=cfg.loop.__class__(**{**cfg.loop.__dict__, "lr_v": 1e12, "lr_u": 1e12, "grad_clip": 1e30}))
