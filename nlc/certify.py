@@ -141,11 +141,13 @@ def _boundary_lower_bound(problem: Problem, splits: int = 64) -> float:
 
 
 def certify(system, vnet, ctrl, time_limit: float = 120.0, max_boxes: int = 2_000_000,
-            level_steps: int = 6) -> Certificate:
+            level_steps: int = 6, annulus_verifier=None) -> Certificate:
     """Certify asymptotic stability of the origin with region of attraction ``{V <= c2}``.
 
     The certified level ``c2`` is searched downwards from a sound lower bound of ``V`` on the
     domain boundary (``level_steps`` halvings) until ``V' < 0`` is proved on the annulus.
+    ``annulus_verifier``: the sound method for that step (default: interval branch and bound;
+    ``falsifiers.make("dreal")`` asks dReal instead). The other steps always use intervals.
     """
     t0 = time.perf_counter()
     v64, c64 = copy.deepcopy(vnet).cpu().double(), copy.deepcopy(ctrl).cpu().double()
@@ -185,16 +187,19 @@ def certify(system, vnet, ctrl, time_limit: float = 120.0, max_boxes: int = 2_00
         return Certificate(False, "unknown", "V's lower bound on the domain boundary is below the inner level",
                            loc, inner_level=c1, boxes=boxes, wall_time_s=time.perf_counter() - t0)
     level = c_boundary * _SAFETY
-    verifier = IntervalVerifier(max_boxes=max_boxes, time_limit=time_limit)
+    verifier = annulus_verifier or IntervalVerifier(max_boxes=max_boxes, time_limit=time_limit)
+    if not getattr(verifier, "sound", False):
+        raise ValueError(f"certify needs a sound verifier for the annulus, got {type(verifier).__name__}")
     last = None
     for _ in range(level_steps):
         remaining = time_limit - (time.perf_counter() - t0)
         if remaining <= 0 or level <= c1:
             break
-        verifier.time_limit = remaining
+        if hasattr(verifier, "time_limit"):
+            verifier.time_limit = remaining
         prob = Problem(system, v64, c64, Region(system.domain, r_in, level=level), Condition())
         res = verifier(prob)
-        boxes += res.stats["boxes"]
+        boxes += res.stats.get("boxes", 0)
         last = res
         if res.status == Status.VERIFIED:
             gen = torch.Generator().manual_seed(0)

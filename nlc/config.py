@@ -106,8 +106,8 @@ class RunConfig:
         self.loss.validate()
         self.loop.validate()
         _integer("seed", self.seed, minimum=0)
-        if self.verifier not in ("interval", "none"):
-            raise ConfigError(f"verifier must be 'interval' or 'none', got {self.verifier!r}")
+        if self.verifier not in ("interval", "dreal", "none"):
+            raise ConfigError(f"verifier must be 'interval', 'dreal' or 'none', got {self.verifier!r}")
         _number("verify_time_limit", self.verify_time_limit, minimum=0.0, strict=True)
         if self.dtype not in ("float32", "float64"):
             raise ConfigError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")

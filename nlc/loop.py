@@ -241,6 +241,10 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
     missing = falsifier.unavailable_reason()
     if missing:
         raise RuntimeError(f"falsifier {config.falsifier.name!r} is unavailable: {missing}")
+    if config.verifier == "dreal":
+        missing = falsifiers.make("dreal").unavailable_reason()
+        if missing:
+            raise RuntimeError(f"verifier 'dreal' is unavailable: {missing}")
     region = falsifiers.Region(system.domain, config.loop.exclude_radius)
     canonical = config.loss.kind == "canonical" or (config.loss.kind == "auto" and not vnet.positive_definite)
     condition = falsifiers.Condition(config.loss.margin, config.loss.margin_rate, check_positivity=canonical)
@@ -337,8 +341,8 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
             it += 1
             if not len(pts):
                 status = "falsifier_clean"
-                if config.verifier == "interval":
-                    cert = certify(system, vnet, ctrl, time_limit=config.verify_time_limit)
+                if config.verifier != "none":
+                    cert = _certify(config, system, vnet, ctrl)
                     history[-1]["verifier_status"] = cert.status
                     history[-1]["verifier_boxes"] = cert.boxes
                     history[-1]["verifier_time_s"] = cert.wall_time_s
@@ -382,6 +386,13 @@ def _finish(config, system, vnet, ctrl, history, status, wall, run_path, certifi
     return RunResult(run_path, summary, history, system, vnet, ctrl)
 
 
+def _certify(config, system, vnet, ctrl):
+    annulus = None
+    if config.verifier == "dreal":
+        annulus = falsifiers.make("dreal", timeout=config.verify_time_limit)
+    return certify(system, vnet, ctrl, time_limit=config.verify_time_limit, annulus_verifier=annulus)
+
+
 def _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, run_path, progress) -> RunResult:
     """A recipe of ``nlc.trainers``, then the same final falsifier check and verifier as cegis."""
     from .trainers import TRAINERS
@@ -398,8 +409,8 @@ def _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, r
     certificate, status = None, None
     if n_cex == 0:
         status = "falsifier_clean"
-        if config.verifier == "interval":
-            cert = certify(system, vnet, ctrl, time_limit=config.verify_time_limit)
+        if config.verifier != "none":
+            cert = _certify(config, system, vnet, ctrl)
             certificate = cert.as_dict()
             status = "certified" if cert.certified else ("counterexamples" if cert.status == "counterexamples" else "unknown")
     gmax = max(h["grad_norm"] for h in history) or 1.0

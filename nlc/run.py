@@ -29,7 +29,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", help="registered controller")
     p.add_argument("--falsifier", help="registered falsifier")
     p.add_argument("--trainer", help="training recipe: cegis (default), wei2023, wei2025")
-    p.add_argument("--verifier", choices=["interval", "none"], help="verifier run when the falsifier is clean (interval)")
+    p.add_argument("--verifier", choices=["interval", "dreal", "none"],
+                   help="verifier run when the falsifier is clean (interval; dreal needs dReal)")
     p.add_argument("--seed", type=int)
     p.add_argument("--iterations", type=int, help="loop iterations (budget)")
     p.add_argument("--steps", type=int, dest="steps_per_iteration", help="training steps per iteration")

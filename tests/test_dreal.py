@@ -68,6 +68,28 @@ def test_cli_dreal_without_solver_exits_3(tmp_path, capsys):
     assert rc == 3 and "ibex 2.7.4" in err and "Traceback" not in err
 
 
+def test_cli_verifier_dreal_without_solver_exits_3(tmp_path, capsys):
+    try:
+        import_dreal()
+        pytest.skip("dReal imports here")
+    except ImportError:
+        pass
+    from nlc.run import main
+    rc = main(["--verifier", "dreal", "--iterations", "1", "--out", str(tmp_path), "--quiet", "--no-figures"])
+    err = capsys.readouterr().err
+    assert rc == 3 and "verifier 'dreal' is unavailable" in err and "ibex 2.7.4" in err
+    assert not any(tmp_path.iterdir())  # refused before anything was written
+
+
+def test_certify_rejects_an_unsound_annulus_method():
+    from nlc.certify import certify
+    sys_ = systems.make("paper_eq12")
+    u = controllers.make("linear", sys_).double()
+    v = vnets.make("quadratic", 2).double()
+    with pytest.raises(ValueError, match="needs a sound verifier"):
+        certify(sys_, v, u, annulus_verifier=falsifiers.make("pgd"))
+
+
 def test_dreal_solver_where_available():
     try:
         import_dreal()
