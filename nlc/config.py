@@ -160,8 +160,8 @@ def _build(cls, data: Any, prefix: str):
     for key, value in data.items():
         if key not in known:
             close = difflib.get_close_matches(key, list(known), n=1, cutoff=0.5)
-            hint = f" Did you mean {prefix}{close[0]!r}?" if close else ""
-            raise ConfigError(f"unknown config key {prefix}{key!r}.{hint} Valid keys: {', '.join(known)}")
+            hint = f" Did you mean '{prefix}{close[0]}'?" if close else ""
+            raise ConfigError(f"unknown config key '{prefix}{key}'.{hint} Valid keys: {', '.join(known)}")
         ftype = known[key].type
         sub = {"ComponentConfig": ComponentConfig, "LossConfig": LossConfig, "LoopConfig": LoopConfig}.get(
             ftype if isinstance(ftype, str) else getattr(ftype, "__name__", ""))

@@ -231,7 +231,11 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
                           "use --device cpu or install a CUDA build of torch")
     from .trainers import TRAINERS, names as trainer_names
     if config.trainer.name != "cegis":
-        TRAINERS.get(config.trainer.name)  # unknown names: "did you mean"
+        if config.trainer.name not in TRAINERS.names():
+            import difflib
+            close = difflib.get_close_matches(config.trainer.name, trainer_names(), n=1)
+            raise ConfigError(f"unknown trainer {config.trainer.name!r}." + (f" Did you mean {close[0]!r}?" if close else "")
+                              + f" Available: {', '.join(trainer_names())}.")
         if resume is not None:
             raise ConfigError("--resume continues cegis runs only; re-run the recipe instead")
     elif config.trainer.params:

@@ -69,7 +69,7 @@ class Registry(Generic[T]):
         accepts_any = any(p.kind == p.VAR_KEYWORD for p in sig.parameters.values())
         if not accepts_any:
             allowed = [k for k, p in sig.parameters.items()
-                       if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)]
+                       if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)][len(args):]  # positional ones are given
             for key in params:
                 if key not in allowed:
                     close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.5)

@@ -176,13 +176,14 @@ def test_cli_list(capsys):
     (["--falsifier", "pgdd"], "Did you mean 'pgd'"),
     (["--iterations", "0"], "loop.iterations must be >= 1, got 0"),
     (["--set", "loop.exclude_radius=-0.1"], "loop.exclude_radius must be >= 0.0, got -0.1"),
-    (["--set", "loop.lr_vv=0.1"], "unknown config key loop.'lr_vv'. Did you mean loop.'lr_v'"),
+    (["--set", "loop.lr_vv=0.1"], "unknown config key 'loop.lr_vv'. Did you mean 'loop.lr_v'"),
     (["--set", "vnet.params.widht=3"], "has no parameter 'widht'. Did you mean 'width'"),
     (["--set", "seed=\"a\""], "seed must be of type int"),
     (["--device", "tpu"], "device must be 'cpu' or 'cuda"),
     (["--config", "/nonexistent.json"], "no such file"),
     (["--resume", "/nonexistent"], "expected a run directory with config.json and checkpoint.pt"),
     (["--iterations", "x"], "invalid int value"),
+    (["--trainer", "wei2024"], "unknown trainer 'wei2024'. Did you mean 'wei2025'.*cegis"),
 ])
 def test_cli_bad_input_exits_2_with_one_clear_message(argv, match, tmp_path, capsys):
     rc = main(argv + ["--out", str(tmp_path), "--quiet"]) if "--config" not in argv else main(argv)
