@@ -99,11 +99,6 @@ class DualOps:
         self.b = base
         self.name = f"dual-{base.name}"
 
-    def _map(self, fn, x):
-        if isinstance(x.v, np.ndarray):
-            return [fn(v, d) for v, d in zip(x.v, x.d)]
-        return None
-
     def _unary(self, x, f, df):
         if isinstance(x.v, np.ndarray):
             pairs = [(f(v), df(v) * d) for v, d in zip(x.v, x.d)]
@@ -111,9 +106,7 @@ class DualOps:
         return Dual(f(x.v), df(x.v) * x.d)
 
     def tanh(self, x):
-        def f(v):
-            return self.b.tanh(v)
-        return self._unary(x, f, lambda v: 1 - self.b.tanh(v) * self.b.tanh(v))
+        return self._unary(x, self.b.tanh, lambda v: 1 - self.b.tanh(v) * self.b.tanh(v))
 
     def exp(self, x):
         return self._unary(x, self.b.exp, self.b.exp)

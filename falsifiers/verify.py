@@ -272,9 +272,7 @@ class IntervalVerifier(Falsifier):
         pts = pts[problem.region.contains(pts)]
         if not len(pts):
             return pts, pts[:, 0]
-        upper, value = bound_violation(problem, pts, pts, mean_value=False)
-        # the lower bound at a point: evaluate -violation's upper bound via the same enclosure
-        lower = _point_lower(problem, pts)
+        lower, value = _point_lower(problem, pts)
         if problem.condition.check_positivity:
             lower = torch.maximum(lower, -value.hi)
         if problem.region.level is not None:
@@ -283,7 +281,8 @@ class IntervalVerifier(Falsifier):
         return pts[keep], lower[keep]
 
 
-def _point_lower(problem: Problem, pts: torch.Tensor) -> torch.Tensor:
+def _point_lower(problem: Problem, pts: torch.Tensor):
+    """A proved lower bound of the violation at each point, and the enclosure of V there."""
     box = Interval(pts, pts)
     V = problem.vnet.symbolic(Jet.variables(box, order=1), _JET)
     F = _closed_loop(problem, box)
@@ -295,4 +294,4 @@ def _point_lower(problem: Problem, pts: torch.Tensor) -> torch.Tensor:
     lower = vdot.lo + c.margin
     if c.margin_rate:
         lower = lower + c.margin_rate * INTERVAL.sum(INTERVAL.square(box)).lo
-    return torch.nextafter(lower, torch.full_like(lower, -math.inf))
+    return torch.nextafter(lower, torch.full_like(lower, -math.inf)), V.v
