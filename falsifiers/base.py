@@ -169,7 +169,7 @@ class Falsifier:
         return result
 
     def _run(self, problem: Problem, warm_starts):
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} must implement _run(problem, warm_starts) -> Result")
 
 
 def dedupe(points: torch.Tensor, values: torch.Tensor, tol: float, max_points: int | None = None):

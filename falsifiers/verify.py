@@ -43,6 +43,14 @@ def _closed_loop(problem: Problem, x):
     return problem.system.f_vector(x, u, ops)
 
 
+def _sum(terms):
+    """``terms[0] + terms[1] + ...`` for intervals or jets (no zero element needed)."""
+    total = terms[0]
+    for t in terms[1:]:
+        total = total + t
+    return total
+
+
 def bound_value(problem: Problem, lo: torch.Tensor, hi: torch.Tensor) -> Interval:
     """An enclosure of ``V`` on the boxes ``[lo, hi]``, shape ``(B,)``: the natural enclosure
     intersected with the centred form ``V(c) + [grad V](X) . (X - c)`` (V is Lipschitz)."""
@@ -50,11 +58,8 @@ def bound_value(problem: Problem, lo: torch.Tensor, hi: torch.Tensor) -> Interva
     J = problem.vnet.symbolic(X, _JET)
     c = 0.5 * (lo + hi)
     Vc = problem.vnet.symbolic(Interval(c, c), INTERVAL)
-    spread = None
-    for j in range(lo.shape[-1]):
-        d = J.g[..., j] * Interval(lo[..., j] - c[..., j], hi[..., j] - c[..., j])
-        spread = d if spread is None else spread + d
-    centred = Vc + spread
+    centred = Vc + _sum([J.g[..., j] * Interval(lo[..., j] - c[..., j], hi[..., j] - c[..., j])
+                         for j in range(lo.shape[-1])])
     lo_b = torch.maximum(J.v.lo, torch.nan_to_num(centred.lo, nan=-math.inf))
     hi_b = torch.minimum(J.v.hi, torch.nan_to_num(centred.hi, nan=math.inf))
     return Interval(lo_b, hi_b)
@@ -76,34 +81,21 @@ def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, mean_v
     if mean_value:
         V = problem.vnet.symbolic(Jet.variables(box, order=2), _JET)
         F = _closed_loop(problem, Jet.variables(box, order=1))
-        vdot = None
-        for i in range(n):
-            term = Jet(V.g[..., i], V.h[..., i, :]) * F[..., i]
-            vdot = term if vdot is None else vdot + term
+        vdot = _sum([Jet(V.g[..., i], V.h[..., i, :]) * F[..., i] for i in range(n)])  # a jet: V' and grad V'
         natural = vdot.v.hi
         c = 0.5 * (lo + hi)
         cbox = Interval(c, c)
         Vc = problem.vnet.symbolic(Jet.variables(cbox, order=1), _JET)
         Fc = _closed_loop(problem, cbox)
-        vdot_c = None
-        for i in range(n):
-            term = Vc.g[..., i] * Fc[..., i]
-            vdot_c = term if vdot_c is None else vdot_c + term
-        spread = None
-        for j in range(n):
-            d = vdot.g[..., j] * Interval(lo[..., j] - c[..., j], hi[..., j] - c[..., j])
-            spread = d if spread is None else spread + d
+        vdot_c = _sum([Vc.g[..., i] * Fc[..., i] for i in range(n)])
+        spread = _sum([vdot.g[..., j] * Interval(lo[..., j] - c[..., j], hi[..., j] - c[..., j]) for j in range(n)])
         centred = torch.nan_to_num((vdot_c + spread).hi, nan=math.inf)  # inf * 0 from unbounded Hessians
         upper = torch.minimum(natural, centred)
         value = V.v
     else:
         V = problem.vnet.symbolic(Jet.variables(box, order=1), _JET)
         F = _closed_loop(problem, box)
-        vdot = None
-        for i in range(n):
-            term = V.g[..., i] * F[..., i]
-            vdot = term if vdot is None else vdot + term
-        upper = vdot.hi
+        upper = _sum([V.g[..., i] * F[..., i] for i in range(n)]).hi
         value = V.v
     extra = cond.margin + cond.margin_rate * INTERVAL.sum(INTERVAL.square(box)).hi if cond.margin_rate else cond.margin
     upper = torch.nan_to_num(upper + extra, nan=math.inf)
@@ -286,10 +278,7 @@ def _point_lower(problem: Problem, pts: torch.Tensor):
     box = Interval(pts, pts)
     V = problem.vnet.symbolic(Jet.variables(box, order=1), _JET)
     F = _closed_loop(problem, box)
-    vdot = None
-    for i in range(pts.shape[-1]):
-        term = V.g[..., i] * F[..., i]
-        vdot = term if vdot is None else vdot + term
+    vdot = _sum([V.g[..., i] * F[..., i] for i in range(pts.shape[-1])])
     c = problem.condition
     lower = vdot.lo + c.margin
     if c.margin_rate:

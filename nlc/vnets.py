@@ -64,10 +64,11 @@ class VNet(nn.Module):
         return self._forward(x)
 
     def _forward(self, x):
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} must implement _forward(x) -> V of shape (*,)")
 
     def symbolic(self, x, ops):
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} has no symbolic form: the interval verifier and dReal "
+                                  "need symbolic(x, ops) written against systems.expr")
 
     def grad(self, x: torch.Tensor, create_graph: bool = False) -> torch.Tensor:
         """``dV/dx``, ``(*, n) -> (*, n)``."""
