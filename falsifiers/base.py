@@ -133,7 +133,8 @@ class Problem:
 
 @dataclass
 class Result:
-    """What a falsifier found. ``points``: ``(k, n)``; ``violations``: ``(k,)`` (each >= 0)."""
+    """What a falsifier found. ``points``: ``(k, n)``; ``violations``: ``(k,)``, each >= 0 except for
+    dReal, whose points are samples of a delta-sat box (the box is the evidence, not each point)."""
 
     status: Status
     points: torch.Tensor

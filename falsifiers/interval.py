@@ -40,7 +40,7 @@ def _widen(lo, hi, ulps: int):
     return lo - pad_lo, hi + pad_hi
 
 
-def _t(x, like=None):
+def _t(x):
     if isinstance(x, torch.Tensor):
         return x.to(torch.float64)
     return torch.as_tensor(x, dtype=torch.float64)

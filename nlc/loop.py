@@ -177,7 +177,7 @@ def _new_run_dir(config: RunConfig) -> Path:
 
 class _Progress:
     def __init__(self, total: int, enabled: bool):
-        self.total, self.enabled, self.t0 = total, enabled and sys.stderr.isatty() or enabled == "force", time.time()
+        self.total, self.enabled, self.t0 = total, bool(enabled) and sys.stderr.isatty(), time.time()
 
     def update(self, i: int, text: str):
         if not self.enabled:
@@ -468,9 +468,8 @@ def initial_states(system, per_axis: int = 6, fraction: float = 0.8) -> torch.Te
 
 
 def _summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall, certified_level=None) -> dict:
-    net64 = vnet
     eqs = analysis.closed_loop_equilibria(system, ctrl, exclude_radius=1e-3, starts_per_axis=15)
-    crit = analysis.critical_points(net64, system.domain, exclude_radius=config.loop.exclude_radius / 2,
+    crit = analysis.critical_points(vnet, system.domain, exclude_radius=config.loop.exclude_radius / 2,
                                     starts_per_axis=15) if system.n_states <= 2 else []
     x0 = initial_states(system).to(next(ctrl.parameters()).dtype)
     traj = analysis.simulate(system, ctrl, x0, t_final=SIM_TIME, dt=0.01)
