@@ -122,6 +122,35 @@ class Problem:
         in ``x`` (and in the parameters with ``create_graph``)."""
         fx = self.system.f(x, self.controller(x))
         v, vdot = self.vnet.value_and_lie(x, fx)
+        return self._condition(x, v, vdot)
+
+    def violation_and_grad(self, x: torch.Tensor):
+        """``(violation, d violation / dx)`` at ``x`` ``(N, n)``, both without a graph: the inner
+        step of the search falsifiers. Where the V network's Hessian is cheap
+        (``vnet.cheap_hessian``) it uses ``grad V' = H_V f + J_f^T grad V`` with ``H_V`` from
+        forward-mode jets, and reverse mode through the controller and dynamics only;
+        otherwise one reverse pass through the Lie derivative."""
+        with torch.enable_grad():
+            x = x.detach().requires_grad_(True)
+            if getattr(self.vnet, "cheap_hessian", False):
+                v0, g, H = self.vnet.value_grad_hessian(x)
+                fx = self.system.f(x, self.controller(x))
+                (jf_g,) = torch.autograd.grad(fx, x, grad_outputs=g)
+                fx = fx.detach()
+                dvdot = (H @ fx.unsqueeze(-1)).squeeze(-1) + jf_g
+                # values exact, x-gradients exact (not parameter gradients): the condition below
+                # is then differentiated by autograd through a few elementwise operations only
+                dx = x - x.detach()
+                v = v0 + (dx * g).sum(-1)
+                vdot = (g * fx).sum(-1) + (dx * dvdot).sum(-1)
+            else:
+                fx = self.system.f(x, self.controller(x))
+                v, vdot = self.vnet.value_and_lie(x, fx)
+            out = self._condition(x, v, vdot)
+            (grad,) = torch.autograd.grad(out.sum(), x)
+        return out.detach(), grad
+
+    def _condition(self, x, v, vdot):
         c = self.condition
         out = vdot + c.margin + c.margin_rate * (x * x).sum(-1)
         if c.check_positivity:
@@ -180,7 +209,14 @@ def dedupe(points: torch.Tensor, values: torch.Tensor, tol: float, max_points: i
     order = torch.argsort(values, descending=True)
     points, values = points[order], values[order]
     cells = torch.floor(points / tol).long()
-    _, inverse = torch.unique(cells, dim=0, return_inverse=True)
+    cells = cells - cells.min(0).values
+    span = cells.max(0).values + 1
+    if float(torch.prod(span.double())) < 2.0 ** 62:
+        # one integer key per cell (mixed radix): 1-D unique is much faster than unique(dim=0)
+        radix = torch.cumprod(torch.cat([span.new_ones(1), span[:-1]]), 0)
+        _, inverse = torch.unique((cells * radix).sum(-1), return_inverse=True)
+    else:
+        _, inverse = torch.unique(cells, dim=0, return_inverse=True)
     first = torch.full((int(inverse.max()) + 1,), len(points), dtype=torch.long)
     first.scatter_reduce_(0, inverse, torch.arange(len(points)), reduce="amin")
     keep = torch.sort(first).values

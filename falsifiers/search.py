@@ -45,16 +45,19 @@ class PGD(Falsifier):
         step_size, final_step_size: first and last step as a fraction of the box width.
         dedupe_tol: counterexamples closer than this (per coordinate cell) are merged.
         max_points: at most this many counterexamples are returned, worst first.
+        batch: starts evaluated per call (bounds the memory of one step).
     """
 
     def __init__(self, n_starts: int = 4096, steps: int = 50, step_size: float = 0.02,
-                 final_step_size: float = 1e-5, dedupe_tol: float = 1e-3, max_points: int = 512):
+                 final_step_size: float = 1e-5, dedupe_tol: float = 1e-3, max_points: int = 512,
+                 batch: int = 65536):
         self.n_starts = _positive("pgd n_starts", n_starts)
         self.steps = _positive("pgd steps", steps)
         self.step_size = _positive("pgd step_size", step_size, float)
         self.final_step_size = _positive("pgd final_step_size", final_step_size, float)
         self.dedupe_tol = _positive("pgd dedupe_tol", dedupe_tol, float)
         self.max_points = _positive("pgd max_points", max_points)
+        self.batch = _positive("pgd batch", batch)
 
     def _run(self, problem: Problem, warm_starts=None) -> Result:
         gen = torch.Generator().manual_seed(problem.seed)
@@ -70,16 +73,18 @@ class PGD(Falsifier):
         best_x = x.clone()
         best_v = torch.full((len(x),), -torch.inf, dtype=dtype, device=device)
         for k in range(self.steps + 1):
-            x = x.detach().requires_grad_(True)
-            v = problem.violation(x)
-            better = v.detach() > best_v
-            best_v = torch.where(better, v.detach(), best_v)
-            best_x = torch.where(better[:, None], x.detach(), best_x)
+            if k == self.steps:
+                with torch.no_grad():
+                    v = torch.cat([problem.violation(c) for c in x.split(self.batch)])
+            else:
+                v, g = map(torch.cat, zip(*[problem.violation_and_grad(c) for c in x.split(self.batch)]))
+            better = v > best_v
+            best_v = torch.where(better, v, best_v)
+            best_x = torch.where(better[:, None], x, best_x)
             if k == self.steps:
                 break
-            (g,) = torch.autograd.grad(v.sum(), x)
             step = self.step_size * ratio ** k * width
-            x = region.project(x.detach() + step * torch.sign(g))
+            x = region.project(x + step * torch.sign(g))
         stats = {"evaluations": len(x) * (self.steps + 1), "starts": len(x)}
         return _finish(problem, best_x, best_v, self.dedupe_tol, self.max_points, stats)
 
@@ -138,11 +143,10 @@ class ScipyLBFGS(Falsifier):
 
         def fun(z):
             calls[0] += 1
-            x = torch.tensor(z.reshape(shape), dtype=dtype, requires_grad=True)
-            v = problem.violation(x)
-            v = torch.where(torch.isfinite(v), v, torch.full_like(v, -1e6))
-            (g,) = torch.autograd.grad(v.sum(), x)
-            return -float(v.detach().sum()), -g.double().numpy().ravel()
+            v, g = problem.violation_and_grad(torch.tensor(z.reshape(shape), dtype=dtype))
+            finite = torch.isfinite(v)
+            v, g = torch.where(finite, v, -1e6), torch.where(finite[:, None], g, 0.0)
+            return -float(v.sum()), -g.double().numpy().ravel()
 
         bounds = [(lo, hi) for _ in range(shape[0]) for lo, hi in zip(region.domain.lower, region.domain.upper)]
         res = minimize(fun, x0.numpy().ravel(), jac=True, method="L-BFGS-B", bounds=bounds,

@@ -47,9 +47,16 @@ class MLP(nn.Module):
             if self.layers[-1].bias is not None:
                 nn.init.zeros_(self.layers[-1].bias)
 
+    @staticmethod
+    def _affine(layer, x):
+        # matmul then an in-place bias add: on CPU this is ~2x faster than F.linear's addmm for
+        # narrow layers (measured in benchmarks/README.md), and autograd does not need the sum
+        y = x @ layer.weight.T
+        return y if layer.bias is None else y.add_(layer.bias)
+
     def forward(self, x):
         for i, layer in enumerate(self.layers):
-            x = layer(x)
+            x = self._affine(layer, x)
             if i < len(self.layers) - 1:
                 x = torch.tanh(x)
         return x
@@ -57,12 +64,38 @@ class MLP(nn.Module):
     def jvp(self, x, dx):
         """Forward mode: ``(h(x), Dh(x) dx)``; ``dx`` has the shape of ``x``."""
         for i, layer in enumerate(self.layers):
-            x = layer(x)
+            x = self._affine(layer, x)
             dx = dx @ layer.weight.T
             if i < len(self.layers) - 1:
                 x = torch.tanh(x)
                 dx = torch.ops.aten.tanh_backward(dx, x)  # dx * (1 - x^2), one fused kernel
         return x, dx
+
+    def jet2(self, x):
+        """Second-order forward mode, no autograd graph: ``(h, Dh, D2h)`` with ``h`` of shape
+        ``(N, o)``, ``Dh[p] = dh/dx_p`` of shape ``(k, N, o)`` and ``D2h[p, q]`` of shape
+        ``(k, k, N, o)`` for an input ``x`` of shape ``(N, k)``. The derivative channels ride in
+        leading axes, so each layer is one matmul per channel block. It costs ``1 + k + k^2``
+        channels: for ``k = 1`` that is 3 against reverse-over-forward's 4 plus its graph."""
+        k = x.shape[-1]
+        with torch.no_grad():
+            d1 = torch.eye(k, dtype=x.dtype, device=x.device)[:, None, :].expand(k, x.shape[0], k)
+            d2 = None  # zero until the first nonlinearity
+            for i, layer in enumerate(self.layers):
+                x = self._affine(layer, x)
+                d1 = d1 @ layer.weight.T
+                d2 = None if d2 is None else d2 @ layer.weight.T
+                if i < len(self.layers) - 1:
+                    y = torch.tanh(x)
+                    s = torch.addcmul(torch.ones((), dtype=y.dtype, device=y.device), y, y, value=-1.0)  # tanh'
+                    y1 = d1 * s
+                    # tanh'' = -2 y tanh': D2 y = tanh' D2 z - 2 (y Dy_p) Dz_q
+                    u = (y * y1)[:, None]
+                    d2 = (u * d1[None, :]).mul_(-2.0) if d2 is None else (d2 * s).addcmul_(u, d1[None, :], value=-2.0)
+                    x, d1 = y, y1
+            if d2 is None:
+                d2 = torch.zeros(k, *d1.shape, dtype=x.dtype, device=x.device)
+        return x, d1, d2
 
     def symbolic(self, x, ops):
         for i, layer in enumerate(self.layers):

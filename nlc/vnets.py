@@ -54,6 +54,9 @@ class VNet(nn.Module):
 
     positive_definite: bool = False
     single_critical_point: bool = False
+    #: whether :meth:`value_grad_hessian` is cheaper than a reverse pass over the Lie derivative
+    #: (then PGD's inner step uses it, see ``falsifiers.Problem.violation_and_grad``)
+    cheap_hessian: bool = False
 
     def __init__(self, n_states: int):
         super().__init__()
@@ -79,6 +82,18 @@ class VNet(nn.Module):
         ``direction`` and the parameters (the Lie derivative ``V'`` when ``direction = f``)."""
         v, g = self.value_and_grad(x, create_graph=True)
         return v, (g * direction).sum(-1)
+
+    def value_grad_hessian(self, x: torch.Tensor):
+        """``(V, dV/dx, d2V/dx2)``, shapes ``(N,)``, ``(N, n)``, ``(N, n, n)``, without a graph.
+        This default takes ``n + 1`` reverse passes; a network with a cheaper forward-mode rule
+        overrides it."""
+        with torch.enable_grad():
+            x = x.detach().requires_grad_(True)
+            v = self(x)
+            (g,) = torch.autograd.grad(v.sum(), x, create_graph=True)
+            rows = [torch.autograd.grad(g[:, j].sum(), x, retain_graph=j < self.n_states - 1)[0]
+                    for j in range(self.n_states)]
+        return v.detach(), g.detach(), torch.stack(rows, dim=-2)
 
     def value_and_grad(self, x: torch.Tensor, create_graph: bool = False):
         """``(V, dV/dx)``, shapes ``(*,)`` and ``(*, n)``, from one forward and one reverse pass."""
@@ -127,6 +142,20 @@ class _Coupling(nn.Module):
         e = torch.exp(s)
         return self._join(a, e * b + t), self._join(da, e * (ds * b + db) + dt)
 
+    def jet2(self, y, y1, y2):
+        """Second-order jets in the original state ``x``: ``y`` ``(N, n)``, ``y1[j] = dy/dx_j``
+        ``(n, N, n)``, ``y2[j, l]`` ``(n, n, N, n)``; returns the output's jets."""
+        (a, b), (a1, b1), (a2, b2) = self._split(y), self._split(y1), self._split(y2)
+        s, s1, s2 = _compose(self.f_s.jet2(a), a1, a2)
+        t, t1, t2 = _compose(self.f_t.jet2(a), a1, a2)
+        e = torch.exp(s)
+        e1 = e * s1
+        e2 = e * (s2 + s1[:, None] * s1[None, :])
+        m = e * b + t
+        m1 = e1 * b + e * b1 + t1
+        m2 = e2 * b + e1[:, None] * b1[None, :] + b1[:, None] * e1[None, :] + e * b2 + t2
+        return self._join(a, m), self._join(a1, m1), self._join(a2, m2)
+
     def inverse(self, z):
         a, b = self._split(z)
         return self._join(a, (b - self.f_t(a)) * torch.exp(-self.f_s(a)))
@@ -134,6 +163,16 @@ class _Coupling(nn.Module):
     def symbolic(self, y, ops):
         a, b = self._split(y, ops)
         return self._join(a, ops.exp(self.f_s.symbolic(a, ops)) * b + self.f_t.symbolic(a, ops), ops)
+
+
+def _compose(outer, x1, x2):
+    """Chain rule for second-order jets. ``outer = (f, Df, D2f)`` is ``f(a)`` with derivatives in
+    ``a`` (``(k, N, m)``, ``(k, k, N, m)``, from :meth:`MLP.jet2`); ``x1`` ``(n, N, k)`` and
+    ``x2`` ``(n, n, N, k)`` are ``a``'s derivatives in ``x``. Returns ``f``'s jets in ``x``."""
+    f, df, d2f = outer
+    d1 = torch.einsum("pNm,jNp->jNm", df, x1)
+    d2 = torch.einsum("pqNm,jNp,lNq->jlNm", d2f, x1, x1) + torch.einsum("pNm,jlNp->jlNm", df, x2)
+    return f, d1, d2
 
 
 class MonotoneMap(nn.Module):
@@ -202,6 +241,9 @@ class PolarNet(VNet):
         super().__init__(n_states)
         positive_int("polarnet layers", layers), positive_int("polarnet width", width)
         positive_int("polarnet depth", depth)
+        # for n = 2 every coupling keeps one coordinate, so each f_s/f_t jet is 3 channels
+        # (MLP.jet2) against 4 for reverse-over-forward plus autograd's graph
+        self.cheap_hessian = n_states == 2
         if n_states == 1:
             self.flow = nn.ModuleList([MonotoneMap(width)])
         else:
@@ -236,6 +278,23 @@ class PolarNet(VNet):
         for layer in self.flow:
             z, dz = layer.jvp(z, dz)
         return (z * z).sum(-1), 2 * (z * dz).sum(-1)
+
+    def value_grad_hessian(self, x):
+        """Forward-mode second-order jets through the flow (no autograd graph): with
+        ``z = Psi(x)``, ``dV = 2 J^T z`` and ``d2V = 2 (J^T J + sum_i z_i d2z_i)``."""
+        if self.n_states == 1:
+            return super().value_grad_hessian(x)
+        check_dim(x, self.n_states, "PolarNet")
+        n, N = self.n_states, x.shape[0]
+        with torch.no_grad():
+            z = x
+            z1 = torch.eye(n, dtype=x.dtype, device=x.device)[:, None, :].expand(n, N, n)
+            z2 = torch.zeros(n, n, N, n, dtype=x.dtype, device=x.device)
+            for layer in self.flow:
+                z, z1, z2 = layer.jet2(z, z1, z2)
+            g = 2.0 * (z * z1).sum(-1)
+            H = 2.0 * ((z1[:, None] * z1[None, :]).sum(-1) + (z * z2).sum(-1))
+        return (z * z).sum(-1), g.T, H.permute(2, 0, 1)
 
     def symbolic(self, x, ops):
         for layer in self.flow:

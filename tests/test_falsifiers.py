@@ -72,6 +72,43 @@ def _stable_problem():
     return Problem(sys, v, u, Region(systems.Box((-0.05, -0.05), (0.05, 0.05)), 0.01), Condition())
 
 
+@pytest.mark.parametrize("vnet", vnets.names())
+@pytest.mark.parametrize("condition", [Condition(margin=0.01), Condition(margin_rate=0.1, check_positivity=True)])
+@pytest.mark.parametrize("level", [None, 0.5])
+def test_violation_and_grad_matches_autograd(vnet, condition, level):
+    # the falsifiers' inner step (forward-mode jets where the V network has them) against a
+    # plain reverse pass through Problem.violation
+    torch.manual_seed(0)
+    sys = systems.make("paper_eq12")
+    v = vnets.make(vnet, 2).double()
+    for p in v.parameters():
+        p.data += 0.2 * torch.randn_like(p)
+    u = controllers.make("mlp", sys).double()
+    prob = Problem(sys, v, u, Region(sys.domain, 0.1, level=level), condition)
+    x = prob.region.sample(300, torch.Generator().manual_seed(1)).requires_grad_(True)
+    ref = prob.violation(x)
+    (ref_g,) = torch.autograd.grad(ref.sum(), x)
+    val, g = prob.violation_and_grad(x.detach())
+    torch.testing.assert_close(val, ref.detach())
+    torch.testing.assert_close(g, ref_g)
+
+
+def test_dedupe_keeps_the_worst_point_per_cell():
+    from falsifiers.base import dedupe
+    torch.manual_seed(0)
+    x = torch.randint(-30, 30, (3000, 2)).double() * 0.01 + 0.004  # many points share a cell
+    val = torch.randn(3000, dtype=torch.float64)
+    pts, vals = dedupe(x, val, 0.01, max_points=50)
+    order = torch.argsort(val, descending=True).tolist()
+    seen, ref = set(), []
+    for i in order:  # brute force: first (worst) point of each cell, worst first
+        cell = tuple(math.floor(c / 0.01) for c in x[i].tolist())
+        if cell not in seen:
+            seen.add(cell)
+            ref.append(i)
+    assert torch.equal(pts, x[ref[:50]]) and torch.equal(vals, val[ref[:50]])
+
+
 def test_test_system_is_valid():
     systems.check_system(Spiral())
 

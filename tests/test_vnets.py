@@ -44,6 +44,37 @@ def test_gradient_matches_finite_differences(name):
 
 
 @pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("n", [2, 3])
+def test_value_grad_hessian_matches_autograd_per_point(name, n):
+    # reference: torch.autograd.functional.hessian one point at a time (PolarNet overrides the
+    # batched default with forward-mode jets; this checks both against the same reference)
+    v = build(name, n)
+    for p in v.parameters():  # away from the initialisation, where some terms vanish
+        p.data += 0.3 * torch.randn_like(p)
+    x = torch.randn(6, n, dtype=torch.float64)
+    val, g, H = v.value_grad_hessian(x)
+    assert val.shape == (6,) and g.shape == (6, n) and H.shape == (6, n, n)
+    for i in range(6):
+        torch.testing.assert_close(val[i], v(x[i]))
+        torch.testing.assert_close(g[i], torch.autograd.functional.jacobian(v, x[i]))
+        torch.testing.assert_close(H[i], torch.autograd.functional.hessian(v, x[i]))
+
+
+@pytest.mark.parametrize("k", [1, 2])
+def test_mlp_jet2_matches_autograd(k):
+    from nlc.nets import MLP
+    torch.manual_seed(0)
+    m = MLP([k, 7, 5, 3]).double()
+    x = torch.randn(4, k, dtype=torch.float64)
+    h, d1, d2 = m.jet2(x)
+    for i in range(4):
+        torch.testing.assert_close(h[i], m(x[i]))
+        torch.testing.assert_close(d1[:, i].T, torch.autograd.functional.jacobian(m, x[i]))
+        for o in range(3):
+            torch.testing.assert_close(d2[:, :, i, o], torch.autograd.functional.hessian(lambda z: m(z)[o], x[i]))
+
+
+@pytest.mark.parametrize("name", NAMES)
 def test_gradients_reach_every_parameter(name):
     v = build(name, 2)
     x = torch.randn(64, 2, dtype=torch.float64)
