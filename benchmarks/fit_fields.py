@@ -48,6 +48,8 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int)
     p.add_argument("--vnets", nargs="+", default=VNETS)
     a = p.parse_args(argv)
+    from nlc.allocator import retain_freed_memory
+    retain_freed_memory()
     steps = a.steps or (200 if a.quick else 10_000)
     batch = a.batch or (4096 if a.quick else 65_536)
     seeds = a.seeds or (1 if a.quick else 3)

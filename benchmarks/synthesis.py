@@ -62,7 +62,10 @@ def run_cell(cfg: dict, run_dir: str) -> dict:
     """One cell in its own process: returns the row of results.csv."""
     import torch
     torch.set_num_threads(1)
+    from nlc.allocator import retain_freed_memory
     from nlc.loop import TrainingDiverged, synthesise
+
+    retain_freed_memory()
 
     t0 = time.perf_counter()
     row = {"system": cfg["system"], "vnet": cfg["vnet"], "trainer": cfg["trainer"]["name"], "seed": cfg["seed"]}

@@ -148,7 +148,10 @@ def main(argv=None) -> int:
         return EXIT_OK
     from systems.registry import ParameterError
     from systems import SystemCheckError  # noqa: F401  (a ValueError: exit 2 below)
+    from .allocator import retain_freed_memory
     from .loop import Interrupted, TrainingDiverged, synthesise
+
+    retain_freed_memory()
     try:
         if args.resume:
             res = synthesise(resume=args.resume, progress=not args.quiet)
