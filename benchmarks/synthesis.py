@@ -193,10 +193,11 @@ def main(argv=None) -> int:
     (out / "cells").mkdir(parents=True, exist_ok=True)
     command = "python -m benchmarks.synthesis " + " ".join(argv if argv is not None else sys.argv[1:])
     todo = []
-    for s in systems_:
-        for t in trainers_:
-            for v in vnets_:
-                for seed in seeds:
+    # seeds outermost: a grid stopped early has every row at a similar number of seeds
+    for seed in seeds:
+        for s in systems_:
+            for t in trainers_:
+                for v in vnets_:
                     d = out / "cells" / cell_id(s, v, t, seed)
                     if (d / "summary.json").is_file():
                         continue
