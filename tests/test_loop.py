@@ -235,3 +235,13 @@ def test_card_command_with_defaults_is_certified_and_verify_agrees(tmp_path, cap
     from nlc.verify import main as verify_main
     assert verify_main([str(d)]) == 0
     assert json.loads((d / "verify.json").read_text())["level"] == pytest.approx(s["certified_level"])
+
+
+def test_retain_freed_memory(monkeypatch):
+    import platform
+
+    from nlc.allocator import retain_freed_memory
+    if platform.libc_ver()[0] == "glibc":
+        assert retain_freed_memory() is True  # both mallopt calls accepted
+    monkeypatch.setattr(platform, "libc_ver", lambda: ("musl", "1.2"))
+    assert retain_freed_memory() is False  # elsewhere it does nothing and says so
