@@ -355,8 +355,9 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
                         status = "certified"
                     elif cert.counterexamples is not None and len(cert.counterexamples) and it < config.loop.iterations:
                         new = cert.counterexamples.to(dtype)
-                        data = torch.cat([data, region.project(new)])[-config.loop.max_data:]
-                        warm, status = new, None  # the verifier's counterexamples go back into the data
+                        history[-1]["verifier_counterexamples"] = len(new)
+                        data = add_verifier_counterexamples(data, new, region, config.loop.max_data)
+                        warm, status = new, None
                     else:
                         status = cert.status if cert.status == "counterexamples" else "unknown"
             t_used = time.perf_counter() - t_start
@@ -388,6 +389,14 @@ def _finish(config, system, vnet, ctrl, history, status, wall, run_path, certifi
     torch.save(vnet.state_dict(), run_path / "vnet.pt")
     torch.save(ctrl.state_dict(), run_path / "controller.pt")
     return RunResult(run_path, summary, history, system, vnet, ctrl)
+
+
+def add_verifier_counterexamples(data: torch.Tensor, points: torch.Tensor, region, max_data: int) -> torch.Tensor:
+    """The verifier's counterexamples go back into the training data where they are: onto the
+    box, but not pushed out of the falsifier's excluded ball. The verifier checks down to its
+    local certificate's radius, so its points may lie inside that ball; moved to the ball's
+    edge they would no longer be violations, and training could never remove them."""
+    return torch.cat([data, region.domain.project(points)])[-max_data:]
 
 
 def _certify(config, system, vnet, ctrl):

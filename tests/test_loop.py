@@ -245,3 +245,16 @@ def test_retain_freed_memory(monkeypatch):
         assert retain_freed_memory() is True  # both mallopt calls accepted
     monkeypatch.setattr(platform, "libc_ver", lambda: ("musl", "1.2"))
     assert retain_freed_memory() is False  # elsewhere it does nothing and says so
+
+
+def test_verifier_counterexamples_inside_the_excluded_ball_stay_there():
+    from falsifiers import Region
+    from nlc.loop import add_verifier_counterexamples
+    sys = systems.make("paper_eq12")
+    region = Region(sys.domain, 0.02)
+    data = torch.zeros(3, 2, dtype=torch.float64)
+    pts = torch.tensor([[0.001, -0.0005], [2.0, 0.5]], dtype=torch.float64)  # inside the ball; outside the box
+    out = add_verifier_counterexamples(data, pts, region, max_data=10)
+    torch.testing.assert_close(out[3], pts[0])  # a violation of V' < 0 near 0 is trained on as it is
+    torch.testing.assert_close(out[4], torch.tensor([1.0, 0.5], dtype=torch.float64))  # clipped to the box
+    assert len(add_verifier_counterexamples(data, pts, region, max_data=4)) == 4
