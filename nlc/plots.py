@@ -57,7 +57,7 @@ def fig4(system, vnet, ctrl, traj, critical, equilibria, out_dir, exclude_radius
             ax[0].contour(X, Y, V, levels=[certified_level], colors="white", linewidths=2)
             ax[1].contour(X, Y, V, levels=[certified_level], colors="green", linewidths=1.5, linestyles="--")
         ax[0].set_title("(1) V(x): x critical points, o spurious equilibria"
-                        + (", white: certified {V <= c}" if certified_level is not None else ""))
+                        + ("\nwhite: certified {V <= c}" if certified_level is not None else ""), fontsize=10)
         ax[1].streamplot(X, Y, F[:, 0].reshape(g, g), F[:, 1].reshape(g, g), color="0.6", density=1.1, linewidth=0.6)
         s = states.double().numpy()
         for i in range(s.shape[1]):
