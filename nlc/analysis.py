@@ -7,6 +7,7 @@ trajectories that stop short of the origin.
 from __future__ import annotations
 
 import copy
+import math
 import itertools
 from dataclasses import dataclass
 
@@ -106,6 +107,9 @@ def local_minima(vnet, domain: Box, points_per_axis: int = 201, exclude_radius: 
     return points
 
 
+_NEWTON_STEP_TOL = 1e-6
+
+
 def _newton_roots(fun, x0: torch.Tensor, domain: Box, iters: int = 60, tol: float = 1e-9):
     """Damped Gauss-Newton on ``fun: (B, n) -> (B, n)`` from many starts at once."""
     jac = torch.func.vmap(torch.func.jacrev(lambda z: fun(z[None])[0]))
@@ -120,8 +124,12 @@ def _newton_roots(fun, x0: torch.Tensor, domain: Box, iters: int = 60, tol: floa
         x = domain.project(x - step)
         if r.norm(dim=-1).max() < tol:
             break
-    r = fun(x).norm(dim=-1)
-    return x, r, jac(x)
+    r = fun(x)
+    J = jac(x)
+    # a root is a fixed point of the undamped (pseudo-inverse) Newton step; a point where the
+    # residual is merely small, in a flat valley, is not: the step from it is large
+    newton = (torch.linalg.pinv(J, rtol=1e-10) @ r[..., None])[..., 0].norm(dim=-1)
+    return x, torch.where(newton < _NEWTON_STEP_TOL, r.norm(dim=-1), torch.full_like(newton, math.inf)), J
 
 
 def closed_loop_equilibria(system: System, controller, exclude_radius: float = 1e-3,

@@ -75,3 +75,15 @@ def test_roa_estimate_for_a_known_quadratic():
     c, frac = estimate_roa_level(v, sys, u, n_samples=200_000)
     assert c == pytest.approx(1.0, abs=2e-2)
     assert frac == pytest.approx(4 / 3 * math.pi / 8, abs=1e-2)
+
+
+def test_flat_valley_is_not_a_critical_point():
+    # V = x^T diag(2.4e-6, 2.92) x: |grad V| < 1e-7 along the flat axis at |x1| < 0.02, but the
+    # only critical point is 0 (found in a PolarNet run on inverted_pendulum, where V was this
+    # flat near 0); a small residual alone must not make a root
+    import nlc.vnets as vnets
+    from nlc.analysis import critical_points
+    from systems import Box
+    v = vnets.make("quadratic", 2, P=[[1.4e-6 + 1e-6, 0.0], [0.0, 2.92]]).double()
+    box = Box((-0.02, -0.02), (0.02, 0.02))
+    assert critical_points(v, box, exclude_radius=1e-2, starts_per_axis=5) == []
