@@ -34,7 +34,7 @@ def main(argv=None):
     sys = systems.make("paper_eq12")
     v = nlc.vnets.make("polarnet", 2).to(a.device, dtype)
     if a.reverse_mode:
-        v.cheap_hessian = False  # instance attribute over the class property: Problem takes the autograd path
+        v.cheap_hessian = False  # Problem.violation_and_grad then takes the reverse pass
     u = nlc.controllers.make("lqr_mlp", sys).to(a.device, dtype)
     prob = falsifiers.Problem(sys, v, u, falsifiers.Region(sys.domain, 0.1), falsifiers.Condition(margin=0.01))
     pgd = falsifiers.make("pgd", n_starts=a.starts, steps=a.steps)

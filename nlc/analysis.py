@@ -111,7 +111,9 @@ _NEWTON_STEP_TOL = 1e-6
 
 
 def _newton_roots(fun, x0: torch.Tensor, domain: Box, iters: int = 60, tol: float = 1e-9):
-    """Damped Gauss-Newton on ``fun: (B, n) -> (B, n)`` from many starts at once."""
+    """Damped Gauss-Newton on ``fun: (B, n) -> (B, n)`` from many starts at once. Returns the
+    end points, their residual norms (``inf`` where the point is not a fixed point of the
+    undamped Newton step, so no residual tolerance accepts it) and the Jacobians there."""
     jac = torch.func.vmap(torch.func.jacrev(lambda z: fun(z[None])[0]))
     x = x0.clone()
     lam = 1e-6
