@@ -13,7 +13,6 @@ one panel per network, seed 0).
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 import time
 from collections import defaultdict
@@ -21,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from benchmarks import write_csv
 
 VNETS = ["polarnet", "mlp", "lyapunov_net", "quadratic_form", "sos_eth"]
 
@@ -88,10 +89,7 @@ def main(argv=None) -> int:
                 if seed == 0:
                     panels[(fname, name)] = (pred.reshape(201, 201).numpy(), mins, crit)
         panels[(fname, "target")] = (tgt.reshape(201, 201).numpy(), [], [])
-    with open(out / "fit_results.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(out / "fit_results.csv", rows)
     agg = defaultdict(list)
     for r in rows:
         agg[(r["field"], r["vnet"])].append(r)

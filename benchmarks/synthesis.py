@@ -13,7 +13,6 @@ on a Dask distributed cluster (``--scheduler``), one torch thread per cell.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import shutil
 import sys
@@ -21,6 +20,8 @@ import time
 import traceback
 from collections import defaultdict
 from pathlib import Path
+
+from benchmarks import write_csv
 
 SYSTEMS_FULL = ["paper_eq12", "paper_appendix", "scalar_fig1", "inverted_pendulum", "van_der_pol", "path_following"]
 VNETS_FULL = ["polarnet", "mlp", "lyapunov_net", "quadratic_form", "sos_eth"]
@@ -116,10 +117,7 @@ def write_tables(out: Path, command: str) -> list[Path]:
     rows = _load_rows(out)
     if not rows:
         return []
-    with open(out / "results.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(out / "results.csv", rows)
     by_system = defaultdict(list)
     for r in rows:
         by_system[r["system"]].append(r)
