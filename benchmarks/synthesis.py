@@ -127,8 +127,8 @@ def write_tables(out: Path, command: str) -> list[Path]:
         for r in rs:
             groups[(r["vnet"], r["trainer"])].append(r)
         lines = [f"# {system}", "", f"Command: `{command}`", "",
-                 "| V back end | trainer | certified | falsifier clean | stalled | diverged/error | spurious equilibria | V critical points away from 0 | stall signature | trajectories converging (mean) | certified area (mean) | wall time s (mean) |",
-                 "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+                 "| V back end | trainer | certified | falsifier clean | stalled | counterexamples, not stalled | diverged/error | spurious equilibria | V critical points away from 0 | stall signature | trajectories converging (mean) | certified area (mean) | wall time s (mean) |",
+                 "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for (vnet, trainer), g in sorted(groups.items()):
             n = len(g)
             k = lambda pred: f"{sum(1 for r in g if pred(r))}/{n}"
@@ -139,11 +139,13 @@ def write_tables(out: Path, command: str) -> list[Path]:
             lines.append(
                 f"| {vnet} | {trainer} | {k(lambda r: r['status'] == 'certified')} | "
                 f"{k(lambda r: r['status'] in ('certified', 'falsifier_clean', 'unknown'))} | "
-                f"{k(lambda r: r['status'] == 'stalled')} | {k(lambda r: r['status'] in ('diverged', 'error'))} | "
+                f"{k(lambda r: r['status'] == 'stalled')} | {k(lambda r: r['status'] in ('budget_exhausted', 'counterexamples'))} | "
+                f"{k(lambda r: r['status'] in ('diverged', 'error'))} | "
                 f"{k(lambda r: r['n_spurious_equilibria'] > 0)} {eq_where} | {k(lambda r: r['n_critical_points'] > 0)} | "
                 f"{k(lambda r: r['stall_signature'])} | {'-' if conv is None else f'{conv:.2f}'} | "
                 f"{'-' if area is None else f'{area:.3f}'} | {'-' if wall is None else f'{wall:.0f}'} |")
-        lines += ["", "Falsifier clean counts certified and unknown-verifier runs too (no counterexample found). "
+        lines += ["", "Falsifier clean counts certified and unknown-verifier runs too (no counterexample found); "
+                  "with stalled, counterexamples-not-stalled and diverged/error it partitions the runs. "
                   "Spurious equilibria: runs with a root of f(x, u(x)) other than 0 (one run's locations, s = stable, u = unstable)."]
         p = out / f"table_{system}.md"
         p.write_text("\n".join(lines) + "\n")

@@ -43,6 +43,11 @@ def test_synthesis_quick_grid_writes_tables_and_skips_finished_cells(tmp_path, c
     for vnet in ("polarnet", "quadratic_form"):
         for trainer in ("cegis", "wei2023", "wei2025"):
             assert f"| {vnet} | {trainer} |" in table
+    for line in table.splitlines():  # falsifier clean, stalled, counterexamples, diverged/error partition the runs
+        if line.startswith(("| polarnet", "| quadratic_form")):
+            cols = [c.strip() for c in line.strip("|").split("|")]
+            parts = [tuple(map(int, c.split("/"))) for c in cols[3:7]]
+            assert sum(k for k, _ in parts) == parts[0][1] == 1, line
     rows = (tmp_path / "results.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 6
     assert list((tmp_path / "figures").glob("*.png"))
