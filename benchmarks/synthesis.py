@@ -157,6 +157,37 @@ def write_tables(out: Path, command: str) -> list[Path]:
     return paths
 
 
+def reanalyse(out: Path) -> list[str]:
+    """Re-run the equilibrium and critical-point detectors (``nlc.loop.detect``) on the saved V
+    and controller of every finished cell under ``out``, rewriting those two entries of its
+    summary (a cell that ran before a detector fix then counts like the others). Returns one
+    line per cell whose counts changed; figures are left as they were drawn."""
+    import torch
+    from nlc.config import RunConfig
+    from nlc.loop import build, detect
+
+    changed = []
+    for summ in sorted((out / "cells").glob("*/summary.json")):
+        d = summ.parent
+        s = json.loads(summ.read_text())
+        if not ((d / "vnet.pt").is_file() and (d / "controller.pt").is_file()):
+            continue  # a diverged or broken cell has no networks to analyse
+        cfg = RunConfig.from_dict(json.loads((d / "config.json").read_text())).replace(device="cpu")
+        system, vnet, ctrl, _ = build(cfg)
+        vnet.load_state_dict(torch.load(d / "vnet.pt", map_location="cpu"))
+        ctrl.load_state_dict(torch.load(d / "controller.pt", map_location="cpu"))
+        eqs, crit = detect(cfg, system, vnet, ctrl)
+        before = (len(s.get("spurious_equilibria") or []), len(s.get("critical_points") or []))
+        s["spurious_equilibria"] = [p.as_dict() for p in eqs]
+        s["critical_points"] = [p.as_dict() for p in crit]
+        if (len(eqs), len(crit)) != before:
+            changed.append(f"{d.name}: equilibria {before[0]} -> {len(eqs)}, critical points {before[1]} -> {len(crit)}")
+        tmp = summ.with_name("summary.json.tmp")
+        tmp.write_text(json.dumps(s, indent=2))
+        tmp.replace(summ)
+    return changed
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="benchmarks/results/full")
@@ -170,7 +201,18 @@ def main(argv=None) -> int:
     p.add_argument("--jobs", type=int, default=1, help="local worker processes")
     p.add_argument("--scheduler", help="address of a Dask distributed scheduler (needs dask[distributed])")
     p.add_argument("--verify-time", type=float, default=60.0)
+    p.add_argument("--reanalyse", action="store_true",
+                   help="re-run the equilibrium and critical-point detectors on the finished cells of --out "
+                        "(after a detector fix), then exit; re-run the grid command to rewrite its tables")
     a = p.parse_args(argv)
+    if a.reanalyse:
+        out = Path(a.out)
+        if not (out / "cells").is_dir():
+            print(f"error: {out} has no cells/ folder; give the --out of a grid that has run", file=sys.stderr)
+            return 2
+        for line in reanalyse(out):
+            print(line)
+        return 0
     systems_ = a.systems or (["paper_eq12", "scalar_fig1"] if a.quick else SYSTEMS_FULL)
     vnets_ = a.vnets or (["polarnet", "quadratic_form"] if a.quick else VNETS_FULL)
     trainers_ = a.trainers or (["cegis", "wei2025"] if a.quick else TRAINERS_FULL)

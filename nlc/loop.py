@@ -476,10 +476,17 @@ def initial_states(system, per_axis: int = 6, fraction: float = 0.8) -> torch.Te
     return box.sample(per_axis * per_axis, torch.Generator().manual_seed(0))
 
 
-def _summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall, certified_level=None) -> dict:
+def detect(config, system, vnet, ctrl):
+    """``(spurious equilibria of the closed loop, critical points of V away from 0)`` of a trained
+    run, as every summary reports them (critical points only for n <= 2)."""
     eqs = analysis.closed_loop_equilibria(system, ctrl, exclude_radius=1e-3, starts_per_axis=15)
     crit = analysis.critical_points(vnet, system.domain, exclude_radius=config.loop.exclude_radius / 2,
                                     starts_per_axis=15) if system.n_states <= 2 else []
+    return eqs, crit
+
+
+def _summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall, certified_level=None) -> dict:
+    eqs, crit = detect(config, system, vnet, ctrl)
     x0 = initial_states(system).to(next(ctrl.parameters()).dtype)
     traj = analysis.simulate(system, ctrl, x0, t_final=SIM_TIME, dt=0.01)
     level, area = analysis.estimate_roa_level(vnet, system, ctrl, n_samples=50_000,

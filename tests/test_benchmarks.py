@@ -55,6 +55,23 @@ def test_synthesis_quick_grid_writes_tables_and_skips_finished_cells(tmp_path, c
     assert synthesis.main(argv) == 0
     assert "0 cells to run (6 already finished)" in capsys.readouterr().out
 
+    # --reanalyse recomputes the detectors' entries from the saved networks: a corrupted
+    # summary gets back what the run itself found, and the change is reported
+    summ = next(tmp_path.glob("cells/*__polarnet__*/summary.json"))
+    original = json.loads(summ.read_text())
+    bogus = {"x": [0.5], "kind": "stable", "value": 0.0, "eigenvalues": [-1.0]}
+    n_eq, n_crit = len(original["spurious_equilibria"]), len(original["critical_points"])
+    summ.write_text(json.dumps(dict(original, spurious_equilibria=original["spurious_equilibria"] + [bogus],
+                                    critical_points=original["critical_points"] + [bogus])))
+    assert synthesis.main(["--reanalyse", "--out", str(tmp_path)]) == 0
+    assert (f"{summ.parent.name}: equilibria {n_eq + 1} -> {n_eq}, critical points {n_crit + 1} -> {n_crit}"
+            in capsys.readouterr().out)
+    again = json.loads(summ.read_text())
+    for key in ("spurious_equilibria", "critical_points"):
+        assert [p["x"] for p in again[key]] == pytest.approx([p["x"] for p in original[key]], abs=1e-9)
+    assert again["status"] == original["status"]
+    assert synthesis.main(["--reanalyse", "--out", str(tmp_path / "nowhere")]) == 2
+
 
 def test_synthesis_on_a_dask_local_cluster(tmp_path):
     distributed = pytest.importorskip("dask.distributed", reason="dask[distributed] is in the dev extra")
