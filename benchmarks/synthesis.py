@@ -162,29 +162,22 @@ def reanalyse(out: Path) -> list[str]:
     and controller of every finished cell under ``out``, rewriting those two entries of its
     summary (a cell that ran before a detector fix then counts like the others). Returns one
     line per cell whose counts changed; figures are left as they were drawn."""
-    import torch
-    from nlc.config import RunConfig
-    from nlc.loop import build, detect
+    from nlc.loop import RUN_FILES, _atomic_write_text, detect, load_run
 
     changed = []
     for summ in sorted((out / "cells").glob("*/summary.json")):
         d = summ.parent
-        s = json.loads(summ.read_text())
-        if not ((d / "vnet.pt").is_file() and (d / "controller.pt").is_file()):
+        if not all((d / f).is_file() for f in RUN_FILES):
             continue  # a diverged or broken cell has no networks to analyse
-        cfg = RunConfig.from_dict(json.loads((d / "config.json").read_text())).replace(device="cpu")
-        system, vnet, ctrl, _ = build(cfg)
-        vnet.load_state_dict(torch.load(d / "vnet.pt", map_location="cpu"))
-        ctrl.load_state_dict(torch.load(d / "controller.pt", map_location="cpu"))
+        s = json.loads(summ.read_text())
+        cfg, system, vnet, ctrl = load_run(d)
         eqs, crit = detect(cfg, system, vnet, ctrl)
         before = (len(s.get("spurious_equilibria") or []), len(s.get("critical_points") or []))
         s["spurious_equilibria"] = [p.as_dict() for p in eqs]
         s["critical_points"] = [p.as_dict() for p in crit]
         if (len(eqs), len(crit)) != before:
             changed.append(f"{d.name}: equilibria {before[0]} -> {len(eqs)}, critical points {before[1]} -> {len(crit)}")
-        tmp = summ.with_name("summary.json.tmp")
-        tmp.write_text(json.dumps(s, indent=2))
-        tmp.replace(summ)
+        _atomic_write_text(json.dumps(s, indent=2), summ)
     return changed
 
 

@@ -29,7 +29,7 @@ from . import analysis, controllers, vnets
 from .certify import certify
 from .config import ConfigError, RunConfig
 
-__all__ = ["synthesise", "RunResult", "TrainingDiverged", "build", "lyapunov_risk", "Interrupted"]
+__all__ = ["synthesise", "RunResult", "TrainingDiverged", "build", "load_run", "detect", "lyapunov_risk", "Interrupted"]
 
 FORMAT_VERSION = 1
 SIM_TIME = 50.0  # seconds of simulated closed loop for the converged fraction (slow decays need it)
@@ -139,6 +139,24 @@ def _atomic_save(obj, path: Path):
     tmp = path.with_name(path.name + ".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
+
+
+RUN_FILES = ("config.json", "vnet.pt", "controller.pt")
+
+
+def load_run(run_dir) -> tuple:
+    """``(config, system, vnet, controller)`` of a finished run directory, on the CPU.
+
+    Raises ``FileNotFoundError`` naming the first of :data:`RUN_FILES` that is missing."""
+    d = Path(run_dir)
+    for f in RUN_FILES:
+        if not (d / f).is_file():
+            raise FileNotFoundError(f"{d} is not a finished run directory (no {f}); run python -m nlc.run first")
+    config = RunConfig.from_dict(json.loads((d / "config.json").read_text())).replace(device="cpu")
+    system, vnet, ctrl, _ = build(config)
+    vnet.load_state_dict(torch.load(d / "vnet.pt", map_location="cpu"))
+    ctrl.load_state_dict(torch.load(d / "controller.pt", map_location="cpu"))
+    return config, system, vnet, ctrl
 
 
 def _atomic_write_text(text: str, path: Path):

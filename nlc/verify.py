@@ -19,20 +19,14 @@ def main(argv=None) -> int:
         args = p.parse_args(argv)
     except SystemExit as e:
         return int(e.code or 0)
-    import torch
     from .certify import certify
-    from .config import RunConfig
-    from .loop import build
+    from .loop import load_run
     d = Path(args.run_dir)
-    for f in ("config.json", "vnet.pt", "controller.pt"):
-        if not (d / f).is_file():
-            print(f"error: {d} is not a finished run directory (no {f}); run python -m nlc.run first", file=sys.stderr)
-            return 2
     try:
-        cfg = RunConfig.from_dict(json.loads((d / "config.json").read_text())).replace(device="cpu")
-        system, vnet, ctrl, _ = build(cfg)
-        vnet.load_state_dict(torch.load(d / "vnet.pt", map_location="cpu"))
-        ctrl.load_state_dict(torch.load(d / "controller.pt", map_location="cpu"))
+        _, system, vnet, ctrl = load_run(d)
+    except FileNotFoundError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except (ValueError, KeyError, TypeError, RuntimeError) as e:
         print(f"error: cannot load {d}: {e}", file=sys.stderr)
         return 2
