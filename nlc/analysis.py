@@ -122,7 +122,11 @@ def _newton_roots(fun, x0: torch.Tensor, domain: Box, iters: int = 60, tol: floa
         J = jac(x)
         JT = J.transpose(-1, -2)
         eye = torch.eye(x.shape[-1], dtype=x.dtype)
-        step = torch.linalg.solve(JT @ J + lam * eye, (JT @ r[..., None]))[..., 0]
+        step, info = torch.linalg.solve_ex(JT @ J + lam * eye, JT @ r[..., None])
+        bad = info != 0  # singular at float precision (a huge, rank-deficient J): least squares
+        if bad.any():
+            step[bad] = torch.linalg.pinv(J[bad], rtol=1e-10) @ r[bad][..., None]
+        step = step[..., 0]
         x = domain.project(x - step)
         if r.norm(dim=-1).max() < tol:
             break

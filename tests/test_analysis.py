@@ -87,3 +87,26 @@ def test_flat_valley_is_not_a_critical_point():
     v = vnets.make("quadratic", 2, P=[[1.4e-6 + 1e-6, 0.0], [0.0, 2.92]]).double()
     box = Box((-0.02, -0.02), (0.02, 0.02))
     assert critical_points(v, box, exclude_radius=1e-2, starts_per_axis=5) == []
+
+
+def test_singular_scaled_hessian_does_not_stop_the_detector():
+    # V = 1e12 (x1 + x2)^2: its Hessian 2e12 [[1, 1], [1, 1]] makes the damped Gauss-Newton
+    # matrix H^T H + 1e-6 I singular in float64 (the damping is lost next to 8e24). A sos_eth
+    # V of a wei2023 run on inverted_pendulum (tanh weights grown to 6e3) had a rank-one
+    # Hessian of 1e27 next to the origin and lost its finished run to the LinAlgError; the
+    # detector must instead report the valley x1 = -x2, which is all critical
+    from nlc.vnets import VNet
+    from systems import Box
+
+    class Valley(VNet):
+        def __init__(self):
+            super().__init__(2)
+            self.scale = torch.nn.Parameter(torch.tensor(1e12, dtype=torch.float64))
+
+        def _forward(self, x):
+            return self.scale * (x[..., 0] + x[..., 1]) ** 2
+
+    found = critical_points(Valley(), Box((-1.0, -1.0), (1.0, 1.0)), exclude_radius=0.05, starts_per_axis=7)
+    assert found, "the line x1 = -x2 is critical everywhere"
+    for p in found:
+        assert abs(p.x[0] + p.x[1]) < 1e-9 and math.hypot(*p.x) > 0.05
