@@ -48,7 +48,23 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int)
     p.add_argument("--seeds", type=int)
     p.add_argument("--vnets", nargs="+", default=VNETS)
+    p.add_argument("--fields", nargs="+", help="a subset of nlc.fields.FIELDS (default: all four)")
     a = p.parse_args(argv)
+    import nlc.vnets
+    from nlc.fields import FIELDS
+    from systems import UnknownNameError
+    try:
+        for name in a.vnets:
+            nlc.vnets.parameters(name)
+    except UnknownNameError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    fields = {}
+    for fname in a.fields or FIELDS:
+        if fname not in FIELDS:
+            print(f"error: unknown field {fname!r}; available: {', '.join(FIELDS)}", file=sys.stderr)
+            return 2
+        fields[fname] = FIELDS[fname]
     from nlc.allocator import retain_freed_memory
     retain_freed_memory()
     steps = a.steps or (200 if a.quick else 10_000)
@@ -58,9 +74,7 @@ def main(argv=None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    import nlc.vnets
     from nlc.analysis import critical_points, local_minima
-    from nlc.fields import FIELDS
     from systems import Box
 
     out = Path(a.out)
@@ -69,7 +83,7 @@ def main(argv=None) -> int:
     grid = box.grid(201)
     rows, panels = [], {}
     t_all = time.perf_counter()
-    for fname, target in FIELDS.items():
+    for fname, target in fields.items():
         with torch.no_grad():
             tgt = target(grid.float())
         for name in a.vnets:
@@ -103,9 +117,9 @@ def main(argv=None) -> int:
                      f"{sum(r['local_minima'] > 0 for r in g)}/{n} | {sum(r['critical_points'] > 0 for r in g)}/{n} |")
     (out / "fit_table.md").write_text("\n".join(lines) + "\n")
     cols = ["target", *a.vnets]
-    fig, axes = plt.subplots(len(FIELDS), len(cols), figsize=(3.1 * len(cols), 3.0 * len(FIELDS)))
+    fig, axes = plt.subplots(len(fields), len(cols), figsize=(3.1 * len(cols), 3.0 * len(fields)), squeeze=False)
     xs = np.linspace(-1, 1, 201)
-    for i, fname in enumerate(FIELDS):
+    for i, fname in enumerate(fields):
         for j, name in enumerate(cols):
             ax = axes[i, j]
             Z, mins, crit = panels[(fname, name)]

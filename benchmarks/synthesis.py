@@ -213,10 +213,14 @@ def main(argv=None) -> int:
     import nlc.vnets
     import systems
     from nlc.trainers import names as trainer_names
-    for s in systems_:
-        systems.make(s)
-    for v in vnets_:
-        nlc.vnets.parameters(v)
+    try:
+        for s in systems_:
+            systems.make(s)
+        for v in vnets_:
+            nlc.vnets.parameters(v)
+    except systems.UnknownNameError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     for t in trainers_:
         if t not in trainer_names():
             print(f"error: unknown trainer {t!r}; available: {', '.join(trainer_names())}", file=sys.stderr)

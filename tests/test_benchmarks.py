@@ -99,3 +99,24 @@ def test_fit_fields_quick(tmp_path):
     rows = (tmp_path / "fit_results.csv").read_text().splitlines()
     polar = [r for r in rows if ",polarnet," in r]
     assert all(r.split(",")[4] == "0" for r in polar)  # PolarNet never has a minimum away from 0
+
+
+@pytest.mark.parametrize("script,argv,match", [
+    (synthesis, ["--systems", "paper_eq13"], "unknown system 'paper_eq13'. Did you mean 'paper_eq12'?"),
+    (synthesis, ["--vnets", "polarnett"], "unknown V network 'polarnett'. Did you mean 'polarnet'?"),
+    (fit_fields, ["--vnets", "polar"], "unknown V network 'polar'"),
+    (fit_fields, ["--fields", "e_none"], "unknown field 'e_none'; available: a_single_pole"),
+])
+def test_benchmark_scripts_reject_unknown_names_with_one_message(script, argv, match, tmp_path, capsys):
+    assert script.main(["--quick", "--out", str(tmp_path / "out"), *argv]) == 2
+    err = capsys.readouterr().err
+    assert match in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()  # nothing written before the names are checked
+
+
+def test_fit_fields_on_one_field(tmp_path):
+    assert fit_fields.main(["--quick", "--out", str(tmp_path), "--steps", "20", "--vnets", "polarnet",
+                            "--fields", "a_single_pole"]) == 0
+    table = (tmp_path / "fit_table.md").read_text()
+    assert "| a_single_pole | polarnet |" in table and "c_nine_minima" not in table
+    assert (tmp_path / "fig3.png").is_file()
