@@ -138,8 +138,11 @@ def test_ctrl_c_keeps_checkpoint_and_prints_resume_command(tmp_path):
     cfg_file = tmp_path / "cfg.json"
     cfg_file.write_text(json.dumps(cfg))
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    # a shell's background job (`pytest ... &`) ignores SIGINT, and a child inherits that, so the
+    # run gets the default disposition back: this tests what Ctrl-C does to nlc.run
     proc = subprocess.Popen([sys.executable, "-m", "nlc.run", "--config", str(cfg_file), "--quiet"], env=env,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None and not list((tmp_path / "int").glob("*/checkpoint.pt")):
         time.sleep(0.05)
