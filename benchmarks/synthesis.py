@@ -212,19 +212,17 @@ def main(argv=None) -> int:
     seeds = range(a.seeds if a.seeds is not None else (1 if a.quick else 5))
     import nlc.vnets
     import systems
-    from nlc.trainers import names as trainer_names
+    from nlc.trainers import check_name as check_trainer
     try:
         for s in systems_:
             systems.make(s)
         for v in vnets_:
             nlc.vnets.parameters(v)
+        for t in trainers_:
+            check_trainer(t)
     except systems.UnknownNameError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    for t in trainers_:
-        if t not in trainer_names():
-            print(f"error: unknown trainer {t!r}; available: {', '.join(trainer_names())}", file=sys.stderr)
-            return 2
     if a.stress and any(systems.make(s).n_states != 2 for s in systems_):
         print("error: --stress fits 2-D fields: choose 2-state systems with --systems", file=sys.stderr)
         return 2

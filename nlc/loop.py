@@ -247,13 +247,13 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
     if config.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"device {config.device!r} was asked for but torch.cuda.is_available() is False; "
                           "use --device cpu or install a CUDA build of torch")
-    from .trainers import TRAINERS, names as trainer_names
+    from systems.registry import UnknownNameError
+    from .trainers import check_name
+    try:
+        check_name(config.trainer.name)
+    except UnknownNameError as e:
+        raise ConfigError(str(e)) from None
     if config.trainer.name != "cegis":
-        if config.trainer.name not in TRAINERS.names():
-            import difflib
-            close = difflib.get_close_matches(config.trainer.name, trainer_names(), n=1)
-            raise ConfigError(f"unknown trainer {config.trainer.name!r}." + (f" Did you mean {close[0]!r}?" if close else "")
-                              + f" Available: {', '.join(trainer_names())}.")
         if resume is not None:
             raise ConfigError("--resume continues cegis runs only; re-run the recipe instead")
     elif config.trainer.params:

@@ -13,16 +13,26 @@ import time
 
 import torch
 
-from systems.registry import Registry
+from systems.registry import Registry, UnknownNameError
 from .analysis import lie_derivative
 
-__all__ = ["TRAINERS", "wei2023", "wei2025", "names"]
+__all__ = ["TRAINERS", "wei2023", "wei2025", "names", "check_name"]
 
 TRAINERS: Registry = Registry("trainer")
 
 
 def names() -> list[str]:
     return ["cegis", *TRAINERS.names()]
+
+
+def check_name(name: str) -> None:
+    """Raise ``UnknownNameError`` (naming the closest trainer) unless ``name`` is cegis or a recipe."""
+    if name in names():
+        return
+    import difflib
+    close = difflib.get_close_matches(name, names(), n=1)
+    raise UnknownNameError(f"unknown trainer {name!r}." + (f" Did you mean {close[0]!r}?" if close else "")
+                           + f" Available: {', '.join(names())}.")
 
 
 def _grid(system, per_axis: int, dtype):
