@@ -220,7 +220,7 @@ class IntervalOps:
         return (a.hi < b.lo, a.lo < b.hi)
 
     @staticmethod
-    def where(cond, a, b):
+    def where(cond, a, b, c1=False):
         surely, possibly = cond
         a, b = Interval._lift(a), Interval._lift(b)
         h = a.hull(b)
@@ -231,6 +231,10 @@ class IntervalOps:
     @staticmethod
     def clamp(a, lo, hi):
         return Interval(torch.clamp(a.lo, lo, hi), torch.clamp(a.hi, lo, hi))
+
+    def centred(self, fn, v):
+        n = v.shape[-1]
+        return fn(v, self) - fn(Interval.point(torch.zeros(1, n, dtype=torch.float64)), self)
 
     @staticmethod
     def stack(items):
@@ -365,7 +369,9 @@ class Jet:
     __rmul__ = __mul__
 
     def __truediv__(self, c):
-        return self * (1.0 / float(c))
+        # interval division by the constant itself: x * fl(1/c) is not an enclosure of x / c
+        c = float(c)
+        return Jet(self.v / c, self.g / c, None if self.h is None else self.h / c)
 
     def unary(self, f0: Interval, f1: Interval, f2: Interval | None) -> "Jet":
         g = self.g * f1.unsqueeze(-1)
@@ -407,9 +413,7 @@ class JetOps:
         if out.h is not None:
             # the gradient jumps at the kink: no finite Hessian encloses it there, and the
             # centred form that integrates the Hessian must not be used on such boxes
-            kink = ((x.v.lo <= 0) & (x.v.hi >= 0))[..., None, None].expand_as(out.h.lo)
-            inf = torch.full_like(out.h.lo, math.inf)
-            out.h = Interval(torch.where(kink, -inf, out.h.lo), torch.where(kink, inf, out.h.hi))
+            out.h = _unbounded_where(out.h, (x.v.lo <= 0) & (x.v.hi >= 0))
         return out
 
     def square(self, x):
@@ -430,16 +434,26 @@ class JetOps:
         bv = b.v if isinstance(b, Jet) else b
         return self.I.lt(av, bv)
 
-    def where(self, cond, a, b):
+    def where(self, cond, a, b, c1=False):
+        """The hull of the branches where the switch can happen. Values and gradients are
+        enclosed by the hull for a continuous function (the premise ``check_where_continuity``
+        tests); the second derivative is not, unless the branches also agree to first order
+        (``c1=True``): a kink's gradient jumps, so no finite Hessian holds across it."""
         ref = a if isinstance(a, Jet) else b
         a, b = ref._lift(a), ref._lift(b)
         surely, possibly = cond
         w = lambda p, q, extra: self.I.where((_bcast(surely, extra), _bcast(possibly, extra)), p, q)
         h = None if a.h is None else w(a.h, b.h, 2)
+        if h is not None and not c1:
+            h = _unbounded_where(h, possibly & ~surely)
         return Jet(w(a.v, b.v, 0), w(a.g, b.g, 1), h)
 
     def clamp(self, a, lo, hi):
         return self.where(self.lt(a, lo), lo, self.where(self.lt(hi, a), hi, a))
+
+    def centred(self, fn, x):
+        n = x.g.shape[-1]
+        return fn(x, self) - fn(Interval.point(torch.zeros(1, n, dtype=torch.float64)), self.I)
 
     def stack(self, items):
         ref = next(i for i in items if isinstance(i, Jet))
@@ -474,6 +488,13 @@ class JetOps:
     def sum(self, x):
         h = None if x.h is None else x.h.sum(-3)
         return Jet(x.v.sum(-1), x.g.sum(-2), h)
+
+
+def _unbounded_where(h: Interval, mask: torch.Tensor) -> Interval:
+    """``h`` with ``(-inf, inf)`` in the entries whose value axes are flagged by ``mask``."""
+    mask = torch.broadcast_to(mask[..., None, None], h.lo.shape)
+    inf = torch.full_like(h.lo, math.inf)
+    return Interval(torch.where(mask, -inf, h.lo), torch.where(mask, inf, h.hi))
 
 
 def _bcast(mask, extra):

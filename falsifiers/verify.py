@@ -10,9 +10,10 @@ controller and the V network, by the tighter of two enclosures of ``V'``:
 - mean-value (centred) form: ``V'(c) + sum_j [dV'/dx_j](X) (X_j - c_j)``, with ``dV'/dx`` from
   second-order jets of ``V`` and first-order jets of ``F``; its excess shrinks with the square
   of the box width, which is what makes small margins provable. It needs ``V'`` Lipschitz on
-  the box: where ``V``'s gradient jumps (``abs`` at its kink) the Hessian enclosure is
-  unbounded and only the natural form counts; ``where`` in a system must define a continuous
-  function (its branches agree where they switch), as every built-in system does.
+  the box: where ``V``'s or ``F``'s gradient can jump (``abs``, ``clamp`` and ``where`` at a
+  switch, unless the ``where`` is declared ``c1=True``) the Hessian enclosure is unbounded and
+  only the natural form counts. ``where`` must define a continuous function (its branches
+  agree where they switch): ``nlc.premises`` tests that before a certificate is attempted.
 
 A box that cannot be proved is split in two along its widest side; its centre is evaluated as a
 counterexample candidate and reported only when the interval bound at that point proves the
@@ -51,6 +52,19 @@ def _sum(terms):
     return total
 
 
+def _offsets(lo, hi, c, j) -> Interval:
+    """``X_j - c_j`` rounded outwards (the centred forms' factor)."""
+    return Interval(lo[..., j], hi[..., j]) - Interval.point(c[..., j])
+
+
+def _margin(cond, box: Interval) -> Interval:
+    """``margin + margin_rate ||x||^2`` on the boxes, an enclosure."""
+    extra = Interval.point(torch.full_like(box.lo[..., 0], float(cond.margin)))
+    if cond.margin_rate:
+        extra = extra + INTERVAL.sum(INTERVAL.square(box)) * float(cond.margin_rate)
+    return extra
+
+
 def bound_value(problem: Problem, lo: torch.Tensor, hi: torch.Tensor) -> Interval:
     """An enclosure of ``V`` on the boxes ``[lo, hi]``, shape ``(B,)``: the natural enclosure
     intersected with the centred form ``V(c) + [grad V](X) . (X - c)`` (V is Lipschitz)."""
@@ -58,8 +72,7 @@ def bound_value(problem: Problem, lo: torch.Tensor, hi: torch.Tensor) -> Interva
     J = problem.vnet.symbolic(X, _JET)
     c = 0.5 * (lo + hi)
     Vc = problem.vnet.symbolic(Interval(c, c), INTERVAL)
-    centred = Vc + _sum([J.g[..., j] * Interval(lo[..., j] - c[..., j], hi[..., j] - c[..., j])
-                         for j in range(lo.shape[-1])])
+    centred = Vc + _sum([J.g[..., j] * _offsets(lo, hi, c, j) for j in range(lo.shape[-1])])
     lo_b = torch.maximum(J.v.lo, torch.nan_to_num(centred.lo, nan=-math.inf))
     hi_b = torch.minimum(J.v.hi, torch.nan_to_num(centred.hi, nan=math.inf))
     return Interval(lo_b, hi_b)
@@ -88,7 +101,7 @@ def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, mean_v
         Vc = problem.vnet.symbolic(Jet.variables(cbox, order=1), _JET)
         Fc = _closed_loop(problem, cbox)
         vdot_c = _sum([Vc.g[..., i] * Fc[..., i] for i in range(n)])
-        spread = _sum([vdot.g[..., j] * Interval(lo[..., j] - c[..., j], hi[..., j] - c[..., j]) for j in range(n)])
+        spread = _sum([vdot.g[..., j] * _offsets(lo, hi, c, j) for j in range(n)])
         centred = torch.nan_to_num((vdot_c + spread).hi, nan=math.inf)  # inf * 0 from unbounded Hessians
         upper = torch.minimum(natural, centred)
         value = V.v
@@ -97,10 +110,8 @@ def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, mean_v
         F = _closed_loop(problem, box)
         upper = _sum([V.g[..., i] * F[..., i] for i in range(n)]).hi
         value = V.v
-    extra = cond.margin + cond.margin_rate * INTERVAL.sum(INTERVAL.square(box)).hi if cond.margin_rate else cond.margin
-    upper = torch.nan_to_num(upper + extra, nan=math.inf)
-    upper = torch.nextafter(upper, torch.full_like(upper, math.inf))
-    return upper, value
+    upper = (Interval(upper, upper) + _margin(cond, box)).hi
+    return torch.nan_to_num(upper, nan=math.inf), value
 
 
 def _positive(name, value, kind=int):
@@ -279,8 +290,5 @@ def _point_lower(problem: Problem, pts: torch.Tensor):
     V = problem.vnet.symbolic(Jet.variables(box, order=1), _JET)
     F = _closed_loop(problem, box)
     vdot = _sum([V.g[..., i] * F[..., i] for i in range(pts.shape[-1])])
-    c = problem.condition
-    lower = vdot.lo + c.margin
-    if c.margin_rate:
-        lower = lower + c.margin_rate * INTERVAL.sum(INTERVAL.square(box)).lo
-    return torch.nextafter(lower, torch.full_like(lower, -math.inf)), V.v
+    lower = (vdot + _margin(problem.condition, box)).lo
+    return torch.nan_to_num(lower, nan=-math.inf), V.v
