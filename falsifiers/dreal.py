@@ -132,13 +132,17 @@ class DualOps:
     def lt(self, a, b):
         return self.b.lt(a.v if isinstance(a, Dual) else a, b.v if isinstance(b, Dual) else b)
 
-    def where(self, cond, a, b):
+    def where(self, cond, a, b, c1=False):
         a = a if isinstance(a, Dual) else Dual(a, 0.0)
         b = b if isinstance(b, Dual) else Dual(b, 0.0)
         return Dual(self.b.where(cond, a.v, b.v), self.b.where(cond, a.d, b.d))
 
     def clamp(self, a, lo, hi):
         return self.where(self.lt(a, lo), lo, self.where(self.lt(hi, a), hi, a))
+
+    def centred(self, fn, x):
+        out = fn(x, self)
+        return Dual(out.v - fn(np.array([0 * e for e in x.v], dtype=object), self.b), out.d)
 
     def stack(self, items):
         items = [i if isinstance(i, Dual) else Dual(i, 0.0) for i in items]

@@ -12,8 +12,13 @@
    sound lower bound of ``V`` on the domain boundary (so ``{V <= c2}`` stays in the domain).
    Then every trajectory from ``{V <= c2}`` enters ``{V <= c1}`` and converges to the origin.
 
-Floating-point note: the interval bounds are rigorous; the eigenvalues of ``P`` and ``Q`` are
-computed by LAPACK in float64 and used with a relative safety factor of 1e-6.
+Before any of this, :func:`nlc.premises.check_premises` checks what the proof rests on
+(symbolic forms equal to torch, continuity of every ``where``, ``F(0) = 0`` and ``V(0) = 0``
+proved exactly); a failed premise is the status ``refused`` with the premise named.
+
+Floating-point note: the interval bounds are rigorous; ``Q`` is formed in interval arithmetic,
+and the eigenvalues of ``P`` and ``Q`` that LAPACK returns are moved by their backward-error
+bound (``16 n eps ||.||_F``) and then by a relative safety factor of 1e-6.
 """
 from __future__ import annotations
 
@@ -30,11 +35,14 @@ from falsifiers.interval import Interval, Jet, JetOps
 from falsifiers.verify import IntervalVerifier, bound_value, branch_and_bound
 from systems import Box
 from .lqr import LMIError, lyapunov_lmi
+from .premises import check_premises
 
 __all__ = ["LocalCertificate", "Certificate", "local_certificate", "certify"]
 
 _JET = JetOps()
 _SAFETY = 1 - 1e-6
+_UP = 1 + 1e-12  # rounds a norm computed in float64 (a few operations per entry) upwards
+_EPS = float(np.finfo(np.float64).eps)
 
 
 @dataclass
@@ -87,16 +95,18 @@ def local_certificate(system, ctrl, splits: int = 16, radii: int = 30) -> LocalC
         P = lyapunov_lmi(A)
     except LMIError as e:
         return LocalCertificate(False, str(e))
-    Q = -(A.T @ P + P @ A)
-    lam_q = float(np.linalg.eigvalsh(0.5 * (Q + Q.T)).min()) * _SAFETY
-    p_norm = float(np.linalg.eigvalsh(P).max()) / _SAFETY
-    p_min = float(np.linalg.eigvalsh(P).min()) * _SAFETY
-    if lam_q <= 0:
-        return LocalCertificate(False, "the LMI solution does not make -(A^T P + P A) positive definite")
+    P = 0.5 * (P + P.T)  # the matrix of the quadratic form, exactly symmetric
+    lam_q, p_min, p_norm = _spectral_bounds(A, P)
+    if not (p_min > 0):
+        return LocalCertificate(False, "the LMI solution P is not provably positive definite "
+                                       f"(lambda_min(P) >= {p_min:.3g} after its rounding margin)", P=P.tolist())
+    if not (lam_q > 0):
+        return LocalCertificate(False, "the LMI solution does not make -(A^T P + P A) provably positive definite "
+                                       f"(lambda_min >= {lam_q:.3g} after its rounding margin)", P=P.tolist())
     zero = Interval(torch.zeros(1, n, dtype=torch.float64), torch.zeros(1, n, dtype=torch.float64))
     J0 = _closed_loop(system, c64, Jet.variables(zero, order=1)).g  # (1, n, n): rows F_i
     At = torch.tensor(A)
-    delta = float(torch.maximum((J0.lo[0] - At).abs(), (J0.hi[0] - At).abs()).pow(2).sum().sqrt())
+    delta = float(torch.maximum((J0.lo[0] - At).abs(), (J0.hi[0] - At).abs()).pow(2).sum().sqrt()) * _UP
     R = float(min(min(-a, b) for a, b in zip(system.domain.lower, system.domain.upper)))
     best = LocalCertificate(False, "no radius found where the quadratic certificate holds", P=P.tolist())
     for _ in range(radii):
@@ -106,14 +116,16 @@ def local_certificate(system, ctrl, splits: int = 16, radii: int = 30) -> LocalC
         lo, hi = edges[idx], edges[idx + 1]
         F = _closed_loop(system, c64, Jet.variables(Interval(lo, hi), order=2))
         H = F.h.mag()  # (B, n, n, n): |d^2 F_i / dx_j dx_k| bounds
-        M = float(H.pow(2).sum((-1, -2)).sqrt().max(0).values.pow(2).sum().sqrt())
-        if not math.isfinite(M):
+        M = float(H.pow(2).sum((-1, -2)).sqrt().max(0).values.pow(2).sum().sqrt()) * _UP
+        if not math.isfinite(M):  # NaN too: a kink of F (saturation, abs) in the box, or an overflow
             R *= 0.7
             continue
-        margin = lam_q - 2 * p_norm * delta
-        if margin <= 0:
+        margin = lam_q * _SAFETY - 2 * p_norm * delta * _UP
+        if not margin > 0:  # NaN is a refusal
             return LocalCertificate(False, "the interval Jacobian at 0 is too wide to certify", P=P.tolist())
         rho = min(R, margin / (p_norm * M) if M > 0 else R) * _SAFETY
+        if not rho > 0:
+            return LocalCertificate(False, f"the local certificate's radius is not positive ({rho})", P=P.tolist())
         if rho >= 0.7 * R or rho > best.rho:
             inner = rho * math.sqrt(p_min / p_norm)
             best = LocalCertificate(True, "quadratic certificate on the ball of radius rho", rho, inner, P.tolist(), M)
@@ -121,6 +133,25 @@ def local_certificate(system, ctrl, splits: int = 16, radii: int = 30) -> LocalC
             break
         R *= 0.7
     return best
+
+
+def _spectral_bounds(A: np.ndarray, P: np.ndarray) -> tuple[float, float, float]:
+    """``(lower bound of lambda_min(Q), lower bound of lambda_min(P), upper bound of ||P||_2)``
+    with ``Q = -(A^T P + P A)`` formed in interval arithmetic: the eigenvalues that LAPACK
+    returns are moved by their backward-error bound ``n eps ||.||_F`` (Weyl), times 16, and Q's
+    by the radius of its enclosure, so an ill-conditioned P or Q gets a margin to match."""
+    n = len(A)
+    At = Interval.point(torch.tensor(A.T))
+    Pt = Interval.point(torch.tensor(P))
+    prod = lambda X, Y: Interval(*torch.broadcast_tensors(X.lo, X.hi)).unsqueeze(-1) * Y.unsqueeze(0)
+    AtP = prod(At, Pt).sum(1)  # (A^T P)_{ik} = sum_j A^T_{ij} P_{jk}
+    Q = -(AtP + Interval(AtP.lo.T, AtP.hi.T))  # P A = (A^T P)^T for symmetric P
+    Qm, Qr = Q.mid().numpy(), (0.5 * Q.width()).numpy()
+    Qm = 0.5 * (Qm + Qm.T)
+    slack = lambda M: 16 * n * _EPS * float(np.linalg.norm(M))
+    lam_q = float(np.linalg.eigvalsh(Qm).min()) - float(np.linalg.norm(Qr)) * _UP - slack(Qm) - slack(Qr)
+    eig_p = np.linalg.eigvalsh(P)
+    return lam_q, float(eig_p.min()) - slack(P), float(eig_p.max()) + slack(P)
 
 
 def _boundary_lower_bound(problem: Problem, splits: int = 64) -> float:
@@ -151,6 +182,10 @@ def certify(system, vnet, ctrl, time_limit: float = 120.0, max_boxes: int = 2_00
     """
     t0 = time.perf_counter()
     v64, c64 = copy.deepcopy(vnet).cpu().double(), copy.deepcopy(ctrl).cpu().double()
+    failed = check_premises(system, v64, c64)
+    if failed:
+        return Certificate(False, "refused", f"a premise of the certificate does not hold: {failed}",
+                           LocalCertificate(False, failed), wall_time_s=time.perf_counter() - t0)
     loc = local_certificate(system, c64)
     if not loc.ok:
         return Certificate(False, "unknown", loc.reason, loc, wall_time_s=time.perf_counter() - t0)

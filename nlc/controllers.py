@@ -118,12 +118,8 @@ class MLPController(Controller):
         return u
 
     def _raw_symbolic(self, x, ops):
-        u = self.h.symbolic(x, ops)
-        if self._centre:
-            u0 = self.h(torch.zeros(1, self.n_states, dtype=self.h.layers[0].weight.dtype))[0]
-            # a constant in any namespace: a zero-weight linear map with bias -u(0)
-            u = u + ops.linear(x, np.zeros((self.n_inputs, self.n_states)), -u0.detach().double().cpu().numpy())
-        return u
+        # h(x) - h(0) stated as such (not minus a rounded constant), so u(0) = 0 exactly
+        return ops.centred(self.h.symbolic, x) if self._centre else self.h.symbolic(x, ops)
 
 
 @register("lqr_mlp")

@@ -62,6 +62,18 @@ class VNet(nn.Module):
         super().__init__()
         self.n_states = positive_int("n_states", n_states)
 
+    #: the methods that compute V or its derivatives by a route of their own, not through forward
+    FAST_PATHS = ("value_and_lie", "value_grad_hessian")
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        # a subclass that changes the function (_forward) but not a parent's fast path would
+        # train and falsify one V and verify another: it gets the generic autograd paths back
+        if "_forward" in cls.__dict__:
+            for name in VNet.FAST_PATHS:
+                if name not in cls.__dict__:
+                    setattr(cls, name, getattr(VNet, name))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         check_dim(x, self.n_states, type(self).__name__)
         return self._forward(x)
@@ -208,9 +220,8 @@ class MonotoneMap(nn.Module):
     def symbolic(self, x, ops):
         d = lambda p: p.detach().double().cpu().numpy()
         w, amp, shift = np.exp(d(self.log_w)), np.exp(d(self.log_amp)), d(self.shift)
-        hidden = ops.tanh(ops.linear(x, w[:, None], shift))
-        out = ops.linear(hidden, amp[None, :], np.array([-(amp * np.tanh(shift)).sum()]))
-        return out + ops.linear(x, np.array([[math.exp(float(d(self.log_slope)))]]))
+        bumps = lambda z, o: o.linear(o.tanh(o.linear(z, w[:, None], shift)), amp[None, :])
+        return ops.centred(bumps, x) + ops.linear(x, np.array([[math.exp(float(d(self.log_slope)))]]))
 
 
 @register("polarnet")
@@ -321,8 +332,7 @@ class MLPV(VNet):
         return (self.h(x) - h0).squeeze(-1)
 
     def symbolic(self, x, ops):
-        h0 = float(self.h(torch.zeros(1, self.n_states, dtype=self.h.layers[0].weight.dtype)).item())
-        return ops.sum(self.h.symbolic(x, ops)) - h0
+        return ops.sum(ops.centred(self.h.symbolic, x))
 
 
 @register("lyapunov_net")
@@ -348,8 +358,7 @@ class LyapunovNet(VNet):
         return (self.h(x) - h0).abs().squeeze(-1) + self.gamma * (x * x).sum(-1)
 
     def symbolic(self, x, ops):
-        h0 = float(self.h(torch.zeros(1, self.n_states, dtype=self.h.layers[0].weight.dtype)).item())
-        return ops.abs(ops.sum(self.h.symbolic(x, ops)) - h0) + self.gamma * ops.sum(x * x)
+        return ops.abs(ops.sum(ops.centred(self.h.symbolic, x))) + self.gamma * ops.sum(x * x)
 
 
 @register("quadratic_form")

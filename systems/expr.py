@@ -5,9 +5,23 @@ of scalars and ``ops`` is one of the namespaces here (or the interval / jet name
 ``falsifiers.interval``). Scalars support ``+ - *``, unary ``-`` and division by a number; every
 other operation goes through ``ops``:
 
-    ``sin cos exp tanh abs sqrt square reciprocal``, ``where(lt(a, b), p, q)``, ``clamp(a, lo, hi)``,
-    ``stack(list) -> vector``, ``unstack(vector) -> list``, ``linear(vector, W, b) -> vector``,
-    ``cat(list of vectors)``, ``take(vector, indices)``, ``sum(vector) -> scalar``.
+    ``sin cos exp tanh abs sqrt square reciprocal``, ``where(lt(a, b), p, q, c1=False)``,
+    ``clamp(a, lo, hi)``, ``stack(list) -> vector``, ``unstack(vector) -> list``,
+    ``linear(vector, W, b) -> vector``, ``cat(list of vectors)``, ``take(vector, indices)``,
+    ``sum(vector) -> scalar``, ``centred(fn, vector) = fn(vector, ops) - fn(0, ops)``.
+
+Piecewise functions. ``where`` must define a continuous function: its branches agree where
+the condition switches (``check_where_continuity`` tests this on sampled segments, and
+``systems.check_system`` and the certificate run it). The verifiers then treat the switch as a
+kink: values and gradients are the hull of the branches', the second derivative is unbounded on
+boxes where the switch can happen. ``c1=True`` declares that the first derivatives agree at the
+switch as well (``paper_eq12``'s ``g``), which keeps the hull of the branches' second
+derivatives; the same check then tests the derivatives. ``clamp`` is always a kink.
+
+``centred(fn, x)`` is ``fn(x, ops) - fn(0, ops)`` with ``fn(vector, ops)`` written against any
+namespace (each namespace picks the one it evaluates the constant ``fn(0)`` in): it states that a network is re-centred at the origin, so that the value at 0 is
+exactly 0 in real arithmetic (a subtracted, rounded constant would leave ~1e-16 there), and the
+certificate can prove ``u(0) = 0`` and ``V(0) = 0``.
 
 V networks and controllers use the vector operations (``linear`` with constant weight matrices),
 so one formula serves torch, sympy, dReal and interval arithmetic alike.
@@ -20,7 +34,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-__all__ = ["TorchOps", "ObjectOps", "sympy_ops", "TORCH"]
+__all__ = ["TorchOps", "ObjectOps", "sympy_ops", "TORCH", "check_where_continuity"]
 
 
 class TorchOps:
@@ -42,15 +56,26 @@ class TorchOps:
 
     @staticmethod
     def lt(a, b):
-        return torch.as_tensor(a) < torch.as_tensor(b)
+        # a Python number meets a tensor at the tensor's precision (torch.as_tensor(0.3) would be
+        # float32, and a float64 state would switch at float32(0.3) instead of at 0.3)
+        if not isinstance(a, torch.Tensor) and not isinstance(b, torch.Tensor):
+            return torch.tensor(a < b)
+        return a < b
 
     @staticmethod
-    def where(cond, a, b):
+    def where(cond, a, b, c1=False):
+        ref = a if isinstance(a, torch.Tensor) else b
+        if isinstance(ref, torch.Tensor):
+            a = torch.as_tensor(a, dtype=ref.dtype, device=ref.device)
+            b = torch.as_tensor(b, dtype=ref.dtype, device=ref.device)
         return torch.where(cond, torch.as_tensor(a), torch.as_tensor(b))
 
     @staticmethod
     def clamp(a, lo, hi):
         return torch.clamp(a, lo, hi)
+
+    def centred(self, fn, v):
+        return fn(v, self) - fn(v.new_zeros(v.shape[-1:]), self)
 
     @staticmethod
     def stack(items: Sequence[Any]):
@@ -123,8 +148,11 @@ class ObjectOps:
     def lt(a, b):
         return a < b
 
-    def where(self, cond, a, b):
+    def where(self, cond, a, b, c1=False):
         return self._f["ite"](cond, a, b)
+
+    def centred(self, fn, v):
+        return fn(v, self) - fn(np.array([0 * e for e in v], dtype=object), self)
 
     def clamp(self, a, lo, hi):
         if isinstance(a, np.ndarray):
@@ -162,6 +190,105 @@ class ObjectOps:
         for e in v:
             total = total + e
         return total
+
+
+class _RecordingOps(TorchOps):
+    """The torch namespace that keeps the condition and branches of every ``where`` call."""
+
+    def __init__(self):
+        self.calls = []
+
+    def where(self, cond, a, b, c1=False):
+        out = TorchOps.where(cond, a, b)
+        a = torch.as_tensor(a, dtype=out.dtype) if not isinstance(a, torch.Tensor) else a
+        b = torch.as_tensor(b, dtype=out.dtype) if not isinstance(b, torch.Tensor) else b
+        self.calls.append((torch.as_tensor(cond), a, b, bool(c1)))
+        return out
+
+
+def _calls(fn, z):
+    rec = _RecordingOps()
+    fn(z, rec)
+    out = []
+    for cond, a, b, c1 in rec.calls:
+        if cond.dim() == 0 or cond.shape[0] != z.shape[0]:  # a constant condition never switches
+            out.append(None)
+            continue
+        cond, a, b = torch.broadcast_tensors(cond, a, b)
+        out.append((cond.reshape(len(z), -1), a.reshape(len(z), -1), b.reshape(len(z), -1), c1))
+    return out
+
+
+def check_where_continuity(fn, lower, upper, n_segments: int = 512, seed: int = 0, rtol: float = 1e-8,
+                           grad_rtol: float = 1e-6, what: str = "the function") -> str | None:
+    """Test that every ``where`` in ``fn`` is continuous (and C^1 where it says ``c1=True``).
+
+    Random segments of the box ``[lower, upper]`` (and segments through the origin) are
+    bisected to the points where a ``where``'s condition switches; there its two branches must
+    agree (and, with ``c1=True``, so must their gradients). This is a sampled test, not a proof:
+    the verifiers assume what it checks.
+
+    Arguments:
+        fn: ``fn(z, ops) -> tensor`` with ``z`` of shape ``(N, d)`` and a result of shape ``(N, *)``.
+        lower, upper: the box, ``d`` numbers each.
+
+    Returns:
+        ``None`` when every switch found passes, else a message naming the point.
+    """
+    lo = torch.as_tensor(lower, dtype=torch.float64)
+    hi = torch.as_tensor(upper, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(seed)
+    d = len(lo)
+    a = lo + (hi - lo) * torch.rand(n_segments, d, generator=gen, dtype=torch.float64)
+    b = lo + (hi - lo) * torch.rand(n_segments, d, generator=gen, dtype=torch.float64)
+    b[: n_segments // 4] = -a[: n_segments // 4].clamp(-hi.abs().min(), hi.abs().min())  # through 0
+    with torch.no_grad():
+        ca, cb = _calls(fn, a), _calls(fn, b)
+    if len(ca) != len(cb):
+        return f"{what} calls where a different number of times at different points"
+    for k, (ra, rb) in enumerate(zip(ca, cb)):
+        if ra is None or rb is None:
+            continue
+        rows, comps = (ra[0] != rb[0]).nonzero(as_tuple=True)
+        if not len(rows):
+            continue
+        za, zb, side = a[rows], b[rows], ra[0][rows, comps]
+        tl = torch.zeros(len(rows), 1, dtype=torch.float64)
+        th = torch.ones(len(rows), 1, dtype=torch.float64)
+        with torch.no_grad():
+            for _ in range(60):
+                tm = 0.5 * (tl + th)
+                cm = _calls(fn, za + tm * (zb - za))[k][0][torch.arange(len(rows)), comps]
+                same = (cm == side)[:, None]
+                tl, th = torch.where(same, tm, tl), torch.where(same, th, tm)
+        z = (za + tl * (zb - za)).requires_grad_(True)
+        with torch.enable_grad():
+            cond, va, vb, c1 = _calls(fn, z)[k]
+            pick = torch.arange(len(rows))
+            va, vb = va[pick, comps], vb[pick, comps]
+            gap = (va - vb).abs().detach()
+            bad = gap > rtol * (1 + va.detach().abs() + vb.detach().abs())
+            if bad.any():
+                i = int(bad.nonzero()[0])
+                return (f"{what} is discontinuous at z={z[i].detach().tolist()}: the branches of its where "
+                        f"(call {k + 1}) differ by {float(gap[i]):.3g} where the condition switches; a where "
+                        "must define a continuous function (make the branches agree at the switch)")
+            if c1:
+                grads = []
+                for v in (va, vb):
+                    g = torch.autograd.grad(v.sum(), z, retain_graph=True, allow_unused=True)[0] \
+                        if v.requires_grad else None
+                    grads.append(torch.zeros_like(z) if g is None else g)
+                gap = (grads[0] - grads[1]).abs().max(-1).values
+                scale = 1 + grads[0].abs().max(-1).values + grads[1].abs().max(-1).values
+                bad = gap > grad_rtol * scale
+                if bad.any():
+                    i = int(bad.nonzero()[0])
+                    return (f"{what} declares where(..., c1=True) (call {k + 1}) but the branches' gradients "
+                            f"differ by {float(gap[i]):.3g} at z={z[i].detach().tolist()}, where the condition "
+                            "switches: drop c1=True (the verifier then treats the switch as a kink) or make "
+                            "the derivatives agree")
+    return None
 
 
 def sympy_ops() -> ObjectOps:

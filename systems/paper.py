@@ -66,7 +66,8 @@ class PaperEq12(System):
         k = self.k
         if ops is None:
             return torch.where(x1.abs() < k, 0.5 * x1 * x1 / k, x1.abs() - 0.5 * k)
-        return ops.where(ops.lt(ops.abs(x1), k), x1 * x1 * (0.5 / k), ops.abs(x1) - 0.5 * k)
+        # C^1: both branches have value k/2 and slope sign(x1) at |x1| = k (check_system tests it)
+        return ops.where(ops.lt(ops.abs(x1), k), x1 * x1 * (0.5 / k), ops.abs(x1) - 0.5 * k, c1=True)
 
     def f(self, x, u):
         x1, x2 = x[..., 0], x[..., 1]

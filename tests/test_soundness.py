@@ -1,0 +1,382 @@
+"""False certificates: the constructions that were certified although false, and enclosure fuzz.
+
+Each construction below was certified by an earlier version (the saturation, the offset and the
+kink of the soundness issue); each test fails on that version and must never pass a false
+claim again. The fuzz checks the interval, jet and verifier bounds against dense float64
+samples for every registered V network and controller, saturating ones included.
+"""
+import math
+from fractions import Fraction
+
+import numpy as np
+import pytest
+import torch
+
+import nlc.controllers as controllers
+import nlc.vnets as vnets
+import systems
+from falsifiers import Condition, Problem, Region
+from falsifiers.exact import EXACT, ExactInterval, is_exact_zero
+from falsifiers.interval import Interval, Jet, JetOps
+from falsifiers.verify import bound_value, bound_violation
+from nlc.certify import certify, local_certificate
+from nlc.controllers import Controller
+from nlc.premises import check_premises
+from nlc.vnets import PolarNet, VNet
+from systems.expr import TORCH, check_where_continuity
+
+GEN = lambda s=0: torch.Generator().manual_seed(s)
+UNIT = systems.Box((-1.0, -1.0), (1.0, 1.0))
+
+
+# -- the systems of the constructions ------------------------------------------------------------
+class Saturated(systems.System):
+    """x1' = -x1 - 2 u1 + 2 u2, x2' = -x2 with |u1| <= a, |u2| <= b."""
+
+    n_states, n_inputs = 2, 2
+    domain = UNIT
+
+    def __init__(self, a=0.05, b=0.2):
+        self.input_bounds = systems.Box((-a, -b), (a, b))
+
+    def f(self, x, u):
+        return torch.stack([-x[..., 0] - 2 * u[..., 0] + 2 * u[..., 1], -x[..., 1]], -1)
+
+    def f_symbolic(self, x, u, ops):
+        return [-x[0] - 2 * u[0] + 2 * u[1], -x[1]]
+
+
+class Stable(systems.System):
+    """x1' = -x1 + u + q x1^2 e2-term, x2' = -x2 + q x1^2: linearisation -I (plus B = e1)."""
+
+    n_states, n_inputs = 2, 1
+    domain = UNIT
+
+    def __init__(self, q=0.0, offset=0.0, kink=0.0):
+        self.q, self.offset, self.kink = q, offset, kink
+
+    def f(self, x, u):
+        x1, x2 = x[..., 0], x[..., 1]
+        dx1 = -x1 + u[..., 0] + self.kink * (x1.abs() - x1.abs().clamp(max=0.5))
+        return torch.stack([dx1, -x2 + self.q * x1 * x1 + self.offset], -1)
+
+    def f_symbolic(self, x, u, ops):
+        x1, x2 = x
+        dx1 = -x1 + u[0] + self.kink * (ops.abs(x1) - ops.clamp(ops.abs(x1), -1.0, 0.5))
+        return [dx1, -x2 + self.q * x1 * x1 + self.offset]
+
+
+class Offset(Controller):
+    """u = -K x + b: u(0) = b."""
+
+    def __init__(self, system, b):
+        super().__init__(system)
+        self.K = torch.nn.Parameter(torch.tensor([[1.0, 0.0]]))
+        self.b = b
+
+    def _raw(self, x):
+        return -x @ self.K.T.to(x.dtype) + self.b
+
+    def _raw_symbolic(self, x, ops):
+        return ops.linear(x, -self.K.detach().double().numpy(), np.array([self.b]))
+
+
+class Hinge(VNet):
+    """V = |x|^2 + w max(x1 - 0.3, 0)(1 - x2^40): continuous, with a kink along x1 = 0.3."""
+
+    def __init__(self, n_states=2, w=3000.0, gap=0.0, c1=False):
+        super().__init__(n_states)
+        self.w, self.gap, self.c1 = w, gap, c1
+
+    def _forward(self, x):
+        x1, x2 = x[..., 0], x[..., 1]
+        hinge = torch.where(x1 < 0.3, torch.zeros_like(x1), x1 - 0.3 + self.gap)
+        return (x * x).sum(-1) + self.w * hinge * (1 - x2 ** 40)
+
+    def symbolic(self, x, ops):
+        x1, x2 = ops.unstack(x)
+        x8 = ops.square(ops.square(ops.square(x2)))
+        hinge = ops.where(ops.lt(x1, 0.3), 0.0 * x1, x1 - 0.3 + self.gap, c1=self.c1)
+        return ops.sum(x * x) + self.w * hinge * (1.0 - x8 * x8 * x8 * x8 * x8)
+
+
+def _holds_on_samples(system, vnet, ctrl, cert, n=40_000):
+    """Every sampled point of the certified set outside the inner ball has V' < 0."""
+    x = system.domain.sample(n, GEN(3))
+    prob = Problem(system, vnet, ctrl, Region(system.domain, 0.0), Condition())
+    with torch.no_grad():
+        v = vnet(x)
+    inside = (v <= cert.level) & (x.norm(dim=-1) > cert.local.inner_radius)
+    return bool((prob.violation(x[inside]) < 0).all())
+
+
+def _quadratic_decreases_on_ball(system, ctrl, loc, n=40_000):
+    P = torch.tensor(loc.P, dtype=torch.float64)
+    d = torch.randn(n, system.n_states, generator=GEN(4), dtype=torch.float64)
+    x = d / d.norm(dim=-1, keepdim=True) * loc.rho * torch.rand(n, 1, generator=GEN(5), dtype=torch.float64)
+    with torch.no_grad():
+        dV = 2 * ((x @ P) * system.f(x, ctrl(x))).sum(-1)
+    return bool((dV < 0).all())
+
+
+# -- 1. input saturation ------------------------------------------------------------------------
+@pytest.mark.parametrize("a,b,K", [(0.05, 0.2, [[-1.0, 0.0], [-1.0, 0.0]]), (0.1, 0.3, [[-1.0, 0.0], [-1.0, 0.0]]),
+                                   (0.02, 0.5, [[-2.0, 0.0], [-1.5, 0.0]])])
+def test_saturation_is_a_kink_not_a_smooth_hessian(a, b, K):
+    sys_ = Saturated(a, b)
+    u = controllers.make("linear", sys_, K=K).double()
+    loc = local_certificate(sys_, u)
+    assert loc.ok and _quadratic_decreases_on_ball(sys_, u, loc)
+    assert loc.rho <= a / abs(K[0][0]) * 1.0001  # the first switch bounds the smooth ball
+    cert = certify(sys_, vnets.make("quadratic", 2).double(), u, time_limit=60)
+    v = vnets.make("quadratic", 2).double()
+    if cert.certified:
+        assert _holds_on_samples(sys_, v, u, cert)
+        # the stable spurious equilibrium of the saturated loop must lie outside {V <= c}
+        x_eq = (2 * b - 2 * a)
+        assert cert.level < x_eq ** 2
+
+
+def test_paper_appendix_high_gain_local_certificate_holds_on_its_ball():
+    sys_ = systems.make("paper_appendix")
+    u = controllers.make("linear", sys_, K=[[0.0, 0.0], [100.0, 25.0]]).double()
+    loc = local_certificate(sys_, u)
+    assert loc.ok
+    assert _quadratic_decreases_on_ball(sys_, u, loc)
+    assert loc.rho < math.hypot(0.129, 0.108)  # where d/dt x'Px = +0.031 was proved
+
+
+def test_clamp_in_the_jet_algebra_has_an_unbounded_hessian_across_the_switch():
+    X = Jet.variables(Interval(torch.tensor([[-0.1]], dtype=torch.float64), torch.tensor([[0.1]], dtype=torch.float64)))
+    J = JetOps()
+    out = J.clamp(X[..., 0], -0.05, 0.05)
+    assert math.isinf(float(out.h.hi.max()))
+    inside = J.clamp(Jet.variables(Interval(torch.tensor([[-0.01]], dtype=torch.float64),
+                                            torch.tensor([[0.01]], dtype=torch.float64)))[..., 0], -0.05, 0.05)
+    assert float(inside.h.mag().max()) == 0.0
+
+
+# -- 2. the origin is not an equilibrium --------------------------------------------------------
+@pytest.mark.parametrize("b", [0.2, 1e-3, 1e-12])
+def test_controller_offset_is_refused(b):
+    sys_ = Stable()
+    cert = certify(sys_, vnets.make("quadratic", 2).double(), Offset(sys_, b).double(), time_limit=30)
+    assert not cert.certified and cert.status == "refused"
+    assert "F(0)" in cert.reason
+
+
+@pytest.mark.parametrize("offset", [0.1, 1e-13])
+def test_system_offset_is_refused(offset):
+    sys_ = Stable(offset=offset)
+    u = controllers.make("linear", sys_, K=[[1.0, 0.0]]).double()
+    cert = certify(sys_, vnets.make("quadratic", 2).double(), u, time_limit=30)
+    assert not cert.certified and cert.status == "refused" and "F(0)" in cert.reason
+
+
+@pytest.mark.parametrize("system", systems.names())
+@pytest.mark.parametrize("name", controllers.names())
+def test_every_controller_is_exactly_zero_at_the_origin(system, name):
+    sys_ = systems.make(system)
+    ctrl = controllers.make(name, sys_).double()
+    with torch.no_grad():
+        for p in ctrl.parameters():
+            p.add_(0.3 * torch.randn(p.shape, generator=GEN(1), dtype=p.dtype))
+    z = ExactInterval.point(torch.zeros(1, sys_.n_states, dtype=torch.float64))
+    assert is_exact_zero(sys_.f_vector(z, ctrl.symbolic(z, EXACT), EXACT))
+
+
+@pytest.mark.parametrize("name", vnets.names())
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_every_vnet_is_exactly_zero_at_the_origin(name, n):
+    torch.manual_seed(0)
+    v = vnets.make(name, n).double()
+    z = ExactInterval.point(torch.zeros(1, n, dtype=torch.float64))
+    assert is_exact_zero(v.symbolic(z, EXACT))
+
+
+def test_exact_evaluation_is_an_enclosure_and_exact_only_when_it_may_be():
+    a = ExactInterval.point(torch.tensor([0.1], dtype=torch.float64))
+    s = a + 0.2  # 0.1 + 0.2 is not a float: no point
+    assert float(s.lo) < float(s.hi)
+    assert Fraction(float(s.lo)) <= Fraction(0.1) + Fraction(0.2) <= Fraction(float(s.hi))
+    p = a * 3.0
+    assert float(p.lo) < float(p.hi)
+    half = ExactInterval.point(torch.tensor([0.5], dtype=torch.float64))
+    assert float((half * 4.0).lo) == float((half * 4.0).hi) == 2.0
+    tiny = ExactInterval.point(torch.tensor([1e-200], dtype=torch.float64))
+    under = tiny * tiny  # underflows to 0 in float64, but is not 0
+    assert not is_exact_zero(under)
+    assert is_exact_zero(EXACT.sin(ExactInterval.point(torch.zeros(1, dtype=torch.float64))) * a)
+
+
+# -- 3. a kink in V -----------------------------------------------------------------------------
+def test_mean_value_form_is_not_used_across_a_kink():
+    sys_ = Stable(q=15.0)
+    u = controllers.make("linear", sys_, K=[[0.0, 0.0]]).double()
+    prob = Problem(sys_, Hinge().double(), u, Region(UNIT, 0.0), Condition())
+    lo = torch.tensor([[0.25, 0.25]], dtype=torch.float64)
+    hi = torch.tensor([[0.5, 0.5]], dtype=torch.float64)
+    upper, _ = bound_violation(prob, lo, hi)
+    x = lo + (hi - lo) * torch.rand(100_000, 2, generator=GEN(), dtype=torch.float64)
+    assert float(prob.violation(x).max()) > 0.4  # V' = 0.41 > 0 at (0.275, 0.375)
+    assert float(upper) >= float(prob.violation(x).max())
+
+
+@pytest.mark.parametrize("q", [0.0, 15.0])
+def test_hinge_certificates_hold_on_samples(q):
+    sys_ = Stable(q=q)
+    u = controllers.make("linear", sys_, K=[[0.0, 0.0]]).double()
+    v = Hinge().double()
+    cert = certify(sys_, v, u, time_limit=60)
+    assert cert.status != "refused", cert.reason
+    if cert.certified:
+        assert _holds_on_samples(sys_, v, u, cert)
+
+
+def test_discontinuous_where_in_v_is_refused():
+    sys_ = Stable()
+    u = controllers.make("linear", sys_, K=[[1.0, 0.0]]).double()
+    cert = certify(sys_, Hinge(gap=0.01).double(), u, time_limit=30)
+    assert cert.status == "refused" and "discontinuous" in cert.reason
+
+
+def test_false_c1_declaration_is_refused():
+    sys_ = Stable()
+    u = controllers.make("linear", sys_, K=[[1.0, 0.0]]).double()
+    cert = certify(sys_, Hinge(c1=True).double(), u, time_limit=30)
+    assert cert.status == "refused" and "c1=True" in cert.reason
+
+
+def test_kink_in_the_system_and_in_the_controller_keeps_certificates_true():
+    sys_ = Stable(kink=3.0)  # x1' gains 3 (|x1| - 0.5) for |x1| > 0.5: an unstable region there
+    u = controllers.make("linear", sys_, K=[[1.0, 0.0]]).double()
+    v = vnets.make("quadratic", 2).double()
+    cert = certify(sys_, v, u, time_limit=60)
+    assert cert.status != "refused", cert.reason
+    if cert.certified:
+        assert _holds_on_samples(sys_, v, u, cert)
+    sat = Saturated(0.3, 0.3)
+    u = controllers.make("linear", sat, K=[[2.0, 0.0], [0.5, 0.0]]).double()
+    cert = certify(sat, v, u, time_limit=60)
+    if cert.certified:
+        assert _holds_on_samples(sat, v, u, cert)
+
+
+def test_paper_eq12_g_is_c1_and_a_fake_c1_is_caught():
+    sys_ = systems.make("paper_eq12")
+    fn = lambda z, ops: sys_.f_vector(z[..., :2], z[..., 2:], ops)
+    box = (-1.0, -1.0, -3.0, -3.0), (1.0, 1.0, 3.0, 3.0)
+    assert check_where_continuity(fn, *box) is None
+    bad = lambda z, ops: ops.stack([ops.where(ops.lt(ops.abs(z[..., 0]), 0.5), z[..., 0] * z[..., 0],
+                                              2.0 * ops.abs(z[..., 0]) - 0.75, c1=True)])
+    assert "c1=True" in check_where_continuity(bad, (-1.0,), (1.0,))
+
+
+# -- outward rounding -------------------------------------------------------------------------
+def test_jet_division_by_a_constant_encloses_the_exact_quotient():
+    x = torch.tensor([-0.5945477577794818, 0.1, 1.0 / 3.0, 7.0], dtype=torch.float64)
+    J = Jet(Interval.point(x), Interval.point(torch.zeros(4, 1, dtype=torch.float64)))
+    for c in (6.3, 3.0, 0.7, 10.0):
+        q = J / c
+        for xi, lo, hi in zip(x.tolist(), q.v.lo.tolist(), q.v.hi.tolist()):
+            exact = Fraction(xi) / Fraction(c)
+            assert Fraction(lo) <= exact <= Fraction(hi)
+
+
+def test_centred_form_offsets_are_rounded_outwards():
+    # X - c for a box whose centre is not representable on the box's grid: each endpoint
+    # difference is rounded, and the enclosure must contain the exact differences
+    lo = torch.tensor([[0.1, -0.7]], dtype=torch.float64)
+    hi = torch.tensor([[0.30000000000000004, 0.2]], dtype=torch.float64)
+    c = 0.5 * (lo + hi)
+    from falsifiers.verify import _offsets
+    for j in range(2):
+        off = _offsets(lo, hi, c, j)
+        assert Fraction(float(off.lo)) <= Fraction(float(lo[0, j])) - Fraction(float(c[0, j]))
+        assert Fraction(float(off.hi)) >= Fraction(float(hi[0, j])) - Fraction(float(c[0, j]))
+
+
+def test_nan_in_the_closed_loop_is_a_refusal():
+    sys_ = Stable()
+    u = controllers.make("linear", sys_, K=[[1.0, 0.0]]).double()
+    with torch.no_grad():
+        u.K[0, 1] = float("nan")
+    cert = certify(sys_, vnets.make("quadratic", 2).double(), u, time_limit=10)
+    assert not cert.certified
+
+
+# -- symbolic == torch ------------------------------------------------------------------------
+class WrongPolar(PolarNet):
+    """Overrides the function only: the inherited fast paths and symbolic form are PolarNet's."""
+
+    def _forward(self, x):
+        return super()._forward(x) + 0.5 * torch.sin(3 * x[..., 0]) ** 2
+
+
+def test_subclass_overriding_forward_gets_correct_fast_paths():
+    torch.manual_seed(0)
+    v = WrongPolar(2).double()
+    x = torch.rand(64, 2, generator=GEN(), dtype=torch.float64) * 2 - 1
+    d = torch.randn(64, 2, generator=GEN(1), dtype=torch.float64)
+    val, lie = v.value_and_lie(x, d)
+    xg = x.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(v(xg).sum(), xg)
+    torch.testing.assert_close(lie, (g * d).sum(-1))
+    V, G, H = v.value_grad_hessian(x)
+    torch.testing.assert_close(G, g)
+
+
+def test_symbolic_form_that_differs_from_forward_is_refused():
+    sys_ = systems.make("paper_appendix")
+    u = controllers.make("linear", sys_).double()
+    why = check_premises(sys_, WrongPolar(2).double(), u)
+    assert why and "symbolic form disagrees" in why
+
+
+# -- enclosure fuzz ---------------------------------------------------------------------------
+def _networks():
+    for name in vnets.names():
+        for cname in controllers.names():
+            yield name, cname
+
+
+@pytest.mark.parametrize("vname,cname", list(_networks()))
+def test_bounds_enclose_dense_samples(vname, cname):
+    """bound_value and bound_violation enclose V and V' on random boxes, for random networks of
+    every V back end and controller on the saturating paper_appendix (inputs in (-5, 5))."""
+    torch.manual_seed(7)
+    sys_ = systems.make("paper_appendix")
+    v = vnets.make(vname, 2).double()
+    u = controllers.make(cname, sys_).double()
+    with torch.no_grad():
+        for p in list(v.parameters()) + list(u.parameters()):
+            p.add_(0.5 * torch.randn(p.shape, generator=GEN(2), dtype=p.dtype))
+        if hasattr(u, "K"):
+            u.K.mul_(20.0)  # saturate
+    prob = Problem(sys_, v, u, Region(UNIT, 0.0), Condition())
+    gen = GEN(8)
+    c = torch.rand(24, 2, generator=gen, dtype=torch.float64) * 1.6 - 0.8
+    w = torch.rand(24, 2, generator=gen, dtype=torch.float64) * 0.2
+    lo, hi = c - w, c + w
+    upper, value = bound_violation(prob, lo, hi)
+    vb = bound_value(prob, lo, hi)
+    x = lo[:, None] + (hi - lo)[:, None] * torch.rand(24, 2000, 2, generator=gen, dtype=torch.float64)
+    flat = x.reshape(-1, 2)
+    with torch.no_grad():
+        vv = v(flat).reshape(24, -1)
+    viol = prob.violation(flat).detach().reshape(24, -1)
+    assert (viol <= upper[:, None]).all()
+    for enc in (value, vb):
+        assert ((vv >= enc.lo[:, None]) & (vv <= enc.hi[:, None])).all()
+
+
+def test_python_flint_agrees_where_installed():
+    flint = pytest.importorskip("flint", reason="python-flint is optional: pip install -e '.[flint]'")
+    from falsifiers.interval import INTERVAL
+    xs = torch.linspace(-3, 3, 301, dtype=torch.float64)
+    X = Interval(xs, xs + 1e-3)
+    for name in ("exp", "tanh", "sin", "cos"):
+        Y = getattr(INTERVAL, name)(X)
+        for a, b, lo, hi in zip(X.lo.tolist(), X.hi.tolist(), Y.lo.tolist(), Y.hi.tolist()):
+            ball = getattr(flint.arb(a).union(flint.arb(b)), name)()
+            assert lo <= float(ball.lower()) and float(ball.upper()) <= hi
