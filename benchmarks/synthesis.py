@@ -43,9 +43,10 @@ QUICK = {
 }
 
 
-def cell_config(system, vnet, trainer, seed, quick=False, stress=None, verify_time=60.0) -> dict:
+def cell_config(system, vnet, trainer, seed, quick=False, stress=None, verify_time=None,
+                verify_max_boxes=1_000_000) -> dict:
     cfg = {"system": system, "vnet": vnet, "seed": seed, "trainer": {"name": trainer, "params": {}},
-           "verify_time_limit": verify_time}
+           "verify_time_limit": verify_time, "verify_max_boxes": verify_max_boxes}
     for part in (RECIPE[trainer], QUICK[trainer] if quick else {}):
         for k, v in part.items():
             cfg[k] = json.loads(json.dumps(v))
@@ -193,7 +194,11 @@ def main(argv=None) -> int:
                    help="start every V from a fit to this multi-minimum field (default c_nine_minima)")
     p.add_argument("--jobs", type=int, default=1, help="local worker processes")
     p.add_argument("--scheduler", help="address of a Dask distributed scheduler (needs dask[distributed])")
-    p.add_argument("--verify-time", type=float, default=60.0)
+    p.add_argument("--verify-max-boxes", type=int, default=1_000_000,
+                   help="the verifier's budget in boxes (deterministic; default 1,000,000)")
+    p.add_argument("--verify-time", type=float, default=None,
+                   help="an extra wall-clock limit for the verifier in seconds (default: none, so a cell's "
+                        "verdict does not depend on the machine's load)")
     p.add_argument("--reanalyse", action="store_true",
                    help="re-run the equilibrium and critical-point detectors on the finished cells of --out "
                         "(after a detector fix), then exit; re-run the grid command to rewrite its tables")
@@ -240,7 +245,7 @@ def main(argv=None) -> int:
                         continue
                     if d.exists():
                         shutil.rmtree(d)  # an unfinished cell starts over
-                    todo.append((cell_config(s, v, t, seed, a.quick, a.stress, a.verify_time), str(d)))
+                    todo.append((cell_config(s, v, t, seed, a.quick, a.stress, a.verify_time, a.verify_max_boxes), str(d)))
     print(f"{len(todo)} cells to run ({len(list((out / 'cells').glob('*/summary.json')))} already finished)")
     t0 = time.perf_counter()
     done = 0

@@ -32,9 +32,11 @@ from systems.registry import ParameterError
 from .base import Falsifier, Problem, Result, Status, register
 from .interval import INTERVAL, Interval, Jet, JetOps
 
-__all__ = ["IntervalVerifier", "bound_violation", "bound_value", "branch_and_bound", "BranchAndBound"]
+__all__ = ["DEFAULT_MAX_BOXES", "IntervalVerifier", "bound_violation", "bound_value", "branch_and_bound", "BranchAndBound"]
 
 _JET = JetOps()
+#: the verifier's default budget: about 10x the 102,466 boxes of the default paper_eq12 certificate
+DEFAULT_MAX_BOXES = 1_000_000
 
 
 def _closed_loop(problem: Problem, x):
@@ -140,9 +142,12 @@ def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBo
     ``confirm(points) -> (points, values)`` receives the centres of undecided boxes and returns
     those that provably break the property; the search stops once ``max_points`` are found.
     ``settings`` supplies ``max_boxes, time_limit, batch, min_width, initial_splits, max_points``.
+    The stop rule is the number of boxes (deterministic for given networks); ``time_limit``
+    (seconds, ``None`` for none) is an explicit extra, reported as the stop reason when it fired.
     """
     s = settings or IntervalVerifier()
     t0 = time.perf_counter()
+    deadline = None if s.time_limit is None else t0 + s.time_limit
     dlo, dhi = region.domain.tensors(torch.float64)
     n = len(dlo)
     k = s.initial_splits
@@ -161,7 +166,7 @@ def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBo
             if processed >= s.max_boxes:
                 stop_reason = "max_boxes"
                 break
-            if time.perf_counter() - t0 > s.time_limit:
+            if deadline is not None and time.perf_counter() > deadline:
                 stop_reason = "time_limit"
                 break
             lo, hi = stack.pop()
@@ -221,8 +226,10 @@ class IntervalVerifier(Falsifier):
     """Interval branch and bound; the only built-in method that may answer ``verified``.
 
     Arguments:
-        max_boxes: boxes to process before giving up (``unknown``).
-        time_limit: seconds before giving up.
+        max_boxes: boxes to process before giving up (``unknown``, stopped by ``max_boxes``):
+            the budget, counted in work so that the answer does not depend on the machine's load.
+        time_limit: seconds before giving up, or ``None`` (default) for no clock; a run it
+            stops is ``unknown`` with the reason ``time_limit``, which says nothing about V.
         batch: boxes bounded at once.
         min_width: boxes narrower than this (relative to the domain) are not split further.
         initial_splits: the domain starts as this many boxes per axis.
@@ -231,11 +238,11 @@ class IntervalVerifier(Falsifier):
 
     sound = True
 
-    def __init__(self, max_boxes: int = 2_000_000, time_limit: float = 120.0, batch: int = 8192,
+    def __init__(self, max_boxes: int = DEFAULT_MAX_BOXES, time_limit: float | None = None, batch: int = 8192,
                  min_width: float = 1e-7, initial_splits: int = 8, mean_value: bool = True,
                  max_points: int = 512):
         self.max_boxes = _positive("interval max_boxes", max_boxes)
-        self.time_limit = _positive("interval time_limit", time_limit, float)
+        self.time_limit = None if time_limit is None else _positive("interval time_limit", time_limit, float)
         self.batch = _positive("interval batch", batch)
         self.min_width = _positive("interval min_width", min_width, float)
         self.initial_splits = _positive("interval initial_splits", initial_splits)
@@ -267,6 +274,7 @@ class IntervalVerifier(Falsifier):
         res = Result(Status.UNKNOWN, torch.zeros(0, n, dtype=torch.float64), torch.zeros(0, dtype=torch.float64),
                      out.stats, f"stopped by {out.stop_reason} with {len(out.unproved)} unproved boxes")
         res.unproved = out.unproved
+        res.stats["stop_reason"] = out.stop_reason
         return res
 
     @staticmethod

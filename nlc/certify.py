@@ -32,7 +32,7 @@ import torch
 
 from falsifiers import Condition, Problem, Region, Status
 from falsifiers.interval import Interval, Jet, JetOps
-from falsifiers.verify import IntervalVerifier, bound_value, branch_and_bound
+from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bound_value, branch_and_bound
 from systems import Box
 from .lqr import LMIError, lyapunov_lmi
 from .premises import check_premises
@@ -69,6 +69,9 @@ class Certificate:
     boxes: int = 0
     wall_time_s: float = 0.0
     counterexamples: torch.Tensor | None = field(default=None, repr=False)
+    #: what ended an ``unknown`` verdict: ``max_boxes`` or ``time_limit`` (a budget, not a
+    #: property of V), ``min_width``, or ``None``
+    stopped_by: str | None = None
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -171,7 +174,7 @@ def _boundary_lower_bound(problem: Problem, splits: int = 64) -> float:
     return float(torch.stack(lows).min())
 
 
-def certify(system, vnet, ctrl, time_limit: float = 120.0, max_boxes: int = 2_000_000,
+def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int = DEFAULT_MAX_BOXES,
             level_steps: int = 6, annulus_verifier=None) -> Certificate:
     """Certify asymptotic stability of the origin with region of attraction ``{V <= c2}``.
 
@@ -179,7 +182,15 @@ def certify(system, vnet, ctrl, time_limit: float = 120.0, max_boxes: int = 2_00
     domain boundary (``level_steps`` halvings) until ``V' < 0`` is proved on the annulus.
     ``annulus_verifier``: the sound method for that step (default: interval branch and bound;
     ``falsifiers.make("dreal")`` asks dReal instead). The other steps always use intervals.
+
+    Budgets: ``max_boxes`` boxes in all (every phase draws on the same count), so the verdict
+    is a function of the networks alone; ``time_limit`` seconds, off by default, is an explicit
+    extra whose firing is reported as ``stopped_by="time_limit"``.
     """
+    if isinstance(max_boxes, bool) or not isinstance(max_boxes, int) or max_boxes < 1:
+        raise ValueError(f"certify max_boxes must be a positive int, got {max_boxes!r}")
+    if time_limit is not None and not (isinstance(time_limit, (int, float)) and time_limit > 0):
+        raise ValueError(f"certify time_limit must be None or a positive number of seconds, got {time_limit!r}")
     t0 = time.perf_counter()
     v64, c64 = copy.deepcopy(vnet).cpu().double(), copy.deepcopy(ctrl).cpu().double()
     failed = check_premises(system, v64, c64)
@@ -190,6 +201,16 @@ def certify(system, vnet, ctrl, time_limit: float = 120.0, max_boxes: int = 2_00
     if not loc.ok:
         return Certificate(False, "unknown", loc.reason, loc, wall_time_s=time.perf_counter() - t0)
     settings = IntervalVerifier(max_boxes=max_boxes, time_limit=time_limit)
+
+    def left(boxes_used):
+        """The verifier for the next phase, with what is left of both budgets (None: spent)."""
+        if boxes_used >= max_boxes:
+            return None, "max_boxes"
+        t = None if time_limit is None else time_limit - (time.perf_counter() - t0)
+        if t is not None and t <= 0:
+            return None, "time_limit"
+        return IntervalVerifier(max_boxes=max_boxes - boxes_used, time_limit=t), None
+
     base = Problem(system, v64, c64, Region(system.domain, 0.0), Condition())
     n = system.n_states
     # c1: half the smallest V sampled on E's inscribed sphere, so {V <= c1} can fit inside E;
@@ -216,22 +237,23 @@ def certify(system, vnet, ctrl, time_limit: float = 120.0, max_boxes: int = 2_00
     if not out_e.complete:
         return Certificate(False, "unknown", f"could not prove V > {c1:.3g} outside the local ellipsoid "
                            f"({out_e.stop_reason}); V is too flat near the origin for the local certificate",
-                           loc, inner_level=c1, boxes=boxes, wall_time_s=time.perf_counter() - t0)
+                           loc, inner_level=c1, boxes=boxes, wall_time_s=time.perf_counter() - t0,
+                           stopped_by=out_e.stop_reason)
     c_boundary = _boundary_lower_bound(base)
     if c_boundary <= c1:
         return Certificate(False, "unknown", "V's lower bound on the domain boundary is below the inner level",
                            loc, inner_level=c1, boxes=boxes, wall_time_s=time.perf_counter() - t0)
     level = c_boundary * _SAFETY
-    verifier = annulus_verifier or IntervalVerifier(max_boxes=max_boxes, time_limit=time_limit)
-    if not getattr(verifier, "sound", False):
-        raise ValueError(f"certify needs a sound verifier for the annulus, got {type(verifier).__name__}")
-    last = None
+    if annulus_verifier is not None and not getattr(annulus_verifier, "sound", False):
+        raise ValueError(f"certify needs a sound verifier for the annulus, got {type(annulus_verifier).__name__}")
+    last, stopped_by = None, None
     for _ in range(level_steps):
-        remaining = time_limit - (time.perf_counter() - t0)
-        if remaining <= 0 or level <= c1:
+        if level <= c1:
             break
-        if hasattr(verifier, "time_limit"):
-            verifier.time_limit = remaining
+        verifier, stopped_by = left(boxes)
+        if verifier is None:
+            break
+        verifier = annulus_verifier or verifier
         prob = Problem(system, v64, c64, Region(system.domain, r_in, level=level), Condition())
         res = verifier(prob)
         boxes += res.stats.get("boxes", 0)
@@ -248,8 +270,14 @@ def certify(system, vnet, ctrl, time_limit: float = 120.0, max_boxes: int = 2_00
                 lower = float(v64(res.points).min())
             level = min(0.5 * level, lower * _SAFETY) if lower > c1 else 0.5 * level
         else:
+            stopped_by = res.stats.get("stop_reason")
+            if stopped_by in ("max_boxes", "time_limit"):
+                break  # the budget is spent: a lower level would get nothing
             level *= 0.5
     status = "counterexamples" if last is not None and last.status == Status.COUNTEREXAMPLES else "unknown"
+    if status == "counterexamples":
+        stopped_by = None
     return Certificate(False, status, "V' < 0 could not be proved on any sublevel annulus tried"
-                       + (f" ({last.message})" if last else ""), loc, None, None, c1, boxes,
-                       time.perf_counter() - t0, None if last is None else last.points)
+                       + (f" ({last.message})" if last else "") + (f"; budget spent: {stopped_by}" if stopped_by else ""),
+                       loc, None, None, c1, boxes, time.perf_counter() - t0,
+                       None if last is None else last.points, stopped_by)

@@ -92,7 +92,8 @@ class RunConfig:
     controller: ComponentConfig = ComponentConfig("mlp")
     falsifier: ComponentConfig = ComponentConfig("pgd")
     verifier: str = "interval"
-    verify_time_limit: float = 120.0
+    verify_max_boxes: int = 1_000_000
+    verify_time_limit: float | None = None
     loss: LossConfig = LossConfig()
     loop: LoopConfig = LoopConfig()
     trainer: ComponentConfig = ComponentConfig("cegis")
@@ -108,7 +109,9 @@ class RunConfig:
         _integer("seed", self.seed, minimum=0)
         if self.verifier not in ("interval", "dreal", "none"):
             raise ConfigError(f"verifier must be 'interval', 'dreal' or 'none', got {self.verifier!r}")
-        _number("verify_time_limit", self.verify_time_limit, minimum=0.0, strict=True)
+        _integer("verify_max_boxes", self.verify_max_boxes, minimum=1)
+        if self.verify_time_limit is not None:
+            _number("verify_time_limit", self.verify_time_limit, minimum=0.0, strict=True)
         if self.dtype not in ("float32", "float64"):
             raise ConfigError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         if not isinstance(self.device, str) or not (self.device == "cpu" or self.device.startswith("cuda")):

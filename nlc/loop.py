@@ -420,8 +420,9 @@ def add_verifier_counterexamples(data: torch.Tensor, points: torch.Tensor, regio
 def _certify(config, system, vnet, ctrl):
     annulus = None
     if config.verifier == "dreal":
-        annulus = falsifiers.make("dreal", timeout=config.verify_time_limit)
-    return certify(system, vnet, ctrl, time_limit=config.verify_time_limit, annulus_verifier=annulus)
+        annulus = falsifiers.make("dreal", **({"timeout": config.verify_time_limit} if config.verify_time_limit else {}))
+    return certify(system, vnet, ctrl, time_limit=config.verify_time_limit, max_boxes=config.verify_max_boxes,
+                   annulus_verifier=annulus)
 
 
 def _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, run_path, progress) -> RunResult:

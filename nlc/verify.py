@@ -1,7 +1,10 @@
 """``python -m nlc.verify RUN_DIR``: re-verify a saved run (local certificate + interval B&B).
 
-Writes ``RUN_DIR/verify.json`` and prints the verdict. Exit codes: 0 certified, 1 not
-certified (unknown or counterexamples), 2 usage error.
+Writes ``RUN_DIR/verify.json`` and prints the verdict (``--json``: one JSON object on stdout
+instead of the text). The budget is ``--max-boxes`` boxes (deterministic: the same networks get
+the same verdict on any machine, idle or busy); ``--time-limit`` adds a wall-clock limit,
+reported as ``stopped_by: time_limit`` when it is what ended the run. Exit codes: 0 certified,
+1 not certified (unknown, counterexamples or a refused premise), 2 usage error.
 """
 from __future__ import annotations
 
@@ -10,11 +13,36 @@ import json
 import sys
 from pathlib import Path
 
+from falsifiers.verify import DEFAULT_MAX_BOXES
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        self.print_usage(sys.stderr)
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _positive(kind):
+    def parse(text):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a positive {kind.__name__}, got {text!r}") from None
+        if not v > 0:
+            raise argparse.ArgumentTypeError(f"expected a positive {kind.__name__}, got {text!r}")
+        return v
+    return parse
+
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m nlc.verify", description=__doc__.split("\n\n")[0])
+    p = _Parser(prog="python -m nlc.verify", description=__doc__.split("\n\n")[0])
     p.add_argument("run_dir")
-    p.add_argument("--time-limit", type=float, default=120.0)
+    p.add_argument("--max-boxes", type=_positive(int), default=DEFAULT_MAX_BOXES,
+                   help=f"boxes the verifier may process in all (default {DEFAULT_MAX_BOXES:,})")
+    p.add_argument("--time-limit", type=_positive(float), default=None,
+                   help="seconds before giving up (default: no clock)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (status, reason, boxes, ...)")
     try:
         args = p.parse_args(argv)
     except SystemExit as e:
@@ -30,12 +58,20 @@ def main(argv=None) -> int:
     except (ValueError, KeyError, TypeError, RuntimeError) as e:
         print(f"error: cannot load {d}: {e}", file=sys.stderr)
         return 2
-    cert = certify(system, vnet, ctrl, time_limit=args.time_limit)
+    cert = certify(system, vnet, ctrl, time_limit=args.time_limit, max_boxes=args.max_boxes)
     out = cert.as_dict()
-    (d / "verify.json").write_text(json.dumps(out, indent=2))
-    print(f"{cert.status}: {cert.reason}")
-    print(f"boxes {cert.boxes}, {cert.wall_time_s:.1f} s; local certificate radius {cert.local.rho:.3g}"
-          + (f"; certified level {cert.level:.4g}, area fraction {cert.area_fraction:.3f}" if cert.certified else ""))
+    out["seconds"] = out["wall_time_s"]
+    try:
+        (d / "verify.json").write_text(json.dumps(out, indent=2))
+    except OSError as e:
+        print(f"warning: could not write {d / 'verify.json'}: {e}", file=sys.stderr)
+    if args.json:
+        keys = ("status", "reason", "stopped_by", "boxes", "seconds", "level", "area_fraction", "certified")
+        print(json.dumps({k: out[k] for k in keys}))
+    else:
+        print(f"{cert.status}: {cert.reason}")
+        print(f"boxes {cert.boxes}, {cert.wall_time_s:.1f} s; local certificate radius {cert.local.rho:.3g}"
+              + (f"; certified level {cert.level:.4g}, area fraction {cert.area_fraction:.3f}" if cert.certified else ""))
     return 0 if cert.certified else 1
 
 

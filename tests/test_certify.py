@@ -69,3 +69,56 @@ def test_nlc_verify_cli(tmp_path):
     out = json.loads((tmp_path / "verify.json").read_text())
     assert out["certified"] and out["level"] > 0 and out["boxes"] > 0
     assert verify_main([str(tmp_path / "missing")]) == 2
+
+
+class _SlowClock:
+    """A perf_counter that advances 1000 s at every call: a machine under heavy load."""
+
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        self.t += 1000.0
+        return self.t
+
+
+def test_verdict_does_not_depend_on_the_clock(monkeypatch):
+    sys_, v, u, _ = _lqr_pair()
+    idle = certify(sys_, v, u)
+    import falsifiers.verify as fv
+    import nlc.certify as nc
+    clock = _SlowClock()
+    monkeypatch.setattr(fv.time, "perf_counter", clock)
+    monkeypatch.setattr(nc.time, "perf_counter", clock)
+    busy = certify(sys_, v, u)
+    assert idle.certified and busy.certified
+    assert (busy.status, busy.level, busy.boxes) == (idle.status, idle.level, idle.boxes)
+    timed = certify(sys_, v, u, time_limit=1.0)  # an explicit clock that the slow machine overruns
+    assert not timed.certified and timed.status == "unknown" and timed.stopped_by == "time_limit"
+
+
+def test_box_budget_is_reported_as_the_stop_reason():
+    sys_, v, u, _ = _lqr_pair()
+    cert = certify(sys_, v, u, max_boxes=200)
+    assert not cert.certified and cert.stopped_by == "max_boxes" and cert.boxes <= 200 + 8192
+    with pytest.raises(ValueError, match="max_boxes"):
+        certify(sys_, v, u, max_boxes=0)
+
+
+def test_nlc_verify_json_and_budgets(tmp_path, capsys):
+    sys_, v, u, P = _lqr_pair()
+    cfg = {"system": "paper_eq12", "vnet": {"name": "quadratic", "params": {"P": P.tolist()}},
+           "controller": {"name": "linear", "params": {}}}
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    torch.save(v.float().state_dict(), tmp_path / "vnet.pt")
+    torch.save(u.float().state_dict(), tmp_path / "controller.pt")
+    capsys.readouterr()
+    assert verify_main([str(tmp_path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["status"] == "certified" and out["boxes"] > 0 and out["stopped_by"] is None
+    assert verify_main([str(tmp_path), "--json", "--max-boxes", "100"]) == 1
+    out = json.loads(capsys.readouterr().out)
+    assert out["status"] == "unknown" and out["stopped_by"] == "max_boxes"
+    for bad in (["--max-boxes", "0"], ["--max-boxes", "x"], ["--time-limit", "-1"]):
+        assert verify_main([str(tmp_path), *bad]) == 2
+        assert "expected a positive" in capsys.readouterr().err
