@@ -38,11 +38,13 @@ class Status(str, enum.Enum):
 @dataclass(frozen=True)
 class Region:
     """The box ``domain`` minus the open ball of ``exclude_radius`` around the origin,
-    optionally intersected with the sublevel set ``{V <= level}``."""
+    optionally intersected with the sublevel set ``{V <= level}`` and with ``{V >= inner_level}``
+    (the annulus of a certificate whose inner set ``{V < inner_level}`` is proved otherwise)."""
 
     domain: Box
     exclude_radius: float = 0.1
     level: float | None = None
+    inner_level: float | None = None
 
     def __post_init__(self):
         if not isinstance(self.domain, Box):
@@ -54,6 +56,8 @@ class Region:
             raise ParameterError(f"exclude_radius={r} leaves no room inside the domain {self.domain}; use a smaller radius")
         if self.level is not None and not self.level > 0:
             raise ParameterError(f"level must be > 0 or None, got {self.level!r}")
+        if self.inner_level is not None and not (self.inner_level > 0 and (self.level is None or self.inner_level < self.level)):
+            raise ParameterError(f"inner_level must be > 0 and below level, got {self.inner_level!r}")
 
     def project(self, x: torch.Tensor) -> torch.Tensor:
         """Onto the box, then radially out of the ball."""

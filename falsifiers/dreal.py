@@ -190,6 +190,8 @@ def _solve(problem, delta, conn):  # runs in the child process
         parts.append(sum(x * x for x in xs) >= reg.exclude_radius ** 2)
         if reg.level is not None:
             parts.append(V <= reg.level)
+        if reg.inner_level is not None:
+            parts.append(V >= reg.inner_level)
         bad = viol >= 0
         if problem.condition.check_positivity:
             bad = dreal.Or(bad, V <= 0)

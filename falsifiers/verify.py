@@ -80,15 +80,19 @@ def bound_value(problem: Problem, lo: torch.Tensor, hi: torch.Tensor) -> Interva
     return Interval(lo_b, hi_b)
 
 
-def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, mean_value: bool = True):
+def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, mean_value: bool = True,
+                    sensitivity: bool = False):
     """Upper bound of the violation on each box, and an enclosure of ``V`` there.
 
     Arguments:
         lo, hi: ``(B, n)`` float64 box corners.
+        sensitivity: also return, per box and axis, how much of the centred form's excess
+            that axis carries (``|[dV'/dx_j]| width_j``; ``nan`` where the centred form is not
+            used), which is what splitting that axis can remove.
 
     Returns:
         ``(upper, V)``: ``(B,)`` upper bounds of ``V' + margin + margin_rate ||x||^2`` and the
-        ``Interval`` of ``V`` on each box.
+        ``Interval`` of ``V`` on each box; ``(upper, V, sens)`` with ``sensitivity``.
     """
     box = Interval(lo, hi)
     n = lo.shape[-1]
@@ -107,13 +111,16 @@ def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, mean_v
         centred = torch.nan_to_num((vdot_c + spread).hi, nan=math.inf)  # inf * 0 from unbounded Hessians
         upper = torch.minimum(natural, centred)
         value = V.v
+        sens = vdot.g.mag() * (hi - lo)
+        sens = torch.where(torch.isfinite(centred)[:, None] & (centred < natural)[:, None], sens, math.nan)
     else:
         V = problem.vnet.symbolic(Jet.variables(box, order=1), _JET)
         F = _closed_loop(problem, box)
         upper = _sum([V.g[..., i] * F[..., i] for i in range(n)]).hi
         value = V.v
-    upper = (Interval(upper, upper) + _margin(cond, box)).hi
-    return torch.nan_to_num(upper, nan=math.inf), value
+        sens = torch.full_like(lo, math.nan)
+    upper = torch.nan_to_num((Interval(upper, upper) + _margin(cond, box)).hi, nan=math.inf)
+    return (upper, value, sens) if sensitivity else (upper, value)
 
 
 def _positive(name, value, kind=int):
@@ -181,8 +188,10 @@ def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBo
             if not len(lo):
                 continue
             ok = decide(lo, hi)
+            ok, score = ok if isinstance(ok, tuple) else (ok, None)
             proved += int(ok.sum())
             lo, hi = lo[~ok], hi[~ok]
+            score = None if score is None else score[~ok]
             if not len(lo):
                 continue
             centre = 0.5 * (lo + hi)
@@ -201,7 +210,14 @@ def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBo
             lo, hi, width = lo[splittable], hi[splittable], width[splittable]
             if not len(lo):
                 continue
-            axis = torch.argmax(width / (dhi - dlo), dim=-1)
+            key = width / (dhi - dlo)
+            if score is not None:
+                # split where the bound's excess comes from; the widest side where no score is known
+                score = score[splittable]
+                known = torch.isfinite(score).all(-1, keepdim=True)
+                key = torch.where(known, score + 1e-12 * key, key)
+                key = torch.where(width > min_w, key, -math.inf)  # a side at the minimum width stays
+            axis = torch.argmax(key, dim=-1)
             mid = centre[splittable].gather(1, axis[:, None])[:, 0]
             rows = torch.arange(len(lo))
             hi_left, lo_right = hi.clone(), lo.clone()
@@ -234,13 +250,16 @@ class IntervalVerifier(Falsifier):
         min_width: boxes narrower than this (relative to the domain) are not split further.
         initial_splits: the domain starts as this many boxes per axis.
         mean_value: use the centred form (default) as well as the natural enclosure.
+        branching: ``"sensitivity"`` (default) splits a box along the axis that carries the
+            largest share of its centred form's excess; ``"widest"`` along its widest side
+            (relative to the domain). Measured in ``benchmarks/README.md``.
     """
 
     sound = True
 
     def __init__(self, max_boxes: int = DEFAULT_MAX_BOXES, time_limit: float | None = None, batch: int = 8192,
                  min_width: float = 1e-7, initial_splits: int = 8, mean_value: bool = True,
-                 max_points: int = 512):
+                 max_points: int = 512, branching: str = "sensitivity"):
         self.max_boxes = _positive("interval max_boxes", max_boxes)
         self.time_limit = None if time_limit is None else _positive("interval time_limit", time_limit, float)
         self.batch = _positive("interval batch", batch)
@@ -248,20 +267,25 @@ class IntervalVerifier(Falsifier):
         self.initial_splits = _positive("interval initial_splits", initial_splits)
         self.mean_value = bool(mean_value)
         self.max_points = _positive("interval max_points", max_points)
+        if branching not in ("sensitivity", "widest"):
+            raise ParameterError(f"interval branching must be 'sensitivity' or 'widest', got {branching!r}")
+        self.branching = branching
 
     def _run(self, problem: Problem, warm_starts=None) -> Result:
         region = problem.region
         check_pos = problem.condition.check_positivity
 
         def decide(lo, hi):
-            upper, value = bound_violation(problem, lo, hi, self.mean_value)
+            upper, value, sens = bound_violation(problem, lo, hi, self.mean_value, sensitivity=True)
             ok = upper < 0
             if check_pos:
                 near = torch.clamp(torch.maximum(lo, -hi), min=0).norm(dim=-1)  # distance to the origin
                 ok = ok & (value.lo > 0) & (near > 0)
             if region.level is not None:
                 ok = ok | (value.lo > region.level)
-            return ok
+            if region.inner_level is not None:
+                ok = ok | (value.hi < region.inner_level)
+            return (ok, sens) if self.branching == "sensitivity" else ok
 
         out = branch_and_bound(region, decide, lambda pts: self._confirm(problem, pts), self)
         n = region.domain.dim
@@ -288,6 +312,8 @@ class IntervalVerifier(Falsifier):
             lower = torch.maximum(lower, -value.hi)
         if problem.region.level is not None:
             lower = torch.where(value.hi <= problem.region.level, lower, torch.full_like(lower, -math.inf))
+        if problem.region.inner_level is not None:
+            lower = torch.where(value.lo >= problem.region.inner_level, lower, torch.full_like(lower, -math.inf))
         keep = lower >= 0
         return pts[keep], lower[keep]
 

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from falsifiers import Condition, Problem, Region, Status
-from falsifiers.interval import Interval, Jet, JetOps
+from falsifiers.interval import INTERVAL, Interval, Jet, JetOps
 from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bound_value, branch_and_bound
 from systems import Box
 from .lqr import LMIError, lyapunov_lmi
@@ -157,21 +157,56 @@ def _spectral_bounds(A: np.ndarray, P: np.ndarray) -> tuple[float, float, float]
     return lam_q, float(eig_p.min()) - slack(P), float(eig_p.max()) + slack(P)
 
 
-def _boundary_lower_bound(problem: Problem, splits: int = 64) -> float:
-    """A sound lower bound of V on the boundary of the domain box."""
+def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float = 0.02,
+                          splits: int = 8) -> tuple[float, int]:
+    """A sound lower bound of V on the boundary of the domain box, and the boxes it used.
+
+    Best-first branch and bound on the faces: every face starts as ``splits`` cells per free
+    axis; the cells whose lower bound is below ``(1 - rtol)`` times the smallest V sampled at
+    any cell's centre are split along their widest free side, until none is or ``max_boxes``
+    cells have been bounded. The bound is the least lower bound over the final cells."""
     lo_d, hi_d = problem.region.domain.tensors(torch.float64)
     n = len(lo_d)
-    lows = []
+    cells_lo, cells_hi = [], []
     for i in range(n):
+        free = [j for j in range(n) if j != i]
+        k = splits if n > 1 else 1
+        edges = [torch.linspace(float(lo_d[j]), float(hi_d[j]), k + 1, dtype=torch.float64) for j in range(n)]
+        idx = torch.cartesian_prod(*[torch.arange(k)] * n).reshape(-1, n) if n > 1 else torch.zeros(1, 1, dtype=torch.long)
+        idx = idx[idx[:, i] == 0] if n > 1 else idx
+        lo = torch.stack([edges[j][idx[:, j]] for j in range(n)], -1)
+        hi = torch.stack([edges[j][idx[:, j] + 1] for j in range(n)], -1)
         for side in (lo_d[i], hi_d[i]):
-            per = max(2, int(round(splits ** (1 / max(n - 1, 1))))) if n > 1 else 1
-            edges = [torch.linspace(float(lo_d[j]), float(hi_d[j]), per + 1, dtype=torch.float64) for j in range(n)]
-            idx = torch.cartesian_prod(*[torch.arange(per)] * n).reshape(-1, n) if n > 1 else torch.zeros(1, 1, dtype=torch.long)
-            lo = torch.stack([edges[j][idx[:, j]] for j in range(n)], -1)
-            hi = torch.stack([edges[j][idx[:, j] + 1] for j in range(n)], -1)
-            lo[:, i], hi[:, i] = side, side
-            lows.append(bound_value(problem, lo, hi).lo.min())
-    return float(torch.stack(lows).min())
+            a, b = lo.clone(), hi.clone()
+            a[:, i], b[:, i] = side, side
+            cells_lo.append(a)
+            cells_hi.append(b)
+    lo, hi = torch.cat(cells_lo), torch.cat(cells_hi)
+    settled, used, best = [], 0, math.inf
+    with torch.no_grad():
+        while len(lo):
+            lb = bound_value(problem, lo, hi).lo
+            c = 0.5 * (lo + hi)
+            best = min(best, float(problem.vnet.symbolic(Interval(c, c), INTERVAL).hi.min()))
+            used += len(lo)
+            target = (1 - rtol) * best if best > 0 else best - rtol * abs(best)
+            done = ~(lb < target)
+            settled.append(lb[done])
+            lo, hi = lo[~done], hi[~done]
+            if not len(lo):
+                break
+            if used + 2 * len(lo) > max_boxes:
+                settled.append(lb[~done])
+                break
+            w = (hi - lo) / (hi_d - lo_d)
+            axis = torch.argmax(w, dim=-1)
+            mid = c[~done].gather(1, axis[:, None])[:, 0]
+            rows = torch.arange(len(lo))
+            hl, lr = hi.clone(), lo.clone()
+            hl[rows, axis] = mid
+            lr[rows, axis] = mid
+            lo, hi = torch.cat([lo, lr]), torch.cat([hl, hi])
+    return float(torch.cat(settled).min()), used
 
 
 def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int = DEFAULT_MAX_BOXES,
@@ -239,7 +274,8 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
                            f"({out_e.stop_reason}); V is too flat near the origin for the local certificate",
                            loc, inner_level=c1, boxes=boxes, wall_time_s=time.perf_counter() - t0,
                            stopped_by=out_e.stop_reason)
-    c_boundary = _boundary_lower_bound(base)
+    c_boundary, used = _boundary_lower_bound(base, max_boxes=max(1, min(50_000, max_boxes - boxes)))
+    boxes += used
     if c_boundary <= c1:
         return Certificate(False, "unknown", "V's lower bound on the domain boundary is below the inner level",
                            loc, inner_level=c1, boxes=boxes, wall_time_s=time.perf_counter() - t0)
@@ -254,7 +290,8 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
         if verifier is None:
             break
         verifier = annulus_verifier or verifier
-        prob = Problem(system, v64, c64, Region(system.domain, r_in, level=level), Condition())
+        # {V < c1} lies in E (proved above), so the annulus is {c1 <= V <= level} minus the ball
+        prob = Problem(system, v64, c64, Region(system.domain, r_in, level=level, inner_level=c1), Condition())
         res = verifier(prob)
         boxes += res.stats.get("boxes", 0)
         last = res

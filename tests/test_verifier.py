@@ -140,3 +140,51 @@ def test_budget_gives_unknown_not_verified():
     res = falsifiers.make("interval", max_boxes=10, initial_splits=2)(_linear_quadratic(box=0.3))
     assert res.status == Status.UNKNOWN
     assert res.unproved.shape[1:] == (2, 2) and len(res.unproved) > 0
+
+
+@pytest.mark.parametrize("branching", ["sensitivity", "widest"])
+def test_both_branching_rules_verify_and_refute_alike(branching):
+    assert falsifiers.make("interval", branching=branching)(_linear_quadratic()).status == Status.VERIFIED
+    from tests.test_falsifiers import _problem
+    res = falsifiers.make("interval", branching=branching)(_problem(threshold=1e-7))
+    assert res.status == Status.COUNTEREXAMPLES
+    with pytest.raises(ValueError, match="branching"):
+        falsifiers.make("interval", branching="random")
+
+
+def test_sensitivity_branching_needs_fewer_boxes_on_an_anisotropic_problem():
+    # V' depends on x2 much more than on x1 near the corner: splitting the widest side wastes boxes
+    prob = _linear_quadratic(box=0.3)
+    boxes = {b: falsifiers.make("interval", branching=b)(prob).stats["boxes"] for b in ("sensitivity", "widest")}
+    assert boxes["sensitivity"] <= boxes["widest"]
+
+
+def test_inner_level_excludes_the_proved_inner_set():
+    prob = _linear_quadratic(box=0.3, radius=1e-6)
+    full = falsifiers.make("interval")(prob)
+    inner = Problem(prob.system, prob.vnet, prob.controller,
+                    Region(prob.region.domain, 1e-6, level=None, inner_level=1e-4), prob.condition)
+    res = falsifiers.make("interval")(inner)
+    assert full.status == res.status == Status.VERIFIED
+    assert res.stats["boxes"] < full.stats["boxes"]
+    with pytest.raises(ValueError, match="inner_level"):
+        Region(prob.region.domain, 1e-6, level=0.1, inner_level=0.2)
+
+
+@pytest.mark.parametrize("vnet", ["quadratic", "polarnet", "sos_eth"])
+def test_boundary_lower_bound_is_below_and_close_to_the_sampled_minimum(vnet):
+    from nlc.certify import _boundary_lower_bound
+    torch.manual_seed(1)
+    sys_ = systems.make("paper_eq12")
+    v = vnets.make(vnet, 2).double()
+    prob = Problem(sys_, v, controllers.make("linear", sys_).double(), Region(sys_.domain, 0.0), Condition())
+    bound, used = _boundary_lower_bound(prob, rtol=0.02)
+    t = torch.linspace(-1, 1, 4001, dtype=torch.float64)
+    one = torch.ones_like(t)
+    edge = torch.cat([torch.stack([t, one], -1), torch.stack([t, -one], -1),
+                      torch.stack([one, t], -1), torch.stack([-one, t], -1)])
+    with torch.no_grad():
+        sampled = float(v(edge).min())
+    assert bound <= sampled
+    assert bound >= 0.97 * sampled - 1e-9  # refined until within rtol of the best centre value
+    assert 0 < used <= 50_000
