@@ -5,7 +5,7 @@ import numpy as np
 import torch
 
 from .base import Box, System
-from .expr import TORCH, sympy_ops
+from .expr import TORCH, check_where_continuity, sympy_ops
 
 __all__ = ["SystemCheckError", "check_system"]
 
@@ -31,7 +31,9 @@ def check_system(system: System, n_points: int = 256, seed: int = 0, rtol: float
     Checks: declared sizes and domain; output shape over batch shapes ``()``, ``(5,)``,
     ``(3, 4)``; dtype (float32, float64) and device preserved; ``f(0, 0) = 0``; finite values on
     random domain points and inputs; ``f_symbolic`` (torch namespace) equals ``f`` on random
-    points; ``f_symbolic`` builds with sympy and its value agrees at a few points.
+    points; every ``where`` in ``f_symbolic`` is continuous (and C^1 where it says ``c1=True``)
+    on sampled segments of the domain times the inputs; ``f_symbolic`` builds with sympy and its
+    value agrees at a few points.
     """
     if not isinstance(system, System):
         raise SystemCheckError(f"expected a systems.System instance, got {type(system).__name__}")
@@ -90,6 +92,14 @@ def check_system(system: System, n_points: int = 256, seed: int = 0, rtol: float
         i = int((err > 0).any(dim=-1).nonzero()[0])
         _fail(system, f"f_symbolic and f disagree at x={x[i].tolist()}, u={u[i].tolist()}: "
                       f"{sym[i].tolist()} vs {fx[i].tolist()}")
+
+    u_lo, u_hi = ((system.input_bounds.lower, system.input_bounds.upper) if system.input_bounds is not None
+                  else ((-3.0,) * m, (3.0,) * m))
+    why = check_where_continuity(lambda z, ops: system.f_vector(z[..., :n], z[..., n:], ops),
+                                 system.domain.lower + u_lo, system.domain.upper + u_hi, seed=seed,
+                                 what="f_symbolic")
+    if why:
+        _fail(system, why)
 
     if sympy_points:
         import sympy

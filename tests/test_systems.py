@@ -89,6 +89,8 @@ class _Broken(systems.System):
         self.mode = mode
 
     def f(self, x, u):
+        if self.mode in ("jump", "fake_c1"):
+            return torch.stack(self.f_symbolic([x[..., 0], x[..., 1]], [u[..., 0]], systems.expr.TORCH), -1)
         out = torch.stack([x[..., 1], -x[..., 0] + u[..., 0]], -1)
         if self.mode == "shape":
             return out[..., :1]
@@ -101,12 +103,16 @@ class _Broken(systems.System):
     def f_symbolic(self, x, u, ops):
         if self.mode == "symbolic":
             return [x[1], x[0] + u[0]]
+        if self.mode == "jump":  # a friction that jumps by 0.1 at x2 = 0.5 (and is 0 at the origin)
+            return [x[1], -x[0] + u[0] - ops.where(ops.lt(x[1], 0.5), 0.0 * x[1], 0.1 + 0.0 * x[1])]
+        if self.mode == "fake_c1":  # continuous, with a kink at x2 = 0.5, declared C^1
+            return [x[1], -x[0] + u[0] - ops.where(ops.lt(x[1], 0.5), 0.0 * x[1], x[1] - 0.5, c1=True)]
         return [x[1], -x[0] + u[0]]
 
 
 @pytest.mark.parametrize("mode,match", [
     ("shape", "must return shape"), ("offset", r"f\(0, 0\) must be 0"), ("nan", "not finite at x="),
-    ("symbolic", "f_symbolic and f disagree at x="),
+    ("symbolic", "f_symbolic and f disagree at x="), ("jump", "discontinuous at z="), ("fake_c1", "c1=True"),
 ])
 def test_check_system_rejects_broken_systems(mode, match):
     with pytest.raises(systems.SystemCheckError, match=match):
