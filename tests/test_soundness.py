@@ -375,8 +375,12 @@ def test_python_flint_agrees_where_installed():
     from falsifiers.interval import INTERVAL
     xs = torch.linspace(-3, 3, 301, dtype=torch.float64)
     X = Interval(xs, xs + 1e-3)
+    t = torch.linspace(0, 1, 7, dtype=torch.float64)
     for name in ("exp", "tanh", "sin", "cos"):
         Y = getattr(INTERVAL, name)(X)
         for a, b, lo, hi in zip(X.lo.tolist(), X.hi.tolist(), Y.lo.tolist(), Y.hi.tolist()):
-            ball = getattr(flint.arb(a).union(flint.arb(b)), name)()
-            assert lo <= float(ball.lower()) and float(ball.upper()) <= hi
+            for p in (a + (b - a) * t).clamp(a, b).tolist():  # points of the box, endpoints included
+                ball = getattr(flint.arb(p), name)()  # a rigorous enclosure of fn(p), ~1e-16 wide
+                # arb compares "certainly": a value outside [lo, hi] by more than the ball's
+                # radius would make one of these true
+                assert not (ball < flint.arb(lo)) and not (ball > flint.arb(hi))
