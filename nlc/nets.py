@@ -18,6 +18,8 @@ def positive_int(name: str, value) -> int:
 
 
 def check_dim(x: torch.Tensor, n: int, who: str) -> None:
+    if torch.jit.is_tracing():  # a traced shape test reads a tensor: the trace's inputs were checked
+        return
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"{who} expects a torch.Tensor of shape (*, {n}), got {type(x).__name__}")
     if x.dim() == 0 or x.shape[-1] != n:

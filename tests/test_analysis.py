@@ -110,3 +110,42 @@ def test_singular_scaled_hessian_does_not_stop_the_detector():
     assert found, "the line x1 = -x2 is critical everywhere"
     for p in found:
         assert abs(p.x[0] + p.x[1]) < 1e-9 and math.hypot(*p.x) > 0.05
+
+
+@pytest.mark.parametrize("name", systems.names())
+def test_traced_rk4_step_is_the_eager_step_bit_for_bit(name):
+    import nlc.controllers as controllers
+    from nlc.analysis import _rk4_step
+    torch.manual_seed(0)
+    sys_ = systems.make(name)
+    u = controllers.make("mlp", sys_)
+    x = sys_.domain.sample(36, torch.Generator().manual_seed(1), dtype=torch.float32)
+    step = _rk4_step(sys_, u, 0.01, x)
+    assert isinstance(step, torch.jit.ScriptFunction)  # the built-in systems trace
+    eager = _rk4_step(sys_, lambda z: u(z), 0.01, x)  # a plain callable: not traced
+    assert not isinstance(eager, torch.jit.ScriptFunction)
+    with torch.no_grad():
+        for _ in range(20):
+            a, b = step(x), eager(x)
+            assert torch.equal(torch.nan_to_num(a, nan=7.0), torch.nan_to_num(b, nan=7.0))
+            x = a
+
+
+class _Branchy(systems.System):
+    """f reads a tensor's value in a Python branch: a trace would freeze the branch."""
+
+    n_states, n_inputs = 1, 1
+    domain = systems.Box((-1.0,), (1.0,))
+
+    def f(self, x, u):
+        return -x if float(x.abs().max()) < 0.5 else -2 * x
+
+    def f_symbolic(self, x, u, ops):
+        return [-x[0]]
+
+
+def test_value_dependent_python_branch_runs_eagerly():
+    from nlc.analysis import _rk4_step
+    step = _rk4_step(_Branchy(), lambda z: torch.zeros_like(z), 0.1, torch.tensor([[0.1]]))
+    assert not isinstance(step, torch.jit.ScriptFunction)
+    assert torch.equal(step(torch.tensor([[0.9]])), torch.tensor([[0.9]]) * (1 - 0.2 + 0.02 - 0.2 ** 3 / 6 + 0.2 ** 4 / 24))
