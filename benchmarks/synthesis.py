@@ -163,7 +163,8 @@ def reanalyse(out: Path) -> list[str]:
     and controller of every finished cell under ``out``, rewriting those two entries of its
     summary (a cell that ran before a detector fix then counts like the others). Returns one
     line per cell whose counts changed; figures are left as they were drawn."""
-    from nlc.loop import RUN_FILES, _atomic_write_text, detect, load_run
+    from nlc.report import detect
+    from nlc.rundir import RUN_FILES, atomic_write_text, load_run
 
     changed = []
     for summ in sorted((out / "cells").glob("*/summary.json")):
@@ -178,7 +179,7 @@ def reanalyse(out: Path) -> list[str]:
         s["critical_points"] = [p.as_dict() for p in crit]
         if (len(eqs), len(crit)) != before:
             changed.append(f"{d.name}: equilibria {before[0]} -> {len(eqs)}, critical points {before[1]} -> {len(crit)}")
-        _atomic_write_text(json.dumps(s, indent=2), summ)
+        atomic_write_text(json.dumps(s, indent=2), summ)
     return changed
 
 

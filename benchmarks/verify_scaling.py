@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     p.add_argument("--rigid-body", action="store_true")
     a = p.parse_args(argv)
     from pathlib import Path
-    from nlc.loop import load_run
+    from nlc.rundir import load_run
 
     print("| run | n | branching | status | boxes | seconds | certified level | certified fraction |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")

@@ -15,7 +15,7 @@ from typing import Any
 import torch
 
 from systems import Box
-from systems.registry import ParameterError, Registry
+from nlc_registry import ParameterError, Registry
 
 __all__ = ["Status", "Region", "Condition", "Problem", "Result", "Falsifier", "register", "make", "names",
            "dedupe"]

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from systems.expr import ObjectOps, sympy_ops
-from systems.registry import ParameterError
+from nlc_registry import ParameterError
 from .base import Falsifier, Problem, Result, Status, register
 
 __all__ = ["SolverUnavailable", "import_dreal", "dreal_ops", "Dual", "DualOps", "build_formula", "DRealFalsifier"]

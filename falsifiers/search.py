@@ -4,10 +4,9 @@ None of them is sound: finding nothing is ``none_found``, never ``verified``.
 """
 from __future__ import annotations
 
-import numpy as np
 import torch
 
-from systems.registry import ParameterError
+from nlc_registry import ParameterError
 from .base import Falsifier, Problem, Result, Status, dedupe, register
 
 __all__ = ["PGD", "Sampling", "ScipyLBFGS"]

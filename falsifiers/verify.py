@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import torch
 
-from systems.registry import ParameterError
+from nlc_registry import ParameterError
 from .base import Falsifier, Problem, Result, Status, register
 from .interval import INTERVAL, Interval, Jet, JetOps
 

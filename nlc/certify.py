@@ -169,7 +169,6 @@ def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float
     n = len(lo_d)
     cells_lo, cells_hi = [], []
     for i in range(n):
-        free = [j for j in range(n) if j != i]
         k = splits if n > 1 else 1
         edges = [torch.linspace(float(lo_d[j]), float(hi_d[j]), k + 1, dtype=torch.float64) for j in range(n)]
         idx = torch.cartesian_prod(*[torch.arange(k)] * n).reshape(-1, n) if n > 1 else torch.zeros(1, 1, dtype=torch.long)

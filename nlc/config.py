@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from systems.registry import ParameterError
+from nlc_registry import ParameterError
 
 __all__ = ["ComponentConfig", "LossConfig", "LoopConfig", "RunConfig", "ConfigError"]
 

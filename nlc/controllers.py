@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from systems import Box, System
-from systems.registry import ParameterError, Registry
+from nlc_registry import ParameterError, Registry
 from .lqr import lqr
 from .nets import MLP, check_dim, positive_int
 

@@ -44,7 +44,7 @@ FIELDS = {"a_single_pole": _a, "b_three_minima": _b, "c_nine_minima": _c, "d_rin
 
 
 def field(name: str):
-    from systems.registry import UnknownNameError
+    from nlc_registry import UnknownNameError
     import difflib
     if name not in FIELDS:
         close = difflib.get_close_matches(name, list(FIELDS), n=1)

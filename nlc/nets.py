@@ -6,15 +6,9 @@ from typing import Sequence
 import torch
 from torch import nn
 
-from systems.registry import ParameterError
+from nlc_registry import positive_int
 
 __all__ = ["MLP", "check_dim", "positive_int"]
-
-
-def positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ParameterError(f"{name} must be a positive int, got {value!r}")
-    return value
 
 
 def check_dim(x: torch.Tensor, n: int, who: str) -> None:

@@ -146,7 +146,7 @@ def main(argv=None) -> int:
     if args.list:
         _list()
         return EXIT_OK
-    from systems.registry import ParameterError
+    from nlc_registry import ParameterError
     from systems import SystemCheckError  # noqa: F401  (a ValueError: exit 2 below)
     from .allocator import retain_freed_memory
     from .loop import Interrupted, TrainingDiverged, synthesise

@@ -13,8 +13,9 @@ import time
 
 import torch
 
-from systems.registry import Registry, UnknownNameError
+from nlc_registry import Registry, UnknownNameError
 from .analysis import lie_derivative
+from .errors import TrainingDiverged
 
 __all__ = ["TRAINERS", "wei2023", "wei2025", "names", "check_name"]
 
@@ -47,7 +48,6 @@ def _grad_norm(params) -> float:
 
 def _check_finite(value: float, where: str):
     if not math.isfinite(value):
-        from .loop import TrainingDiverged
         raise TrainingDiverged(f"the loss became {value} in {where}; lower the learning rates")
 
 

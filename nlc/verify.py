@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     except SystemExit as e:
         return int(e.code or 0)
     from .certify import certify
-    from .loop import load_run
+    from .rundir import load_run
     d = Path(args.run_dir)
     try:
         _, system, vnet, ctrl = load_run(d)

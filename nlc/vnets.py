@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from systems.registry import ParameterError, Registry
+from nlc_registry import ParameterError, Registry
 from .nets import MLP, check_dim, positive_int
 
 __all__ = ["VNet", "PolarNet", "MonotoneMap", "MLPV", "LyapunovNet", "QuadraticForm", "SumOfTwoETH",

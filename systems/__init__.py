@@ -5,11 +5,8 @@ Example:
     >>> sys = systems.make("paper_eq12", k=0.02)
     >>> systems.check_system(sys)
 """
-from .registry import ParameterError, Registry, UnknownNameError
-from .base import Box, System
-
-_REGISTRY: Registry[System] = Registry("system")
-register = _REGISTRY.register
+from nlc_registry import ParameterError, UnknownNameError
+from .base import SYSTEMS as _REGISTRY, Box, System, register
 
 
 def names() -> list[str]:

@@ -10,9 +10,9 @@ import numpy as np
 import torch
 
 from .expr import TORCH
-from .registry import ParameterError
+from nlc_registry import ParameterError, Registry
 
-__all__ = ["Box", "System"]
+__all__ = ["Box", "System", "SYSTEMS", "register"]
 
 
 def _as_bounds(values, what: str) -> tuple[float, ...]:
@@ -154,3 +154,9 @@ class System(abc.ABC):
     def __repr__(self):
         p = ", ".join(f"{k}={v!r}" for k, v in self.params().items())
         return f"{type(self).__name__}({p})"
+
+
+#: the system registry (``systems.make``, ``systems.names``); here rather than in the package's
+#: ``__init__`` so that the modules that register systems do not import the package they belong to
+SYSTEMS: Registry[System] = Registry("system")
+register = SYSTEMS.register

@@ -1,14 +1,11 @@
 """Classic benchmarks of the neural Lyapunov control literature."""
 from __future__ import annotations
 
-import math
-
 import torch
 
-from .base import Box, System
+from .base import Box, System, register
 from .paper import _positive
-from .registry import ParameterError
-from . import register
+from nlc_registry import ParameterError
 
 __all__ = ["InvertedPendulum", "VanDerPol", "PathFollowing", "RigidBody"]
 

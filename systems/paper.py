@@ -8,9 +8,8 @@ import numpy as np
 import torch
 from scipy.optimize import brentq
 
-from .base import Box, System
-from .registry import ParameterError
-from . import register
+from .base import Box, System, register
+from nlc_registry import ParameterError
 
 __all__ = ["PaperEq12", "PaperAppendix", "ScalarFig1", "fig1_roots"]
 

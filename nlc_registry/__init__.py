@@ -1,4 +1,9 @@
-"""Name registries shared by systems, V networks, controllers, falsifiers and trainers."""
+"""Name registries and parameter checks shared by systems, V networks, controllers, falsifiers
+and trainers.
+
+A neutral package: ``systems``, ``falsifiers`` and ``nlc`` all import it and it imports none of
+them, so ``systems`` stays about dynamics and never depends on the learning side.
+"""
 from __future__ import annotations
 
 import difflib
@@ -7,7 +12,7 @@ from typing import Callable, Generic, TypeVar
 
 T = TypeVar("T")
 
-__all__ = ["Registry", "UnknownNameError", "ParameterError"]
+__all__ = ["Registry", "UnknownNameError", "ParameterError", "positive_int"]
 
 
 class UnknownNameError(KeyError, ValueError):
@@ -79,3 +84,10 @@ class Registry(Generic[T]):
                         f"Its parameters: {', '.join(allowed) or '(none)'}."
                     )
         return factory(*args, **params)
+
+
+def positive_int(name: str, value) -> int:
+    """``value`` if it is an ``int >= 1`` (not a bool), else :class:`ParameterError` naming it."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ParameterError(f"{name} must be a positive int, got {value!r}")
+    return value

@@ -1,0 +1,93 @@
+"""What a finished run reports: spurious equilibria, critical points of V, trajectories, the
+stall signature and the estimated region of attraction (``summary.json``'s analysis part)."""
+from __future__ import annotations
+
+import math
+
+import torch
+
+import systems
+from . import analysis
+
+__all__ = ["SIM_TIME", "summarise", "detect", "initial_states", "stall_signature", "at_counterexamples"]
+
+SIM_TIME = 50.0  # seconds of simulated closed loop for the converged fraction (slow decays need it)
+
+
+def at_counterexamples(system, vnet, ctrl, pts):
+    if not len(pts):
+        return None, None
+    _, g = vnet.value_and_grad(pts)
+    with torch.no_grad():
+        fx = system.f(pts, ctrl(pts))
+    return float(g.norm(dim=-1).mean()), float(fx.norm(dim=-1).mean())
+
+
+def stall_signature(history: list, window: int = 5) -> dict:
+    """Counterexamples in every one of the last ``window`` rounds while the loss gradient has
+    collapsed (< 5% of its largest value), or a zero loss while counterexamples persist."""
+    if not history:
+        return {"stalled": False, "persisting_rounds": 0, "grad_ratio": None}
+    tail = history[-window:]
+    persisting = all(h["n_counterexamples"] > 0 for h in tail) and len(tail) == window
+    gmax = max(h["grad_norm_v_mean"] + h["grad_norm_u_mean"] for h in history) or 1.0
+    ratio = (tail[-1]["grad_norm_v_mean"] + tail[-1]["grad_norm_u_mean"]) / gmax
+    zero_loss = tail[-1]["final_loss"] == 0.0
+    k = 0
+    for h in reversed(history):
+        if h["n_counterexamples"] == 0:
+            break
+        k += 1
+    return {"stalled": bool(persisting and (ratio < 0.05 or zero_loss)), "persisting_rounds": k,
+            "grad_ratio": ratio, "zero_loss_with_counterexamples": bool(persisting and zero_loss)}
+
+
+def initial_states(system, per_axis: int = 6, fraction: float = 0.8) -> torch.Tensor:
+    """The paper's 36 initial states: a 6 x 6 grid of ``[-0.8, 0.8]^2`` (scaled to the domain);
+    36 points on a line for n = 1; 36 seeded uniform points of the scaled box for n >= 3."""
+    lo, hi = system.domain.tensors()
+    box = systems.Box(tuple((fraction * lo).tolist()), tuple((fraction * hi).tolist()))
+    if system.n_states == 2:
+        return box.grid(per_axis)
+    if system.n_states == 1:
+        return box.grid(per_axis * per_axis)
+    return box.sample(per_axis * per_axis, torch.Generator().manual_seed(0))
+
+
+def detect(config, system, vnet, ctrl):
+    """``(spurious equilibria of the closed loop, critical points of V away from 0)`` of a trained
+    run, as every summary reports them (critical points only for n <= 2)."""
+    eqs = analysis.closed_loop_equilibria(system, ctrl, exclude_radius=1e-3, starts_per_axis=15)
+    crit = analysis.critical_points(vnet, system.domain, exclude_radius=config.loop.exclude_radius / 2,
+                                    starts_per_axis=15) if system.n_states <= 2 else []
+    return eqs, crit
+
+
+def summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall, certified_level=None) -> dict:
+    eqs, crit = detect(config, system, vnet, ctrl)
+    x0 = initial_states(system).to(next(ctrl.parameters()).dtype)
+    traj = analysis.simulate(system, ctrl, x0, t_final=SIM_TIME, dt=0.01)
+    level, area = analysis.estimate_roa_level(vnet, system, ctrl, n_samples=50_000,
+                                              exclude_radius=config.loop.exclude_radius)
+    summary = {
+        "status": status, "iterations": len(history), "wall_time_s": wall,
+        "final_loss": history[-1]["final_loss"] if history else None,
+        "counterexamples_per_iteration": [h.get("n_counterexamples") for h in history],
+        "trainer": config.trainer.name,
+        "spurious_equilibria": [p.as_dict() for p in eqs],
+        "critical_points": [p.as_dict() for p in crit],
+        "converged_fraction": traj.converged_fraction,
+        "n_trajectories": int(len(x0)),
+        "roa_level_estimate": level if math.isfinite(level) else None,
+        "roa_area_fraction_estimate": area,
+        "stall_signature": stall,
+        "vnet_structurally_positive_definite": vnet.positive_definite,
+        "vnet_structurally_single_critical_point": vnet.single_critical_point,
+        "seed": config.seed,
+    }
+    if config.figures:
+        from .plots import fig4
+        summary["figures"] = [str(p.name) for p in fig4(system, vnet, ctrl, traj, crit, eqs, run_path,
+                                                      exclude_radius=config.loop.exclude_radius,
+                                                      certified_level=certified_level)]
+    return summary

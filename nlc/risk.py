@@ -1,0 +1,71 @@
+"""The Lyapunov risk the learner minimises, and the pre-training of V before the loop."""
+from __future__ import annotations
+
+import copy
+
+import torch
+
+from .config import ConfigError, RunConfig
+
+__all__ = ["lyapunov_risk", "pretrain_v"]
+
+
+def lyapunov_risk(system, vnet, ctrl, x, config: RunConfig, canonical: bool):
+    """The empirical Lyapunov risk on ``x: (N, n)``.
+
+    Reduced (eq. 5, with margin and decay rate): ``mean relu(V' + margin + rate ||x||^2 + decay V)``.
+    Canonical (eq. 2): adds ``mean relu(-V) + V(0)^2`` for V not positive definite by construction.
+    """
+    fx = system.f(x, ctrl(x))
+    v, vdot = vnet.value_and_lie(x, fx)
+    c = config.loss
+    risk = torch.relu(vdot + c.margin + c.margin_rate * (x * x).sum(-1) + c.decay_rate * v).mean()
+    if c.lower_bound_rate:
+        risk = risk + torch.relu(c.lower_bound_rate * (x * x).sum(-1) - v).mean()
+    if canonical:
+        v0 = vnet(torch.zeros(1, system.n_states, dtype=x.dtype, device=x.device))
+        risk = risk + torch.relu(-v).mean() + (v0 * v0).sum()
+    return risk
+
+
+def pretrain_v(system, vnet, ctrl, config: RunConfig, gen: torch.Generator) -> float:
+    """Fit V by MSE to a quadratic before the loop (Wei et al. 2023 fit 0.1 ||x||^2).
+
+    ``pretrain_target="lqr"``: ``x^T P x`` with ``P`` the LMI Lyapunov matrix of the closed
+    loop linearised at the origin (``nlc.lqr.lyapunov_lmi``), scaled to ``max = 1`` on the
+    box corners; ``"norm"``: ``0.1 ||x||^2``. Returns the final MSE.
+    """
+    import numpy as np
+    from .lqr import lyapunov_lmi
+
+    dtype = next(vnet.parameters()).dtype
+    if config.loop.pretrain_target == "lqr":
+        x0 = torch.zeros(system.n_states, dtype=torch.float64)
+        c64 = copy.deepcopy(ctrl).double()
+        A = torch.autograd.functional.jacobian(lambda z: system.f(z, c64(z)), x0).numpy()
+        try:
+            P = lyapunov_lmi(A)
+        except Exception:  # the linearised closed loop is not Hurwitz: fall back to the norm
+            P = 0.1 * np.eye(system.n_states)
+        corner = np.array(system.domain.upper)
+        P = P / max(float(corner @ P @ corner), 1e-12)
+    else:
+        P = 0.1 * np.eye(system.n_states)
+    P = torch.tensor(P, dtype=dtype)
+    if config.loop.pretrain_target.startswith("field:"):
+        from .fields import field
+        if system.n_states != 2:
+            raise ConfigError(f"pretrain_target {config.loop.pretrain_target} needs 2 states, the system has {system.n_states}")
+        target = field(config.loop.pretrain_target.split(":", 1)[1])
+    else:
+        target = lambda x: ((x @ P) * x).sum(-1)
+    opt = torch.optim.Adam(vnet.parameters(), lr=config.loop.lr_v if not config.loop.pretrain_target.startswith("field:") else 5e-3)
+    err = float("nan")
+    for _ in range(config.loop.pretrain_steps):
+        x = system.domain.sample(config.loop.batch_size, gen, dtype=dtype)
+        loss = ((vnet(x) - target(x)) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        err = float(loss.detach())
+    return err
