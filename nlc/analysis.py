@@ -201,11 +201,12 @@ class Trajectories:
         return float(self.converged.double().mean())
 
 
-def _rk4_step(system: System, controller, dt: float, x: torch.Tensor):
+def _rk4_step(system: System, controller, dt: float, x: torch.Tensor, trace: bool = True):
     """One classical RK4 step of ``x' = f(x, u(x))``, traced into a TorchScript graph when that
     reproduces the eager step bit for bit on ``x`` (it runs the same kernels without Python's
     per-operation overhead: 2x faster for the 36 starts of a summary); the eager step otherwise
-    (a controller that is not a module, or an ``f`` whose Python branches depend on values)."""
+    (``trace=False``, a step the tracer cannot follow, or an ``f`` whose Python branches read
+    tensor values)."""
     if isinstance(controller, torch.nn.Module):
         controller = copy.deepcopy(controller).requires_grad_(False)
     F = lambda z: system.f(z, controller(z))
@@ -217,6 +218,8 @@ def _rk4_step(system: System, controller, dt: float, x: torch.Tensor):
         k4 = F(z + dt * k3)
         return z + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
+    if not trace:
+        return step
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

@@ -72,10 +72,14 @@ class Certificate:
     #: what ended an ``unknown`` verdict: ``max_boxes`` or ``time_limit`` (a budget, not a
     #: property of V), ``min_width``, or ``None``
     stopped_by: str | None = None
+    #: the boxes an ``unknown`` verdict left undecided, ``(K, 2, n)`` lower/upper corners
+    unproved: torch.Tensor | None = field(default=None, repr=False)
 
     def as_dict(self) -> dict:
         d = asdict(self)
         d.pop("counterexamples")
+        unproved = d.pop("unproved")
+        d["n_unproved_boxes"] = 0 if unproved is None else len(unproved)
         d["n_counterexamples"] = 0 if self.counterexamples is None else len(self.counterexamples)
         return d
 
@@ -272,7 +276,7 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
         return Certificate(False, "unknown", f"could not prove V > {c1:.3g} outside the local ellipsoid "
                            f"({out_e.stop_reason}); V is too flat near the origin for the local certificate",
                            loc, inner_level=c1, boxes=boxes, wall_time_s=time.perf_counter() - t0,
-                           stopped_by=out_e.stop_reason)
+                           stopped_by=out_e.stop_reason, unproved=out_e.unproved)
     c_boundary, used = _boundary_lower_bound(base, max_boxes=max(1, min(50_000, max_boxes - boxes)))
     boxes += used
     if c_boundary <= c1:
@@ -316,4 +320,5 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     return Certificate(False, status, "V' < 0 could not be proved on any sublevel annulus tried"
                        + (f" ({last.message})" if last else "") + (f"; budget spent: {stopped_by}" if stopped_by else ""),
                        loc, None, None, c1, boxes, time.perf_counter() - t0,
-                       None if last is None else last.points, stopped_by)
+                       None if last is None else last.points, stopped_by,
+                       getattr(last, "unproved", None) if status == "unknown" else None)

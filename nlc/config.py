@@ -89,7 +89,8 @@ class RunConfig:
 
     system: ComponentConfig = ComponentConfig("paper_eq12")
     vnet: ComponentConfig = ComponentConfig("polarnet")
-    controller: ComponentConfig = ComponentConfig("mlp")
+    #: ``auto``: ``mlp`` for a system with inputs, ``none`` for an autonomous one
+    controller: ComponentConfig = ComponentConfig("auto")
     falsifier: ComponentConfig = ComponentConfig("pgd")
     verifier: str = "interval"
     verify_max_boxes: int = 1_000_000
@@ -102,11 +103,25 @@ class RunConfig:
     dtype: str = "float32"
     out: str = "runs"
     figures: bool = True
+    #: the two states the figure's contour and phase panels show (``--slice i,j``), others at 0
+    figure_slice: list = field(default_factory=lambda: [0, 1])
+    #: torch threads for the run; 0 = one per core. 1 by default: on a shared machine two
+    #: threads were measured 2.6x slower than one (PGD, benchmarks/README.md), idle 1.3x faster
+    threads: int = 1
+    #: user modules imported before names are resolved (``--import``, ``NLC_IMPORT``)
+    imports: list = field(default_factory=list)
 
     def validate(self) -> "RunConfig":
         self.loss.validate()
         self.loop.validate()
         _integer("seed", self.seed, minimum=0)
+        _integer("threads", self.threads, minimum=0)
+        sl = self.figure_slice
+        if not (isinstance(sl, (list, tuple)) and len(sl) == 2 and all(isinstance(k, int) and not isinstance(k, bool)
+                                                                      and k >= 0 for k in sl) and sl[0] != sl[1]):
+            raise ConfigError(f"figure_slice must be two different state indices like [0, 1] (--slice 0,1), got {sl!r}")
+        if not isinstance(self.imports, (list, tuple)) or not all(isinstance(m, str) and m for m in self.imports):
+            raise ConfigError(f"imports must be a list of module names or .py paths, got {self.imports!r}")
         if self.verifier not in ("interval", "dreal", "none"):
             raise ConfigError(f"verifier must be 'interval', 'dreal' or 'none', got {self.verifier!r}")
         _integer("verify_max_boxes", self.verify_max_boxes, minimum=1)

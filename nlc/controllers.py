@@ -15,7 +15,7 @@ from nlc_registry import ParameterError, Registry
 from .lqr import lqr
 from .nets import MLP, check_dim, positive_int
 
-__all__ = ["Controller", "LinearController", "MLPController", "LQRMLPController", "names", "make", "register"]
+__all__ = ["Controller", "NoController", "LinearController", "MLPController", "LQRMLPController", "names", "make", "register"]
 
 _REGISTRY: Registry["Controller"] = Registry("controller")
 register = _REGISTRY.register
@@ -28,6 +28,9 @@ def names() -> list[str]:
 def make(name: str, system: System, **params) -> "Controller":
     if not isinstance(system, System):
         raise ParameterError(f"controllers.make needs a systems.System, got {type(system).__name__}")
+    if system.n_inputs == 0 and name != "none":
+        raise ParameterError(f"{system.name} has no input (an autonomous system): controller {name!r} has nothing "
+                             "to act on; use --controller none (the default for such a system)")
     ctrl = _REGISTRY.make(name, system, **params)
     ctrl.spec = {"name": name, "params": params}
     return ctrl
@@ -72,6 +75,23 @@ class Controller(nn.Module):
 def _lqr_gain(system: System, Q=None, R=None, linearization=None) -> np.ndarray:
     A, B = linearization if linearization is not None else system.linearize()
     return lqr(A, B, Q, R)[0]
+
+
+@register("none")
+class NoController(Controller):
+    """``u = 0``: no control. The controller of an autonomous system (``n_inputs = 0``, where
+    ``u`` is empty), and the open loop of a controlled one. No parameters: the loop trains V only.
+    """
+
+    def __init__(self, system: System):
+        super().__init__(system, saturate=False)
+
+    def _raw(self, x):
+        return x[..., :1].new_zeros(*x.shape[:-1], self.n_inputs)
+
+    def _raw_symbolic(self, x, ops):
+        # a zero linear map: exactly 0 in every namespace, and empty when there is no input
+        return ops.linear(x, np.zeros((self.n_inputs, self.n_states)))
 
 
 @register("linear")

@@ -6,12 +6,16 @@ counterexamples plus jittered copies (Fossil-style) to the data. When the falsif
 clean, a final check with ``final_check_factor`` times its budget decides: clean again ends the
 loop as ``falsifier_clean`` — nothing proved yet — and the verifier (``nlc.certify``) runs:
 ``certified`` when it proves the certificate, its counterexamples back into the data when it
-refutes it (and iterations remain), ``unknown`` when it can do neither in its time limit.
+refutes it (and iterations remain); when its box budget ends with boxes undecided, their centres
+go into the data and the loop goes on while iterations remain and the risk there is positive
+(a zero risk gives no gradient: the run ends ``unknown``).
 A checkpoint is written atomically after every iteration, so ``resume`` continues a killed run.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
+import logging
 import math
 import os
 import sys
@@ -27,7 +31,7 @@ from .certify import certify
 from .components import build
 from .config import ConfigError, RunConfig
 from .errors import Interrupted, TrainingDiverged
-from .report import at_counterexamples, detect, initial_states, stall_signature, summarise
+from .report import at_counterexamples, detect, initial_states, provenance, stall_signature, summarise
 from .risk import lyapunov_risk, pretrain_v
 from .trainers import TRAINERS, check_name
 from .rundir import (FORMAT_VERSION, RUN_FILES, atomic_save, atomic_write_text, load_run, new_run_dir,
@@ -35,6 +39,8 @@ from .rundir import (FORMAT_VERSION, RUN_FILES, atomic_save, atomic_write_text, 
 
 # the loop's public names; build, load_run, detect, lyapunov_risk and the exceptions live in the
 # modules imported above and are re-exported here for the callers that know them from nlc.loop
+_LOG = logging.getLogger("nlc")
+
 __all__ = ["synthesise", "RunResult", "add_verifier_counterexamples", "TrainingDiverged", "Interrupted", "build",
            "load_run", "detect", "initial_states", "lyapunov_risk", "RUN_FILES"]
 
@@ -69,11 +75,19 @@ def _stronger(config: RunConfig, falsifier):
 
 
 class _Progress:
+    """A bar on a terminal; one ``logging`` line per update otherwise (logger ``nlc``)."""
+
     def __init__(self, total: int, enabled: bool):
-        self.total, self.enabled, self.t0 = total, bool(enabled) and sys.stderr.isatty(), time.time()
+        self.total, self.t0 = total, time.time()
+        self.tty = bool(enabled) and sys.stderr.isatty()
+        self.log = bool(enabled) and not self.tty
+        self.last = 0
 
     def update(self, i: int, text: str):
-        if not self.enabled:
+        self.last = i
+        if self.log:
+            _LOG.info("iteration %d/%d: %s (%.1f s)", i, self.total, text, time.time() - self.t0)
+        if not self.tty:
             return
         width = 24
         done = int(width * i / max(self.total, 1))
@@ -81,14 +95,26 @@ class _Progress:
                          f"{time.time() - self.t0:6.1f}s ")
         sys.stderr.flush()
 
-    def close(self):
-        if self.enabled:
+    def phase(self, text: str):
+        """A step between iterations (pre-training, the final check, verification)."""
+        if self.log:
+            _LOG.info("%s (%.1f s)", text, time.time() - self.t0)
+        elif self.tty:
+            sys.stderr.write(f"\r{text} ... {time.time() - self.t0:6.1f}s" + " " * 20)
+            sys.stderr.flush()
+
+    def close(self, stopped_at: int | None = None):
+        if stopped_at is not None and stopped_at < self.total:
+            self.total = stopped_at  # the bar ends where the run stopped, not at the budget
+            if self.tty:
+                self.update(stopped_at, "stopped")
+        if self.tty:
             sys.stderr.write("\n")
 
 
 def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathLike | None = None,
                run_dir: str | os.PathLike | None = None, progress: bool = True,
-               stop_after: int | None = None) -> RunResult:
+               stop_after: int | None = None, iterations: int | None = None) -> RunResult:
     """Run the learner/falsifier loop and write a run directory.
 
     Arguments:
@@ -98,10 +124,23 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
         run_dir: where to write (default: a new folder under ``config.out``).
         progress: show a progress bar on a terminal.
         stop_after: end after this many iterations of this call (tests use it to simulate a kill).
+        iterations: with ``resume``, continue a finished (uncertified) run up to this many
+            iterations in all; its ``config.json`` is updated to say so.
 
     Returns:
         :class:`RunResult` with the run directory, ``summary.json``'s content and the history.
     """
+    config, state = _resolve(config, resume, iterations)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(config.threads or os.cpu_count() or 1)
+    try:
+        return _synthesise(config, state, resume, run_dir, progress, stop_after)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _resolve(config, resume, iterations=None):
+    """The run's config and, for ``resume``, its checkpoint state (extended to ``iterations``)."""
     if resume is not None:
         run_path = Path(resume)
         ckpt_path = run_path / "checkpoint.pt"
@@ -111,6 +150,16 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
         state = torch.load(ckpt_path, weights_only=False)
         if state.get("format") != FORMAT_VERSION:
             raise ConfigError(f"{ckpt_path} has checkpoint format {state.get('format')}, expected {FORMAT_VERSION}")
+        if iterations is not None:
+            done = state["iteration"]
+            if state["status"] == "certified":
+                raise ConfigError(f"--resume {run_path}: the run is certified already; re-verify it with "
+                                  f"python -m nlc.verify {run_path}")
+            if not (isinstance(iterations, int) and iterations > done):
+                raise ConfigError(f"--iterations {iterations} on --resume must exceed the {done} iterations done")
+            config = config.replace(loop=dataclasses.replace(config.loop, iterations=iterations))
+            state = {**state, "status": None}  # a finished run goes on from its last checkpoint
+            atomic_write_text(json.dumps(config.to_dict(), indent=2), run_path / "config.json")
     else:
         if config is None:
             config = RunConfig()
@@ -119,6 +168,11 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
         else:
             config.validate()
         state = None
+    return config, state
+
+
+def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResult:
+    started = time.time()
     if config.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"device {config.device!r} was asked for but torch.cuda.is_available() is False; "
                           "use --device cpu or install a CUDA build of torch")
@@ -133,6 +187,9 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
         raise ConfigError(f"trainer 'cegis' takes its settings from loop.*, got trainer.params {config.trainer.params}")
 
     system, vnet, ctrl, falsifier = build(config)
+    if system.n_states >= 2 and max(config.figure_slice) >= system.n_states:
+        raise ConfigError(f"--slice {config.figure_slice[0]},{config.figure_slice[1]}: {system.name} has states "
+                          f"0..{system.n_states - 1} ({', '.join(system.state_names) or 'unnamed'}); name two of them")
     missing = falsifier.unavailable_reason()
     if missing:
         raise RuntimeError(f"falsifier {config.falsifier.name!r} is unavailable: {missing}")
@@ -150,16 +207,24 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
     lo, hi = system.domain.tensors(dtype)
     width = hi - lo
 
+    bar = _Progress(config.loop.iterations if config.trainer.name == "cegis" else
+                    config.trainer.params.get("outer", config.trainer.params.get("epochs", 200)), progress)
     if state is None:
-        run_path = Path(run_dir) if run_dir is not None else new_run_dir(config)
-        run_path.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(json.dumps(config.to_dict(), indent=2), run_path / "config.json")
+        try:
+            run_path = Path(run_dir) if run_dir is not None else new_run_dir(config)
+            run_path.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(json.dumps(config.to_dict(), indent=2), run_path / "config.json")
+        except OSError as e:
+            raise ConfigError(f"cannot write a run directory under {str(run_dir or config.out)!r}: "
+                              f"{e.strerror or e}; choose a writable --out") from None
         if config.loop.pretrain_steps and config.trainer.name == "cegis":  # recipes pre-train their own way
+            bar.phase(f"pre-training V ({config.loop.pretrain_steps} steps)")
             pretrain_v(system, vnet, ctrl, config, gen)
         data = region.sample(config.loop.n_initial, gen, dtype=dtype)
         history, start, warm, t_used, status = [], 0, None, 0.0, None
         certificate = None
     else:
+        run_path = Path(resume)
         vnet.load_state_dict(state["vnet"])
         ctrl.load_state_dict(state["controller"])
         opt.load_state_dict(state["optimizer"])
@@ -178,9 +243,8 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
         write_history(history, run_path / "history.csv")
 
     if config.trainer.name != "cegis":
-        return _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, run_path, progress)
+        return _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, run_path, bar, started)
 
-    bar = _Progress(config.loop.iterations, progress)
     t_start = time.perf_counter() - t_used
     it = start
     try:
@@ -210,6 +274,7 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
             final_check = False
             if not result.found and result.status != falsifiers.Status.UNAVAILABLE:
                 final_check = True
+                bar.phase(f"iteration {it + 1}: falsifier clean, final check with {config.loop.final_check_factor}x the budget")
                 problem.seed += 7919
                 result = _stronger(config, falsifier)(problem, warm)
             if result.status == falsifiers.Status.UNAVAILABLE:
@@ -237,7 +302,9 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
             if not len(pts):
                 status = "falsifier_clean"
                 if config.verifier != "none":
+                    bar.phase(f"iteration {it}: falsifier clean twice, verifying")
                     cert = _certify(config, system, vnet, ctrl)
+                    bar.phase(f"verifier: {cert.status} after {cert.boxes:,} boxes")
                     history[-1]["verifier_status"] = cert.status
                     history[-1]["verifier_boxes"] = cert.boxes
                     history[-1]["verifier_time_s"] = cert.wall_time_s
@@ -249,6 +316,14 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
                         history[-1]["verifier_counterexamples"] = len(new)
                         data = add_verifier_counterexamples(data, new, region, config.loop.max_data)
                         warm, status = new, None
+                    elif cert.status == "unknown" and it < config.loop.iterations and \
+                            _learnable(system, vnet, ctrl, cert, config, canonical, dtype, device):
+                        # unproved is not refuted: train on the boxes the verifier could not
+                        # decide (their centres) and go on while iterations remain
+                        centres = cert.unproved.mean(1)[:4096].to(dtype)
+                        history[-1]["verifier_unproved_added"] = len(centres)
+                        data = add_verifier_counterexamples(data, centres, region, config.loop.max_data)
+                        warm, status = None, None
                     else:
                         status = cert.status if cert.status == "counterexamples" else "unknown"
             t_used = time.perf_counter() - t_start
@@ -257,19 +332,21 @@ def synthesise(config: RunConfig | dict | None = None, *, resume: str | os.PathL
     except KeyboardInterrupt:
         bar.close()
         raise Interrupted(run_path) from None
-    bar.close()
+    bar.close(stopped_at=it)
     if status is None and it < config.loop.iterations:  # stop_after: leave it resumable
         return RunResult(run_path, {"status": "incomplete", "iterations": it}, history, system, vnet, ctrl)
     if status is None:
         status = "stalled" if stall_signature(history)["stalled"] else "budget_exhausted"
     checkpoint(it, status)
+    bar.phase("summary: equilibria, critical points, trajectories")
     return _finish(config, system, vnet, ctrl, history, status, t_used, run_path, certificate,
-                   stall_signature(history))
+                   stall_signature(history), started)
 
 
-def _finish(config, system, vnet, ctrl, history, status, wall, run_path, certificate, stall) -> RunResult:
+def _finish(config, system, vnet, ctrl, history, status, wall, run_path, certificate, stall, started) -> RunResult:
     level = certificate["level"] if certificate and certificate.get("certified") else None
     summary = summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall, level)
+    summary["provenance"] = provenance(config, started)
     summary["certified"] = status == "certified"
     summary["certificate"] = certificate
     if certificate is not None:
@@ -290,6 +367,18 @@ def add_verifier_counterexamples(data: torch.Tensor, points: torch.Tensor, regio
     return torch.cat([data, region.domain.project(points)])[-max_data:]
 
 
+def _learnable(system, vnet, ctrl, cert, config, canonical, dtype, device) -> bool:
+    """Whether the boxes an ``unknown`` verdict left give the learner anything: their centres
+    have a positive risk (at risk 0 the loss has no gradient there, and another round would
+    spend the same verification on the same V)."""
+    if cert.unproved is None or not len(cert.unproved):
+        return False
+    centres = cert.unproved.mean(1)[:4096].to(device, dtype)
+    with torch.enable_grad():
+        risk = lyapunov_risk(system, vnet, ctrl, centres, config, canonical)
+    return float(risk.detach()) > 0
+
+
 def _certify(config, system, vnet, ctrl):
     annulus = None
     if config.verifier == "dreal":
@@ -298,13 +387,13 @@ def _certify(config, system, vnet, ctrl):
                    annulus_verifier=annulus)
 
 
-def _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, run_path, progress) -> RunResult:
+def _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, run_path, bar, started) -> RunResult:
     """A recipe of ``nlc.trainers``, then the same final falsifier check and verifier as cegis."""
 
     t0 = time.perf_counter()
-    bar = _Progress(config.trainer.params.get("outer", config.trainer.params.get("epochs", 200)), progress)
     history = TRAINERS.make(config.trainer.name, system, vnet, ctrl, gen, progress=bar.update, **config.trainer.params)
-    bar.close()
+    bar.close(stopped_at=len(history))
+    bar.phase("final falsifier check")
     problem = falsifiers.Problem(system, vnet, ctrl, region, condition, seed=config.seed * 100_003 + 1)
     final = _stronger(config, falsifier)(problem)
     n_cex = len(final.points)
@@ -324,4 +413,5 @@ def _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, r
              "grad_ratio": ratio, "zero_loss_with_counterexamples": bool(n_cex and zero_loss)}
     if status is None:
         status = "stalled" if stall["stalled"] else "counterexamples"
-    return _finish(config, system, vnet, ctrl, history, status, time.perf_counter() - t0, run_path, certificate, stall)
+    return _finish(config, system, vnet, ctrl, history, status, time.perf_counter() - t0, run_path, certificate, stall,
+                   started)

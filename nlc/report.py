@@ -2,14 +2,20 @@
 stall signature and the estimated region of attraction (``summary.json``'s analysis part)."""
 from __future__ import annotations
 
+import datetime
 import math
+import os
+import platform
+import subprocess
+from pathlib import Path
 
+import numpy as np
 import torch
 
 import systems
 from . import analysis
 
-__all__ = ["SIM_TIME", "summarise", "detect", "initial_states", "stall_signature", "at_counterexamples"]
+__all__ = ["SIM_TIME", "provenance", "summarise", "detect", "initial_states", "stall_signature", "at_counterexamples"]
 
 SIM_TIME = 50.0  # seconds of simulated closed loop for the converged fraction (slow decays need it)
 
@@ -65,7 +71,7 @@ def detect(config, system, vnet, ctrl):
 
 def summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall, certified_level=None) -> dict:
     eqs, crit = detect(config, system, vnet, ctrl)
-    x0 = initial_states(system).to(next(ctrl.parameters()).dtype)
+    x0 = initial_states(system).to(next(vnet.parameters()).dtype)
     traj = analysis.simulate(system, ctrl, x0, t_final=SIM_TIME, dt=0.01)
     level, area = analysis.estimate_roa_level(vnet, system, ctrl, n_samples=50_000,
                                               exclude_radius=config.loop.exclude_radius)
@@ -89,5 +95,31 @@ def summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall
         from .plots import fig4
         summary["figures"] = [str(p.name) for p in fig4(system, vnet, ctrl, traj, crit, eqs, run_path,
                                                       exclude_radius=config.loop.exclude_radius,
-                                                      certified_level=certified_level)]
+                                                      certified_level=certified_level,
+                                                      estimated_level=summary["roa_level_estimate"],
+                                                      plane=tuple(config.figure_slice))]
     return summary
+
+
+def _git(*args) -> str | None:
+    try:
+        out = subprocess.run(["git", *args], cwd=Path(__file__).resolve().parent, capture_output=True,
+                             text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def provenance(config, started: float) -> dict:
+    """Where and with what a run was made: ``summary.json``'s ``provenance``."""
+    from . import __version__
+    commit = _git("rev-parse", "HEAD")
+    stamp = lambda t: datetime.datetime.fromtimestamp(t, datetime.timezone.utc).isoformat(timespec="seconds")
+    return {
+        "commit": commit,
+        "dirty": None if commit is None else bool(_git("status", "--porcelain", "--untracked-files=no")),
+        "nlc": __version__, "torch": torch.__version__, "numpy": np.__version__, "python": platform.python_version(),
+        "threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "device": config.device,
+        "dtype": config.dtype, "imports": list(config.imports),
+        "started_at": stamp(started), "finished_at": stamp(datetime.datetime.now().timestamp()),
+    }

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from pathlib import Path
 
@@ -41,8 +42,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one setting, e.g. --set loop.lr_v=1e-3 --set vnet.params.width=16")
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
+                   help="import a module or .py file that registers systems, V networks, ... before names are "
+                        "resolved (repeatable; also NLC_IMPORT=mod1,mod2); recorded in the run's config.json")
+    p.add_argument("--slice", metavar="I,J", help="the two states the figure shows for n >= 3 (default 0,1; others at 0)")
+    p.add_argument("--threads", type=int, help="torch threads (default 1: safe on a shared machine; 0 = one per core)")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its last checkpoint")
     p.add_argument("--list", action="store_true", help="list registered components and exit")
+    p.add_argument("--verbose", action="store_true", help="with --list: each component's parameters and defaults")
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -91,7 +98,8 @@ def config_from_args(args) -> "RunConfig":
         name = getattr(args, comp)
         if name is not None:
             data[comp] = {"name": name, "params": {}}
-    for key in ("trainer", "verifier", "seed", "device", "dtype", "out"):
+    data["imports"] = list(dict.fromkeys([*data.get("imports", []), *_imports(args)]))
+    for key in ("trainer", "verifier", "seed", "device", "dtype", "out", "threads"):
         if getattr(args, key) is not None:
             data[key] = getattr(args, key)
     for key in ("iterations", "steps_per_iteration"):
@@ -99,6 +107,11 @@ def config_from_args(args) -> "RunConfig":
             data["loop"][key] = getattr(args, key)
     if args.no_figures:
         data["figures"] = False
+    if args.slice is not None:
+        try:
+            data["figure_slice"] = [int(k) for k in args.slice.split(",")]
+        except ValueError:
+            raise ConfigError(f"--slice expects two state indices like 0,1, got {args.slice!r}") from None
     for item in args.set:
         if "=" not in item:
             raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
@@ -111,15 +124,24 @@ def config_from_args(args) -> "RunConfig":
     return RunConfig.from_dict(data)
 
 
-def _list():
+def _imports(args) -> list[str]:
+    from .plugins import from_environment, normalise
+    return [*from_environment(), *(normalise(m) for m in args.imports)]
+
+
+def _list(verbose: bool = False):
     import falsifiers, systems
-    from . import controllers, vnets
-    print("systems:     ", ", ".join(systems.names()))
-    print("V networks:  ", ", ".join(vnets.names()))
-    print("controllers: ", ", ".join(controllers.names()))
-    print("falsifiers:  ", ", ".join(falsifiers.names()))
-    from .trainers import names as trainer_names
-    print("trainers:    ", ", ".join(trainer_names()))
+    from . import controllers, trainers, vnets
+    families = [("systems", systems.names(), systems.parameters), ("V networks", vnets.names(), vnets.parameters),
+                ("controllers", controllers.names(), controllers.parameters),
+                ("falsifiers", falsifiers.names(), falsifiers.parameters),
+                ("trainers", trainers.names(), lambda n: {} if n == "cegis" else trainers.TRAINERS.parameters(n))]
+    for title, names, params in families:
+        print(f"{title + ':':13s}", ", ".join(names))
+        if verbose:
+            for n in names:
+                p = {k: v for k, v in params(n).items() if k not in ("gen", "progress", "system", "vnet", "ctrl")}
+                print(f"    {n}: " + (", ".join(f"{k}={v!r}" for k, v in p.items()) or "(no parameters)"))
 
 
 def _print_summary(res):
@@ -143,22 +165,45 @@ def main(argv=None) -> int:
         args = parser().parse_args(argv)
     except SystemExit as e:  # --help (0) or a usage error (2), already printed by argparse
         return int(e.code or 0)
-    if args.list:
-        _list()
-        return EXIT_OK
     from nlc_registry import ParameterError
+    if args.list:
+        from .plugins import import_modules
+        try:
+            import_modules(_imports(args))
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return EXIT_USAGE
+        _list(args.verbose)
+        return EXIT_OK
+    if args.resume:
+        fixed = [f"--{k.replace('_', '-')}" for k in ("system", "vnet", "controller", "falsifier", "trainer",
+                                                     "verifier", "seed", "steps_per_iteration",
+                                                     "device", "dtype", "out", "config", "threads", "slice")
+                 if getattr(args, k) is not None] + (["--set"] if args.set else []) + \
+                (["--no-figures"] if args.no_figures else []) + (["--import"] if args.imports else [])
+        is_run = (Path(args.resume) / "config.json").is_file() and (Path(args.resume) / "checkpoint.pt").is_file()
+        if fixed and is_run:  # (a path that is no run directory is reported as such below)
+            print(f"error: --resume continues a run with the settings in its config.json; {', '.join(fixed)} "
+                  "cannot be changed on a resumed run (only --iterations N, to go on further; start a new run, "
+                  "or re-verify a finished one with python -m nlc.verify RUN_DIR --max-boxes N)", file=sys.stderr)
+            return EXIT_USAGE
     from systems import SystemCheckError  # noqa: F401  (a ValueError: exit 2 below)
     from .allocator import retain_freed_memory
     from .loop import Interrupted, TrainingDiverged, synthesise
 
     retain_freed_memory()
+    if not args.quiet and not sys.stderr.isatty():  # a log line per iteration when redirected
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
     try:
         if args.resume:
-            res = synthesise(resume=args.resume, progress=not args.quiet)
+            res = synthesise(resume=args.resume, progress=not args.quiet, iterations=args.iterations)
         else:
             res = synthesise(config_from_args(args), progress=not args.quiet)
     except (ParameterError, KeyError, ValueError, TypeError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        from nlc_registry import UnknownNameError
+        hint = (" A component defined in your own module or file: --import MODULE_OR_FILE."
+                if isinstance(e, UnknownNameError) else "")
+        print(f"error: {e}{hint}", file=sys.stderr)
         return EXIT_USAGE
     except TrainingDiverged as e:
         print(f"error: {e}", file=sys.stderr)
@@ -166,7 +211,7 @@ def main(argv=None) -> int:
     except Interrupted as e:
         print(f"\n{e}", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except (RuntimeError, ImportError) as e:
+    except (RuntimeError, ImportError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_RUNTIME
     _print_summary(res)

@@ -92,6 +92,9 @@ class Box:
 class System(abc.ABC):
     """A controlled system ``x' = f(x, u)`` with an equilibrium at ``x = 0, u = 0``.
 
+    ``n_inputs = 0`` is an autonomous system ``x' = f(x)``: ``u`` then has shape ``(*, 0)``
+    (and is the empty list in ``f_symbolic``), and runs use the ``none`` controller.
+
     Subclasses set ``n_states``, ``n_inputs`` and ``domain`` (a :class:`Box`), optionally
     ``input_bounds`` (a :class:`Box` or ``None`` for unbounded inputs), and implement
 

@@ -37,10 +37,10 @@ def check_system(system: System, n_points: int = 256, seed: int = 0, rtol: float
     """
     if not isinstance(system, System):
         raise SystemCheckError(f"expected a systems.System instance, got {type(system).__name__}")
-    for attr in ("n_states", "n_inputs"):
+    for attr, least in (("n_states", 1), ("n_inputs", 0)):  # n_inputs = 0: an autonomous x' = f(x)
         v = getattr(system, attr, None)
-        if not isinstance(v, int) or v < 1:
-            _fail(system, f"{attr} must be a positive int, got {v!r}")
+        if isinstance(v, bool) or not isinstance(v, int) or v < least:
+            _fail(system, f"{attr} must be an int >= {least}, got {v!r}")
     n, m = system.n_states, system.n_inputs
     if not isinstance(system.domain, Box) or system.domain.dim != n:
         _fail(system, f"domain must be a Box of dimension n_states={n}, got {system.domain!r}")

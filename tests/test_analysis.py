@@ -118,11 +118,11 @@ def test_traced_rk4_step_is_the_eager_step_bit_for_bit(name):
     from nlc.analysis import _rk4_step
     torch.manual_seed(0)
     sys_ = systems.make(name)
-    u = controllers.make("mlp", sys_)
+    u = controllers.make("mlp" if sys_.n_inputs else "none", sys_)
     x = sys_.domain.sample(36, torch.Generator().manual_seed(1), dtype=torch.float32)
     step = _rk4_step(sys_, u, 0.01, x)
     assert isinstance(step, torch.jit.ScriptFunction)  # the built-in systems trace
-    eager = _rk4_step(sys_, lambda z: u(z), 0.01, x)  # a plain callable: not traced
+    eager = _rk4_step(sys_, u, 0.01, x, trace=False)
     assert not isinstance(eager, torch.jit.ScriptFunction)
     with torch.no_grad():
         for _ in range(20):

@@ -31,7 +31,19 @@ def test_shapes_zero_and_symbolic(name, system):
         assert ((big >= lo) & (big <= hi)).all()
 
 
-@pytest.mark.parametrize("name", NAMES)
+TRAINABLE = [n for n in NAMES if any(p.requires_grad for p in controllers.make(n, systems.make("paper_eq12")).parameters())]
+
+
+def test_none_controller_is_zero_and_has_nothing_to_train():
+    for name in systems.names():
+        sys_ = systems.make(name)
+        c = controllers.make("none", sys_).double()
+        x = sys_.domain.sample(7, torch.Generator().manual_seed(0))
+        assert tuple(c(x).shape) == (7, sys_.n_inputs) and (c(x) == 0).all()
+        assert list(c.parameters()) == []
+
+
+@pytest.mark.parametrize("name", TRAINABLE)
 def test_gradients_reach_trainable_parameters(name):
     sys = systems.make("paper_eq12")
     c = controllers.make(name, sys).double()

@@ -35,7 +35,8 @@ def tiny(tmp_path, **over):
 
 
 def _numbers(summary):
-    return {k: v for k, v in summary.items() if k not in ("wall_time_s", "figures")}
+    # provenance holds the start and end times: everything else must be equal
+    return {k: v for k, v in summary.items() if k not in ("wall_time_s", "figures", "provenance")}
 
 
 def test_reduced_risk_matches_hand_computation():

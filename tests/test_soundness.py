@@ -173,8 +173,11 @@ def test_system_offset_is_refused(offset):
     assert not cert.certified and cert.status == "refused" and "F(0)" in cert.reason
 
 
-@pytest.mark.parametrize("system", systems.names())
-@pytest.mark.parametrize("name", controllers.names())
+PAIRS = [(s, c) for s in systems.names() for c in controllers.names()
+         if c == "none" or systems.make(s).n_inputs > 0]  # an autonomous system takes only "none"
+
+
+@pytest.mark.parametrize("system,name", PAIRS)
 def test_every_controller_is_exactly_zero_at_the_origin(system, name):
     sys_ = systems.make(system)
     ctrl = controllers.make(name, sys_).double()

@@ -121,3 +121,32 @@ def test_check_system_rejects_broken_systems(mode, match):
 
 def test_check_system_accepts_user_system():
     systems.check_system(_Broken("ok"))
+
+
+@pytest.mark.parametrize("name", systems.names())
+def test_linearisation_matches_central_finite_differences(name):
+    sys_ = systems.make(name)
+    A, B = sys_.linearize()
+    n, m = sys_.n_states, sys_.n_inputs
+    h = 1e-6
+    for j in range(n):
+        e = torch.zeros(n, dtype=torch.float64)
+        e[j] = h
+        col = (sys_.f(e, torch.zeros(m, dtype=torch.float64)) - sys_.f(-e, torch.zeros(m, dtype=torch.float64))) / (2 * h)
+        np.testing.assert_allclose(A[:, j], col.numpy(), atol=1e-6)
+    for j in range(m):
+        e = torch.zeros(m, dtype=torch.float64)
+        e[j] = h
+        col = (sys_.f(torch.zeros(n, dtype=torch.float64), e) - sys_.f(torch.zeros(n, dtype=torch.float64), -e)) / (2 * h)
+        np.testing.assert_allclose(B[:, j], col.numpy(), atol=1e-6)
+    assert B.shape == (n, m)
+
+
+AUTONOMOUS = [n for n in systems.names() if systems.make(n).n_inputs == 0]
+
+
+def test_there_are_autonomous_systems_and_they_are_hurwitz():
+    assert len(AUTONOMOUS) >= 5
+    for name in AUTONOMOUS:
+        A, _ = systems.make(name).linearize()
+        assert np.linalg.eigvals(A).real.max() < 0, name
