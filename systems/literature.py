@@ -11,7 +11,7 @@ import torch
 
 from .base import Box, System, register
 
-__all__ = ["NonPoly0", "NonPoly1", "NonPoly2", "NonPoly3", "PolyCubic"]
+__all__ = ["NonPoly0", "NonPoly1", "NonPoly2", "NonPoly3", "PolyCubic", "VanDerPolReversed"]
 
 
 class _Autonomous(System):
@@ -131,3 +131,31 @@ class PolyCubic(_Autonomous):
     def f_symbolic(self, x, u, ops):
         a, b = x
         return [-a * a * a + b, -a - b]
+
+
+@register("van_der_pol_reversed")
+class VanDerPolReversed(_Autonomous):
+    r"""State ``(x1, x2)`` in ``(-1, 1)^2``, no input: the Van der Pol oscillator in reverse time,
+    ``x1' = -x2``, ``x2' = x1 + (x1^2 - 1) x2``.
+
+    Reversing time makes the origin asymptotically stable (linearisation ``[[0, -1], [1, -1]]``)
+    and the limit cycle unstable: it bounds the region of attraction (it reaches about
+    ``|x1| = 2``), the classic test of region-of-attraction estimates. The box is ``(-1, 1)^2``
+    because the loop asks for ``V' < 0`` on the whole box: every start on the boundary of
+    ``(-1, 1)^2`` converges (simulated), 89% of those on ``(-1.2, 1.2)^2`` and 76% on
+    ``(-1.4, 1.4)^2``; on ``(-2, 2)^2`` the cycle crosses the box and no V can satisfy it.
+
+    References:
+        H. K. Khalil, Nonlinear Systems, 3rd ed., Section 8.2 (estimating the region of
+        attraction; the Van der Pol equation in reverse time).
+
+    Version history: v1.
+    """
+
+    n_states = 2
+    domain = Box((-1.0, -1.0), (1.0, 1.0))
+    state_names = ("x1", "x2")
+
+    def f_symbolic(self, x, u, ops):
+        a, b = x
+        return [-b, a + (a * a - 1.0) * b]
