@@ -58,13 +58,18 @@ def test_certified_region_agrees_with_simulation():
     assert tr.converged.all()
 
 
-def test_nlc_verify_cli(tmp_path):
+def _saved_lqr_run(d):
+    """A run directory holding the LQR pair (what nlc.verify loads)."""
     sys_, v, u, P = _lqr_pair()
     cfg = {"system": "paper_eq12", "vnet": {"name": "quadratic", "params": {"P": P.tolist()}},
            "controller": {"name": "linear", "params": {}}}
-    (tmp_path / "config.json").write_text(json.dumps(cfg))
-    torch.save(v.float().state_dict(), tmp_path / "vnet.pt")
-    torch.save(u.float().state_dict(), tmp_path / "controller.pt")
+    (d / "config.json").write_text(json.dumps(cfg))
+    torch.save(v.float().state_dict(), d / "vnet.pt")
+    torch.save(u.float().state_dict(), d / "controller.pt")
+
+
+def test_nlc_verify_cli(tmp_path):
+    _saved_lqr_run(tmp_path)
     assert verify_main([str(tmp_path)]) == 0
     out = json.loads((tmp_path / "verify.json").read_text())
     assert out["certified"] and out["level"] > 0 and out["boxes"] > 0
@@ -106,12 +111,7 @@ def test_box_budget_is_reported_as_the_stop_reason():
 
 
 def test_nlc_verify_json_and_budgets(tmp_path, capsys):
-    sys_, v, u, P = _lqr_pair()
-    cfg = {"system": "paper_eq12", "vnet": {"name": "quadratic", "params": {"P": P.tolist()}},
-           "controller": {"name": "linear", "params": {}}}
-    (tmp_path / "config.json").write_text(json.dumps(cfg))
-    torch.save(v.float().state_dict(), tmp_path / "vnet.pt")
-    torch.save(u.float().state_dict(), tmp_path / "controller.pt")
+    _saved_lqr_run(tmp_path)
     capsys.readouterr()
     assert verify_main([str(tmp_path), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
