@@ -150,3 +150,38 @@ def test_there_are_autonomous_systems_and_they_are_hurwitz():
     for name in AUTONOMOUS:
         A, _ = systems.make(name).linearize()
         assert np.linalg.eigvals(A).real.max() < 0, name
+
+
+def test_robotics_linearisations_match_their_closed_forms():
+    cp = systems.make("cartpole")
+    A, B = cp.linearize()
+    mc, mp, l, g = cp.mc, cp.mp, cp.l, cp.g
+    np.testing.assert_allclose(A[2:, 1], [-mp * g / mc, (mc + mp) * g / (l * mc)], rtol=1e-12)
+    np.testing.assert_allclose(B[2:, 0], [1 / mc, -1 / (l * mc)], rtol=1e-12)
+    q = systems.make("quadrotor2d")
+    A, B = q.linearize()
+    assert A[3, 2] == pytest.approx(-q.g) and np.allclose(A[:3, 3:], np.eye(3))
+    np.testing.assert_allclose(B[4], [1 / q.mass] * 2, rtol=1e-12)
+    np.testing.assert_allclose(B[5], [q.length / q.inertia, -q.length / q.inertia], rtol=1e-12)
+    # hover: no thrust deviation, no acceleration, exactly
+    assert (q.f(torch.zeros(6, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)) == 0).all()
+
+
+@pytest.mark.parametrize("name,params,match", [
+    ("cartpole", {"mp": -0.1}, "cartpole mp must be a finite number > 0"),
+    ("cartpole", {"u_limit": 0}, "u_limit must be a finite number > 0"),
+    ("quadrotor2d", {"domain": (1.0, 1.0)}, "needs 6 half-widths"),
+])
+def test_robotics_parameters_out_of_range(name, params, match):
+    with pytest.raises(systems.ParameterError, match=match):
+        systems.make(name, **params)
+
+
+def test_input_limit_is_the_systems_input_bounds_and_saturates_the_controller():
+    import nlc.controllers as controllers
+    cp = systems.make("cartpole", u_limit=5.0)
+    u = controllers.make("linear", cp).double()
+    x = torch.full((1, 4), 0.9, dtype=torch.float64)
+    assert float(u(x * 100).abs().max()) == 5.0
+    from systems.expr import TORCH
+    assert float(u.symbolic(x * 100, TORCH).abs().max()) == 5.0

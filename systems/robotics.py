@@ -1,0 +1,139 @@
+"""The field's robotics benchmarks (Yang et al. 2024; Li, Zhong, Hu and Zhang 2025).
+
+Models as those papers state them (their released ``dynamics`` modules), written for this
+framework: the upright or hovering equilibrium is the origin with ``u = 0`` (gravity is
+compensated inside ``f``, exactly, so ``f(0, 0) = 0`` holds in real arithmetic and the
+certificate can prove it), and an optional symmetric input limit ``u_limit`` becomes the
+system's ``input_bounds``, which every controller saturates to in torch, in the symbolic form
+and so in the verifier.
+"""
+from __future__ import annotations
+
+import torch
+
+from nlc_registry import ParameterError
+from .base import Box, System, register
+from .paper import _positive
+
+__all__ = ["CartPole", "Quadrotor2D"]
+
+
+def _limit(name: str, u_limit, m: int) -> Box | None:
+    if u_limit is None:
+        return None
+    v = _positive(f"{name} u_limit", u_limit)
+    return Box((-v,) * m, (v,) * m)
+
+
+def _box(name: str, half_widths, n: int) -> Box:
+    hw = [float(h) for h in half_widths]
+    if len(hw) != n:
+        raise ParameterError(f"{name} domain needs {n} half-widths, got {half_widths!r}")
+    return Box.symmetric([_positive(f"{name} domain half-width", h) for h in hw])
+
+
+@register("cartpole")
+class CartPole(System):
+    r"""Cart-pole, pole upright at the origin (Tedrake, Underactuated Robotics, Sec. 3.2).
+
+    State ``(p, theta, p_dot, theta_dot)``: cart position, pole angle from upright, and their
+    rates; input ``u``: the force on the cart::
+
+        p''     = (u + m_p sin(theta) (l theta_dot^2 - g cos(theta))) / (m_c + m_p sin^2(theta))
+        theta'' = (-u cos(theta) - m_p l theta_dot^2 cos(theta) sin(theta) + (m_c + m_p) g sin(theta))
+                  / (l (m_c + m_p sin^2(theta)))
+
+    Arguments:
+        mc, mp, l, g: cart mass 1, pole mass 0.1, length 1, gravity 9.81 (the papers' values).
+        u_limit: a force limit ``|u| <= u_limit`` (``None``: unbounded).
+        domain: half-widths of the box (default ``(1, 1, 1, 1)``).
+
+    References:
+        R. Tedrake, Underactuated Robotics, the cart-pole; L. Yang et al., Lyapunov-stable
+        Neural Control for State and Output Feedback, ICML 2024; H. Li, X. Zhong, B. Hu,
+        H. Zhang, Two-Stage Learning of Stabilizing Neural Controllers via Zubov Sampling and
+        Iterative Domain Expansion, NeurIPS 2025.
+
+    Version history: v1.
+    """
+
+    n_states = 4
+    n_inputs = 1
+    state_names = ("p", "theta", "p_dot", "theta_dot")
+    input_names = ("force",)
+
+    def __init__(self, mc: float = 1.0, mp: float = 0.1, l: float = 1.0, g: float = 9.81, u_limit=None,
+                 domain=(1.0, 1.0, 1.0, 1.0)):
+        self.mc, self.mp = _positive("cartpole mc", mc), _positive("cartpole mp", mp)
+        self.l, self.g = _positive("cartpole l", l), _positive("cartpole g", g)
+        self.input_bounds = _limit("cartpole", u_limit, 1)
+        self.domain = _box("cartpole", domain, 4)
+        self._params = {"mc": self.mc, "mp": self.mp, "l": self.l, "g": self.g, "u_limit": u_limit,
+                        "domain": [float(h) for h in domain]}
+
+    def f_symbolic(self, x, u, ops):
+        _, th, pd, thd = x
+        (f,) = u
+        s, c = ops.sin(th), ops.cos(th)
+        den = self.mc + self.mp * s * s
+        inv = ops.reciprocal(den)
+        pdd = (f + self.mp * s * (self.l * thd * thd - self.g * c)) * inv
+        thdd = (-f * c - self.mp * self.l * thd * thd * c * s + (self.mc + self.mp) * self.g * s) * inv * (1.0 / self.l)
+        return [pd, thd, pdd, thdd]
+
+    def f(self, x, u):
+        from .expr import TORCH
+        return self.f_vector(x, u, TORCH)
+
+
+@register("quadrotor2d")
+class Quadrotor2D(System):
+    r"""Planar quadrotor hovering at the origin, two rotor thrusts about the hover thrust.
+
+    State ``(x, y, theta, x_dot, y_dot, theta_dot)``; input ``v = (v1, v2)``, each rotor's
+    thrust minus the hover thrust ``m g / 2``::
+
+        x''     = -sin(theta) (m g + v1 + v2) / m
+        y''     = cos(theta) (m g + v1 + v2) / m - g  =  (cos(theta) - 1) g + cos(theta) (v1 + v2) / m
+        theta'' = L (v1 - v2) / I
+
+    (the second form is what is computed: it is 0 at the origin exactly).
+
+    Arguments:
+        mass 0.486, inertia 0.00383, arm length 0.25, g 9.81 (the papers' values).
+        u_limit: a limit ``|v_i| <= u_limit`` on the thrust deviations (``None``: unbounded).
+        domain: half-widths of the box (default ``(0.75, 0.75, pi/2, 4, 4, 3)``).
+
+    References:
+        L. Yang et al., ICML 2024 (2-D quadrotor); H. Li, X. Zhong, B. Hu, H. Zhang, NeurIPS 2025.
+
+    Version history: v1.
+    """
+
+    n_states = 6
+    n_inputs = 2
+    state_names = ("x", "y", "theta", "x_dot", "y_dot", "theta_dot")
+    input_names = ("v1", "v2")
+
+    def __init__(self, mass: float = 0.486, inertia: float = 0.00383, length: float = 0.25, g: float = 9.81,
+                 u_limit=None, domain=(0.75, 0.75, 1.5707963267948966, 4.0, 4.0, 3.0)):
+        self.mass, self.inertia = _positive("quadrotor2d mass", mass), _positive("quadrotor2d inertia", inertia)
+        self.length, self.g = _positive("quadrotor2d length", length), _positive("quadrotor2d g", g)
+        self.input_bounds = _limit("quadrotor2d", u_limit, 2)
+        self.domain = _box("quadrotor2d", domain, 6)
+        self._params = {"mass": self.mass, "inertia": self.inertia, "length": self.length, "g": self.g,
+                        "u_limit": u_limit, "domain": [float(h) for h in domain]}
+
+    def f_symbolic(self, x, u, ops):
+        _, _, th, xd, yd, thd = x
+        v1, v2 = u
+        s, c = ops.sin(th), ops.cos(th)
+        thrust = v1 + v2
+        return [xd, yd, thd,
+                -s * (self.mass * self.g + thrust) * (1.0 / self.mass),
+                (c - 1.0) * self.g + c * thrust * (1.0 / self.mass),
+                (v1 - v2) * (self.length / self.inertia)]
+
+    def f(self, x, u):
+        from .expr import TORCH
+        return self.f_vector(x, u, TORCH)
