@@ -33,7 +33,6 @@ import torch
 from falsifiers import Condition, Problem, Region, Status
 from falsifiers.interval import INTERVAL, Interval, Jet, JetOps
 from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bound_value, branch_and_bound
-from systems import Box
 from .lqr import LMIError, lyapunov_lmi
 from .premises import check_premises
 
@@ -88,8 +87,11 @@ def _closed_loop(system, ctrl, x):
     return system.f_vector(x, ctrl.symbolic(x, _JET), _JET)
 
 
-def local_certificate(system, ctrl, splits: int = 16, radii: int = 30) -> LocalCertificate:
-    """The quadratic certificate at the origin (step 1 of the module docstring)."""
+def local_certificate(system, ctrl, splits: int | None = None, radii: int = 30) -> LocalCertificate:
+    """The quadratic certificate at the origin (step 1 of the module docstring).
+
+    ``splits`` cells per axis bound the Hessian of F on ``[-R, R]^n`` (default: about 256 cells
+    in all, 16 per axis in 2-D, 3 in 6-D, so that second-order jets stay affordable)."""
     c64 = copy.deepcopy(ctrl).cpu().double()
     n = system.n_states
     x0 = torch.zeros(n, dtype=torch.float64)
@@ -116,8 +118,8 @@ def local_certificate(system, ctrl, splits: int = 16, radii: int = 30) -> LocalC
     delta = float(torch.maximum((J0.lo[0] - At).abs(), (J0.hi[0] - At).abs()).pow(2).sum().sqrt()) * _UP
     R = float(min(min(-a, b) for a, b in zip(system.domain.lower, system.domain.upper)))
     best = LocalCertificate(False, "no radius found where the quadratic certificate holds", P=P.tolist())
+    splits = splits or max(2, int(round(256 ** (1 / n))))
     for _ in range(radii):
-        box = Box.symmetric(R, n)
         edges = torch.linspace(-R, R, splits + 1, dtype=torch.float64)
         idx = torch.cartesian_prod(*[torch.arange(splits)] * n).reshape(-1, n)
         lo, hi = edges[idx], edges[idx + 1]
@@ -166,14 +168,14 @@ def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float
     """A sound lower bound of V on the boundary of the domain box, and the boxes it used.
 
     Best-first branch and bound on the faces: every face starts as ``splits`` cells per free
-    axis; the cells whose lower bound is below ``(1 - rtol)`` times the smallest V sampled at
+    axis (fewer above 3 states: about 1024 a face); the cells whose lower bound is below ``(1 - rtol)`` times the smallest V sampled at
     any cell's centre are split along their widest free side, until none is or ``max_boxes``
     cells have been bounded. The bound is the least lower bound over the final cells."""
     lo_d, hi_d = problem.region.domain.tensors(torch.float64)
     n = len(lo_d)
     cells_lo, cells_hi = [], []
     for i in range(n):
-        k = splits if n > 1 else 1
+        k = max(2, min(splits, int(round(1024 ** (1 / (n - 1)))))) if n > 1 else 1  # <= ~1024 cells a face
         edges = [torch.linspace(float(lo_d[j]), float(hi_d[j]), k + 1, dtype=torch.float64) for j in range(n)]
         idx = torch.cartesian_prod(*[torch.arange(k)] * n).reshape(-1, n) if n > 1 else torch.zeros(1, 1, dtype=torch.long)
         idx = idx[idx[:, i] == 0] if n > 1 else idx

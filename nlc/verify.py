@@ -43,12 +43,22 @@ def main(argv=None) -> int:
     p.add_argument("--time-limit", type=_positive(float), default=None,
                    help="seconds before giving up (default: no clock)")
     p.add_argument("--json", action="store_true", help="print one JSON object (status, reason, boxes, ...)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1, as nlc.run: two threads beside a busy process were 4.6x slower)")
     try:
         args = p.parse_args(argv)
     except SystemExit as e:
         return int(e.code or 0)
+    import os
+
+    import torch
+
     from .certify import certify
     from .rundir import load_run
+    if args.threads < 0:
+        print(f"error: --threads expects 0 (one per core) or a positive count, got {args.threads}", file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.threads or os.cpu_count() or 1)
     d = Path(args.run_dir)
     try:
         _, system, vnet, ctrl = load_run(d)
