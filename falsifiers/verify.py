@@ -276,7 +276,9 @@ class IntervalVerifier(Falsifier):
         check_pos = problem.condition.check_positivity
 
         def decide(lo, hi):
-            upper, value, sens = bound_violation(problem, lo, hi, self.mean_value, sensitivity=True)
+            by_sensitivity = self.branching == "sensitivity"
+            out = bound_violation(problem, lo, hi, self.mean_value, sensitivity=by_sensitivity)
+            upper, value = out[:2]
             ok = upper < 0
             if check_pos:
                 near = torch.clamp(torch.maximum(lo, -hi), min=0).norm(dim=-1)  # distance to the origin
@@ -285,7 +287,7 @@ class IntervalVerifier(Falsifier):
                 ok = ok | (value.lo > region.level)
             if region.inner_level is not None:
                 ok = ok | (value.hi < region.inner_level)
-            return (ok, sens) if self.branching == "sensitivity" else ok
+            return (ok, out[2]) if by_sensitivity else ok
 
         out = branch_and_bound(region, decide, lambda pts: self._confirm(problem, pts), self)
         n = region.domain.dim

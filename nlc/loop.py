@@ -320,7 +320,7 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
                             _learnable(system, vnet, ctrl, cert, config, canonical, dtype, device):
                         # unproved is not refuted: train on the boxes the verifier could not
                         # decide (their centres) and go on while iterations remain
-                        centres = cert.unproved.mean(1)[:4096].to(dtype)
+                        centres = _unproved_centres(cert).to(dtype)
                         history[-1]["verifier_unproved_added"] = len(centres)
                         data = add_verifier_counterexamples(data, centres, region, config.loop.max_data)
                         warm, status = None, None
@@ -367,13 +367,18 @@ def add_verifier_counterexamples(data: torch.Tensor, points: torch.Tensor, regio
     return torch.cat([data, region.domain.project(points)])[-max_data:]
 
 
+def _unproved_centres(cert, most: int = 4096) -> torch.Tensor:
+    """The centres of the first ``most`` boxes an ``unknown`` verdict left undecided."""
+    return cert.unproved.mean(1)[:most]
+
+
 def _learnable(system, vnet, ctrl, cert, config, canonical, dtype, device) -> bool:
     """Whether the boxes an ``unknown`` verdict left give the learner anything: their centres
     have a positive risk (at risk 0 the loss has no gradient there, and another round would
     spend the same verification on the same V)."""
     if cert.unproved is None or not len(cert.unproved):
         return False
-    centres = cert.unproved.mean(1)[:4096].to(device, dtype)
+    centres = _unproved_centres(cert).to(device, dtype)
     with torch.enable_grad():
         risk = lyapunov_risk(system, vnet, ctrl, centres, config, canonical)
     return float(risk.detach()) > 0

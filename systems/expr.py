@@ -19,12 +19,10 @@ switch as well (``paper_eq12``'s ``g``), which keeps the hull of the branches' s
 derivatives; the same check then tests the derivatives. ``clamp`` is always a kink.
 
 ``centred(fn, x)`` is ``fn(x, ops) - fn(0, ops)`` with ``fn(vector, ops)`` written against any
-namespace (each namespace picks the one it evaluates the constant ``fn(0)`` in): it states that a network is re-centred at the origin, so that the value at 0 is
-exactly 0 in real arithmetic (a subtracted, rounded constant would leave ~1e-16 there), and the
-certificate can prove ``u(0) = 0`` and ``V(0) = 0``.
-
-V networks and controllers use the vector operations (``linear`` with constant weight matrices),
-so one formula serves torch, sympy, dReal and interval arithmetic alike.
+namespace (each namespace picks the one it evaluates the constant ``fn(0)`` in). It states
+that a network is re-centred at the origin, so that its value at 0 is exactly 0 in real
+arithmetic (a subtracted, rounded constant would leave ~1e-16 there), and the certificate can
+prove ``u(0) = 0`` and ``V(0) = 0``.
 """
 from __future__ import annotations
 
