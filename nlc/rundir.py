@@ -61,6 +61,15 @@ def new_run_dir(config: RunConfig) -> Path:
     return d
 
 
+#: significant digits of the history's floats: the history is for plots and tables, and 7 digits
+#: halve the committed benchmark histories without changing a printed number
+HISTORY_DIGITS = 7
+
+
+def _compact(value):
+    return f"{value:.{HISTORY_DIGITS}g}" if isinstance(value, float) else value
+
+
 def write_history(history: list, path: Path):
     if not history:
         return
@@ -69,5 +78,5 @@ def write_history(history: list, path: Path):
         keys = list(dict.fromkeys(k for h in history for k in h))  # later rows may add verifier columns
         w = csv.DictWriter(fh, fieldnames=keys)
         w.writeheader()
-        w.writerows(history)
+        w.writerows({k: _compact(v) for k, v in row.items()} for row in history)
     os.replace(tmp, path)
