@@ -1,7 +1,7 @@
 """Verifier cost on saved runs: ``python -m benchmarks.verify_scaling RUN_DIR [RUN_DIR ...]``.
 
 For each run directory (``config.json``, ``vnet.pt``, ``controller.pt``) it certifies the saved
-networks once per branching rule and prints a markdown table: status, boxes, seconds, the
+networks once per bounding and branching setting and prints a markdown table: status, boxes, seconds, the
 certified level and the certified fraction of the domain. ``--rigid-body`` adds the 3-state
 closed form (``u = -w``, quadratic V from the LMI). Run it alone on the machine (or with
 ``OMP_NUM_THREADS=1``): the seconds column is wall time; the boxes column does not depend on load.
@@ -15,44 +15,45 @@ import time
 import numpy as np
 
 
-def _rows(name, system, vnet, ctrl, branchings, max_boxes):
-    from falsifiers.verify import IntervalVerifier
+def _rows(name, system, vnet, ctrl, settings, max_boxes):
     from nlc.certify import certify
-    import nlc.certify as nc
 
-    for b in branchings:
-        original = nc.IntervalVerifier
-        nc.IntervalVerifier = lambda *a, **k: IntervalVerifier(*a, branching=b, **k)  # every phase
-        try:
-            t = time.perf_counter()
-            cert = certify(system, vnet, ctrl, max_boxes=max_boxes)
-            wall = time.perf_counter() - t
-        finally:
-            nc.IntervalVerifier = original
+    for relaxation, branching in settings:
+        t = time.perf_counter()
+        cert = certify(system, vnet, ctrl, max_boxes=max_boxes, relaxation=relaxation, branching=branching)
+        wall = time.perf_counter() - t
         level = "-" if cert.level is None else f"{cert.level:.4g}"
         frac = "-" if cert.area_fraction is None else f"{cert.area_fraction:.3f}"
-        yield f"| {name} | {system.n_states} | {b} | {cert.status} | {cert.boxes:,} | {wall:.1f} | {level} | {frac} |"
+        yield (f"| {name} | {system.n_states} | {relaxation} | {branching} | {cert.status} | {cert.boxes:,} "
+               f"| {wall:.1f} | {level} | {frac} |")
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.verify_scaling", description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="*")
-    p.add_argument("--branching", nargs="+", default=["sensitivity", "widest"], choices=["sensitivity", "widest"])
+    p.add_argument("--settings", nargs="+", default=["affine/sensitivity", "centred/sensitivity", "centred/widest"],
+                   help="relaxation/branching pairs to compare (relaxation: affine, centred, natural; "
+                        "branching: sensitivity, widest)")
     p.add_argument("--max-boxes", type=int, default=1_000_000)
     p.add_argument("--rigid-body", action="store_true")
     a = p.parse_args(argv)
+    from falsifiers.verify import RELAXATIONS
+    settings = [tuple(x.split("/")) for x in a.settings]
+    for pair in settings:
+        if len(pair) != 2 or pair[0] not in RELAXATIONS or pair[1] not in ("sensitivity", "widest"):
+            p.error(f"--settings expects RELAXATION/BRANCHING such as affine/sensitivity, got {'/'.join(pair)!r}")
     from pathlib import Path
     from nlc.rundir import load_run
 
-    print("| run | n | branching | status | boxes | seconds | certified level | certified fraction |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| run | n | relaxation | branching | status | boxes | seconds | certified level | certified fraction |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for run in a.runs:
         try:
             _, system, vnet, ctrl = load_run(run)
         except (FileNotFoundError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-        for row in _rows(Path(run).name, system, vnet, ctrl, a.branching, a.max_boxes):
+        for row in _rows(Path(run).name, system, vnet, ctrl, settings, a.max_boxes):
             print(row, flush=True)
     if a.rigid_body:
         import nlc.controllers as controllers
@@ -63,7 +64,7 @@ def main(argv=None) -> int:
         u = controllers.make("linear", sys_, K=np.eye(3).tolist()).double()
         A, B = sys_.linearize()
         v = vnets.make("quadratic", 3, P=lyapunov_lmi(A - B @ np.eye(3)).tolist()).double()
-        for row in _rows("rigid_body (u = -w, LMI quadratic V)", sys_, v, u, a.branching, a.max_boxes):
+        for row in _rows("rigid_body (u = -w, LMI quadratic V)", sys_, v, u, settings, a.max_boxes):
             print(row, flush=True)
     return 0
 

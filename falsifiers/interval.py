@@ -18,12 +18,19 @@ import math
 import numpy as np
 import torch
 
-__all__ = ["Interval", "INTERVAL", "Jet", "JetOps"]
+__all__ = ["Interval", "INTERVAL", "Jet", "JetOps", "nan_to"]
 
 _INF = math.inf
 _TRANSCENDENTAL_ULPS = 4  # libm tanh/exp/sin are faithful to a few ulp; widen by more than that
 _EPS = float(np.finfo(np.float64).eps)
 _TINY = float(np.finfo(np.float64).tiny)
+
+
+def nan_to(x: torch.Tensor, value: float) -> torch.Tensor:
+    """``x`` with its NaNs (``inf - inf``, ``0 * inf``) replaced by ``value`` and its infinities
+    kept (``torch.nan_to_num`` would turn ``inf`` into the largest float: a finite upper bound
+    of an unbounded quantity)."""
+    return torch.where(torch.isnan(x), torch.full_like(x, value), x)
 
 
 def _down(x):
@@ -104,7 +111,34 @@ class Interval:
     def _lift(other):
         return other if isinstance(other, Interval) else Interval.point(other)
 
+    def const(self, value):
+        """The exact constant ``value`` (a float64 tensor) as an enclosure of this kind."""
+        return Interval.point(value)
+
+    def zeros_like(self):
+        return Interval.point(torch.zeros_like(self.lo))
+
+    def full_like(self, value):
+        return Interval.point(torch.full_like(self.lo, float(value)))
+
+    @staticmethod
+    def cat_along(items, axis):
+        return Interval(torch.cat([i.lo for i in items], axis), torch.cat([i.hi for i in items], axis))
+
+    @staticmethod
+    def stack_along(items, axis):
+        return _stack_axis(items, axis)
+
+    def take_along(self, indices, axis):
+        idx = torch.as_tensor(list(indices), dtype=torch.long)
+        return Interval(self.lo.index_select(axis % self.lo.dim(), idx), self.hi.index_select(axis % self.hi.dim(), idx))
+
+    def linear_along(self, weight, bias=None, axis=-1):
+        return linear_along(self, weight, bias, axis)
+
     def __add__(self, other):
+        if getattr(other, "_outranks_interval", False):
+            return NotImplemented  # an affine model: its own operator encloses the result
         o = self._lift(other)
         return Interval(_down(self.lo + o.lo), _up(self.hi + o.hi))
 
@@ -114,6 +148,8 @@ class Interval:
         return Interval(-self.hi, -self.lo)
 
     def __sub__(self, other):
+        if getattr(other, "_outranks_interval", False):
+            return NotImplemented
         o = self._lift(other)
         return Interval(_down(self.lo - o.hi), _up(self.hi - o.lo))
 
@@ -121,6 +157,8 @@ class Interval:
         return self._lift(other) - self
 
     def __mul__(self, other):
+        if getattr(other, "_outranks_interval", False):
+            return NotImplemented
         if not isinstance(other, Interval):
             c = _t(other)
             a, b = self.lo * c, self.hi * c
@@ -132,6 +170,8 @@ class Interval:
     __rmul__ = __mul__
 
     def __truediv__(self, other):
+        if getattr(other, "_outranks_interval", False):
+            return NotImplemented
         if isinstance(other, Interval):
             return self * INTERVAL.reciprocal(other)
         c = float(other)
@@ -307,12 +347,12 @@ class Jet:
         self.v, self.g, self.h = v, g, h
 
     @classmethod
-    def variables(cls, box: Interval, order: int = 2) -> "Jet":
-        """The identity jet on a box ``(B, n)``: value the box, gradient ``I``, Hessian 0."""
+    def variables(cls, box, order: int = 2) -> "Jet":
+        """The identity jet on a box ``(B, n)``: value the box (an ``Interval``, or any enclosure
+        with the same methods, such as ``falsifiers.affine.Affine``), gradient ``I``, Hessian 0."""
         B, n = box.shape
-        eye = torch.eye(n, dtype=torch.float64).expand(B, n, n)
-        g = Interval(eye, eye)
-        h = Interval.point(torch.zeros(B, n, n, n, dtype=torch.float64)) if order == 2 else None
+        g = box.const(torch.eye(n, dtype=torch.float64).expand(B, n, n))
+        h = box.const(torch.zeros(B, n, n, n, dtype=torch.float64)) if order == 2 else None
         return cls(box, g, h)
 
     @property
@@ -320,9 +360,9 @@ class Jet:
         return 1 if self.h is None else 2
 
     def _const(self, c):
-        zero_g = Interval.point(torch.zeros_like(self.g.lo))
-        zero_h = None if self.h is None else Interval.point(torch.zeros_like(self.h.lo))
-        val = c if isinstance(c, Interval) else Interval.point(torch.full_like(self.v.lo, float(c)))
+        zero_g = self.g.zeros_like()
+        zero_h = None if self.h is None else self.h.zeros_like()
+        val = c if hasattr(c, "zeros_like") else self.v.full_like(c)  # an enclosure, or a number
         return Jet(val, zero_g, zero_h)
 
     def _lift(self, other):
@@ -383,10 +423,12 @@ class Jet:
 
 
 class JetOps:
-    """The ``systems.expr`` namespace over :class:`Jet` of intervals."""
+    """The ``systems.expr`` namespace over :class:`Jet`, with values and derivatives in the
+    namespace ``base`` (intervals by default; ``falsifiers.affine.AFFINE`` for linear relaxations)."""
 
-    name = "interval-jet"
-    I = INTERVAL
+    def __init__(self, base=INTERVAL):
+        self.I = base
+        self.name = f"{base.name}-jet"
 
     def tanh(self, x):
         t = self.I.tanh(x.v)
@@ -453,37 +495,37 @@ class JetOps:
 
     def centred(self, fn, x):
         n = x.g.shape[-1]
-        return fn(x, self) - fn(Interval.point(torch.zeros(1, n, dtype=torch.float64)), self.I)
+        return fn(x, self) - fn(Interval.point(torch.zeros(1, n, dtype=torch.float64)), INTERVAL)
 
     def stack(self, items):
         ref = next(i for i in items if isinstance(i, Jet))
         items = [ref._lift(i) for i in items]
         v = self.I.stack([i.v for i in items])
-        g = _stack_axis([i.g for i in items], -2)
-        h = None if ref.h is None else _stack_axis([i.h for i in items], -3)
+        g = type(ref.g).stack_along([i.g for i in items], -2)
+        h = None if ref.h is None else type(ref.h).stack_along([i.h for i in items], -3)
         return Jet(v, g, h)
 
     def unstack(self, x):
         return [x[..., i] for i in range(x.v.shape[-1])]
 
     def linear(self, x, weight, bias=None):
-        v = linear_along(x.v, weight, bias, axis=-1)
-        g = linear_along(x.g, weight, None, axis=-2)
-        h = None if x.h is None else linear_along(x.h, weight, None, axis=-3)
+        v = x.v.linear_along(weight, bias, -1)
+        g = x.g.linear_along(weight, None, -2)
+        h = None if x.h is None else x.h.linear_along(weight, None, -3)
         return Jet(v, g, h)
 
     def cat(self, xs):
-        v = Interval(torch.cat([x.v.lo for x in xs], -1), torch.cat([x.v.hi for x in xs], -1))
-        g = Interval(torch.cat([x.g.lo for x in xs], -2), torch.cat([x.g.hi for x in xs], -2))
-        h = None if xs[0].h is None else Interval(torch.cat([x.h.lo for x in xs], -3),
-                                                  torch.cat([x.h.hi for x in xs], -3))
+        kind = type(xs[0].v)
+        v = kind.cat_along([x.v for x in xs], -1)
+        g = type(xs[0].g).cat_along([x.g for x in xs], -2)
+        h = None if xs[0].h is None else type(xs[0].h).cat_along([x.h for x in xs], -3)
         return Jet(v, g, h)
 
     def take(self, x, indices):
         idx = list(indices)
-        g = Interval(x.g.lo[..., idx, :], x.g.hi[..., idx, :])
-        h = None if x.h is None else Interval(x.h.lo[..., idx, :, :], x.h.hi[..., idx, :, :])
-        return Jet(x.v[..., idx], g, h)
+        g = x.g.take_along(idx, -2)
+        h = None if x.h is None else x.h.take_along(idx, -3)
+        return Jet(x.v.take_along(idx, -1), g, h)
 
     def sum(self, x):
         h = None if x.h is None else x.h.sum(-3)

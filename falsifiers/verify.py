@@ -1,10 +1,16 @@
-"""A sound verifier: interval branch and bound on the decrease condition (no SMT solver).
+"""A sound verifier: branch and bound on the decrease condition (no SMT solver).
 
 Proves ``V'(x) + margin + margin_rate ||x||^2 < 0`` (and ``V(x) > 0`` when the condition asks
 for positivity) on every point of the region: the box minus the open ball of
-``exclude_radius``, optionally within ``{V <= level}``. Each box is bounded with float64
-interval arithmetic (``falsifiers.interval``) through the symbolic forms of the system, the
-controller and the V network, by the tighter of two enclosures of ``V'``:
+``exclude_radius``, optionally within ``{V <= level}``. Each box is bounded in float64 with
+outward rounding through the symbolic forms of the system, the controller and the V network.
+
+The default bound (``relaxation="affine"``) is a linear relaxation: ``V`` and ``grad V`` are
+propagated as first-order Taylor models over the box (``falsifiers.affine``: every value is
+``c + a . (x - x0) + [-e, e]``), so is ``F = f(x, u(x))``, and ``V' = grad V . F`` is one more
+product of such models; its maximum on the box is ``c + |a| . h + e`` in closed form,
+intersected with the interval enclosure the models carry alongside. The older interval forms stay available
+(``relaxation="centred"``: the tighter of the two below; ``"natural"``: the first alone):
 
 - natural: ``sum_i [dV/dx_i](X) [F_i](X)`` with ``[dV/dx]`` from first-order jets;
 - mean-value (centred) form: ``V'(c) + sum_j [dV'/dx_j](X) (X_j - c_j)``, with ``dV'/dx`` from
@@ -15,7 +21,9 @@ controller and the V network, by the tighter of two enclosures of ``V'``:
   only the natural form counts. ``where`` must define a continuous function (its branches
   agree where they switch): ``nlc.premises`` tests that before a certificate is attempted.
 
-A box that cannot be proved is split in two along its widest side; its centre is evaluated as a
+A box that cannot be proved is split in two: by default along its widest side (relative to the
+domain), or along the axis that carries the most of its bound's width (``branching="sensitivity"``,
+which pays with the centred form and not with the linear relaxation, whose slopes are exact); its centre is evaluated as a
 counterexample candidate and reported only when the interval bound at that point proves the
 violation. ``verified`` only when every box is proved; running out of boxes, time or width
 gives ``unknown`` with the unproved boxes attached.
@@ -30,18 +38,25 @@ import torch
 
 from nlc_registry import ParameterError
 from .base import Falsifier, Problem, Result, Status, register
-from .interval import INTERVAL, Interval, Jet, JetOps
+from .affine import AFFINE, AFFINE_JET, Affine
+from .interval import INTERVAL, Interval, Jet, JetOps, nan_to
 
-__all__ = ["DEFAULT_MAX_BOXES", "IntervalVerifier", "bound_violation", "bound_value", "branch_and_bound", "BranchAndBound"]
+__all__ = ["DEFAULT_MAX_BOXES", "RELAXATIONS", "IntervalVerifier", "bound_violation", "bound_value",
+           "branch_and_bound", "BranchAndBound"]
 
 _JET = JetOps()
+#: the bounds of V' a box can be given: linear relaxation, centred interval form, natural interval form
+RELAXATIONS = ("affine", "centred", "natural")
 #: the verifier's default budget: about 10x the 102,466 boxes of the default paper_eq12 certificate
 DEFAULT_MAX_BOXES = 1_000_000
 
 
 def _closed_loop(problem: Problem, x):
-    """``F(x) = f(x, u(x))`` in the namespace of ``x`` (Interval or Jet vector)."""
-    ops = _JET if isinstance(x, Jet) else INTERVAL
+    """``F(x) = f(x, u(x))`` in the namespace of ``x`` (Interval, Affine or Jet vector)."""
+    if isinstance(x, Jet):
+        ops = AFFINE_JET if isinstance(x.v, Affine) else _JET
+    else:
+        ops = AFFINE if isinstance(x, Affine) else INTERVAL
     u = problem.controller.symbolic(x, ops)
     return problem.system.f_vector(x, u, ops)
 
@@ -67,37 +82,74 @@ def _margin(cond, box: Interval) -> Interval:
     return extra
 
 
-def bound_value(problem: Problem, lo: torch.Tensor, hi: torch.Tensor) -> Interval:
-    """An enclosure of ``V`` on the boxes ``[lo, hi]``, shape ``(B,)``: the natural enclosure
-    intersected with the centred form ``V(c) + [grad V](X) . (X - c)`` (V is Lipschitz)."""
+def bound_value(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxation: str = "affine") -> Interval:
+    """An enclosure of ``V`` on the boxes ``[lo, hi]``, shape ``(B,)``: the linear relaxation's
+    (``"affine"``), or the natural enclosure intersected with the centred form
+    ``V(c) + [grad V](X) . (X - c)`` (V is Lipschitz)."""
+    if relaxation == "affine":
+        return problem.vnet.symbolic(Affine.variables(lo, hi), AFFINE).interval()
     X = Jet.variables(Interval(lo, hi), order=1)
     J = problem.vnet.symbolic(X, _JET)
     c = 0.5 * (lo + hi)
     Vc = problem.vnet.symbolic(Interval(c, c), INTERVAL)
     centred = Vc + _sum([J.g[..., j] * _offsets(lo, hi, c, j) for j in range(lo.shape[-1])])
-    lo_b = torch.maximum(J.v.lo, torch.nan_to_num(centred.lo, nan=-math.inf))
-    hi_b = torch.minimum(J.v.hi, torch.nan_to_num(centred.hi, nan=math.inf))
+    lo_b = torch.maximum(J.v.lo, nan_to(centred.lo, -math.inf))
+    hi_b = torch.minimum(J.v.hi, nan_to(centred.hi, math.inf))
     return Interval(lo_b, hi_b)
 
 
-def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, mean_value: bool = True,
+def _affine_violation(problem: Problem, lo, hi):
+    """The linear relaxation of ``V' + margin + margin_rate ||x||^2`` and of ``V`` on the boxes."""
+    X = Affine.variables(lo, hi)
+    V = problem.vnet.symbolic(Jet.variables(X, order=1), AFFINE_JET)
+    F = _closed_loop(problem, X)
+    vdot = _sum([V.g[..., i] * F[..., i] for i in range(lo.shape[-1])])
+    cond = problem.condition
+    extra = float(cond.margin)
+    if cond.margin_rate:
+        vdot = vdot + AFFINE.sum(AFFINE.square(X)) * float(cond.margin_rate)
+    return vdot + extra, V.v
+
+
+def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxation: str = "affine",
                     sensitivity: bool = False):
     """Upper bound of the violation on each box, and an enclosure of ``V`` there.
 
     Arguments:
         lo, hi: ``(B, n)`` float64 box corners.
-        sensitivity: also return, per box and axis, how much of the centred form's excess
-            that axis carries (``|[dV'/dx_j]| width_j``; ``nan`` where the centred form is not
-            used), which is what splitting that axis can remove.
+        relaxation: one of :data:`RELAXATIONS` (module docstring).
+        sensitivity: also return, per box and axis, how much of the bound's excess that axis
+            carries (the linear relaxation's ``|a_j| h_j``; for ``"centred"``
+            ``|[dV'/dx_j]| width_j``, ``nan`` where the centred form is not used), which is
+            what splitting that axis can remove.
 
     Returns:
         ``(upper, V)``: ``(B,)`` upper bounds of ``V' + margin + margin_rate ||x||^2`` and the
         ``Interval`` of ``V`` on each box; ``(upper, V, sens)`` with ``sensitivity``.
     """
+    if relaxation not in RELAXATIONS:
+        raise ParameterError(f"relaxation must be one of {', '.join(RELAXATIONS)}, got {relaxation!r}")
+    if relaxation == "affine":
+        vdot, V = _affine_violation(problem, lo, hi)
+        upper = nan_to(vdot.hi, math.inf)
+        value = V.interval()
+        sens = vdot.sensitivity()
+        wide = ~torch.isfinite(upper)
+        if bool(wide.any()):
+            # a relaxation that overflowed (a steep function on a wide box): the interval forms
+            up2, v2 = bound_violation(problem, lo[wide], hi[wide], "centred")
+            upper = upper.clone()
+            upper[wide] = torch.minimum(upper[wide], up2)
+            lo_v, hi_v = value.lo.clone(), value.hi.clone()
+            lo_v[wide] = torch.maximum(lo_v[wide], v2.lo)
+            hi_v[wide] = torch.minimum(hi_v[wide], v2.hi)
+            value = Interval(lo_v, hi_v)
+            sens = torch.where(wide[:, None], math.nan, sens)
+        return (upper, value, sens) if sensitivity else (upper, value)
     box = Interval(lo, hi)
     n = lo.shape[-1]
     cond = problem.condition
-    if mean_value:
+    if relaxation == "centred":
         V = problem.vnet.symbolic(Jet.variables(box, order=2), _JET)
         F = _closed_loop(problem, Jet.variables(box, order=1))
         vdot = _sum([Jet(V.g[..., i], V.h[..., i, :]) * F[..., i] for i in range(n)])  # a jet: V' and grad V'
@@ -108,7 +160,7 @@ def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, mean_v
         Fc = _closed_loop(problem, cbox)
         vdot_c = _sum([Vc.g[..., i] * Fc[..., i] for i in range(n)])
         spread = _sum([vdot.g[..., j] * _offsets(lo, hi, c, j) for j in range(n)])
-        centred = torch.nan_to_num((vdot_c + spread).hi, nan=math.inf)  # inf * 0 from unbounded Hessians
+        centred = nan_to((vdot_c + spread).hi, math.inf)  # inf * 0 from unbounded Hessians
         upper = torch.minimum(natural, centred)
         value = V.v
         sens = vdot.g.mag() * (hi - lo)
@@ -119,7 +171,7 @@ def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, mean_v
         upper = _sum([V.g[..., i] * F[..., i] for i in range(n)]).hi
         value = V.v
         sens = torch.full_like(lo, math.nan)
-    upper = torch.nan_to_num((Interval(upper, upper) + _margin(cond, box)).hi, nan=math.inf)
+    upper = nan_to((Interval(upper, upper) + _margin(cond, box)).hi, math.inf)
     return (upper, value, sens) if sensitivity else (upper, value)
 
 
@@ -249,23 +301,29 @@ class IntervalVerifier(Falsifier):
         batch: boxes bounded at once.
         min_width: boxes narrower than this (relative to the domain) are not split further.
         initial_splits: the domain starts as this many boxes per axis.
-        mean_value: use the centred form (default) as well as the natural enclosure.
-        branching: ``"sensitivity"`` (default) splits a box along the axis that carries the
-            largest share of its centred form's excess; ``"widest"`` along its widest side
-            (relative to the domain). Measured in ``benchmarks/README.md``.
+        relaxation: how a box is bounded, one of :data:`RELAXATIONS`: ``"affine"`` (default,
+            the linear relaxation), ``"centred"`` (the tighter of the centred and the natural
+            interval forms), ``"natural"``. Measured in ``benchmarks/README.md``.
+        branching: ``"widest"`` (default) splits a box along its widest side (relative to the
+            domain); ``"sensitivity"`` along the axis that carries the largest share of its
+            bound's width (``|a_j| h_j``, or the centred form's ``|[dV'/dx_j]| width_j``).
+            Measured in ``benchmarks/README.md``: with the linear relaxation the widest side
+            needs 1.1-8x fewer boxes, with the centred form sensitivity needs up to 1.3x fewer.
     """
 
     sound = True
 
     def __init__(self, max_boxes: int = DEFAULT_MAX_BOXES, time_limit: float | None = None, batch: int = 8192,
-                 min_width: float = 1e-7, initial_splits: int = 8, mean_value: bool = True,
-                 max_points: int = 512, branching: str = "sensitivity"):
+                 min_width: float = 1e-7, initial_splits: int = 8, relaxation: str = "affine",
+                 max_points: int = 512, branching: str = "widest"):
         self.max_boxes = _positive("interval max_boxes", max_boxes)
         self.time_limit = None if time_limit is None else _positive("interval time_limit", time_limit, float)
         self.batch = _positive("interval batch", batch)
         self.min_width = _positive("interval min_width", min_width, float)
         self.initial_splits = _positive("interval initial_splits", initial_splits)
-        self.mean_value = bool(mean_value)
+        if relaxation not in RELAXATIONS:
+            raise ParameterError(f"interval relaxation must be one of {', '.join(RELAXATIONS)}, got {relaxation!r}")
+        self.relaxation = relaxation
         self.max_points = _positive("interval max_points", max_points)
         if branching not in ("sensitivity", "widest"):
             raise ParameterError(f"interval branching must be 'sensitivity' or 'widest', got {branching!r}")
@@ -277,7 +335,7 @@ class IntervalVerifier(Falsifier):
 
         def decide(lo, hi):
             by_sensitivity = self.branching == "sensitivity"
-            out = bound_violation(problem, lo, hi, self.mean_value, sensitivity=by_sensitivity)
+            out = bound_violation(problem, lo, hi, self.relaxation, sensitivity=by_sensitivity)
             upper, value = out[:2]
             ok = upper < 0
             if check_pos:
@@ -327,4 +385,4 @@ def _point_lower(problem: Problem, pts: torch.Tensor):
     F = _closed_loop(problem, box)
     vdot = _sum([V.g[..., i] * F[..., i] for i in range(pts.shape[-1])])
     lower = (vdot + _margin(problem.condition, box)).lo
-    return torch.nan_to_num(lower, nan=-math.inf), V.v
+    return nan_to(lower, -math.inf), V.v

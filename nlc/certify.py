@@ -164,7 +164,7 @@ def _spectral_bounds(A: np.ndarray, P: np.ndarray) -> tuple[float, float, float]
 
 
 def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float = 0.02,
-                          splits: int = 8) -> tuple[float, int]:
+                          splits: int = 8, relaxation: str = "affine") -> tuple[float, int]:
     """A sound lower bound of V on the boundary of the domain box, and the boxes it used.
 
     Best-first branch and bound on the faces: every face starts as ``splits`` cells per free
@@ -190,7 +190,7 @@ def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float
     settled, used, best = [], 0, math.inf
     with torch.no_grad():
         while len(lo):
-            lb = bound_value(problem, lo, hi).lo
+            lb = bound_value(problem, lo, hi, relaxation).lo
             c = 0.5 * (lo + hi)
             best = min(best, float(problem.vnet.symbolic(Interval(c, c), INTERVAL).hi.min()))
             used += len(lo)
@@ -215,13 +215,17 @@ def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float
 
 
 def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int = DEFAULT_MAX_BOXES,
-            level_steps: int = 6, annulus_verifier=None) -> Certificate:
+            level_steps: int = 6, annulus_verifier=None, relaxation: str = "affine",
+            branching: str = "widest") -> Certificate:
     """Certify asymptotic stability of the origin with region of attraction ``{V <= c2}``.
 
     The certified level ``c2`` is searched downwards from a sound lower bound of ``V`` on the
     domain boundary (``level_steps`` halvings) until ``V' < 0`` is proved on the annulus.
     ``annulus_verifier``: the sound method for that step (default: interval branch and bound;
     ``falsifiers.make("dreal")`` asks dReal instead). The other steps always use intervals.
+
+    ``relaxation`` and ``branching``: how every branch-and-bound phase bounds and splits its
+    boxes (``falsifiers.verify.IntervalVerifier``).
 
     Budgets: ``max_boxes`` boxes in all (every phase draws on the same count), so the verdict
     is a function of the networks alone; ``time_limit`` seconds, off by default, is an explicit
@@ -240,7 +244,7 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     loc = local_certificate(system, c64)
     if not loc.ok:
         return Certificate(False, "unknown", loc.reason, loc, wall_time_s=time.perf_counter() - t0)
-    settings = IntervalVerifier(max_boxes=max_boxes, time_limit=time_limit)
+    settings = IntervalVerifier(max_boxes=max_boxes, time_limit=time_limit, relaxation=relaxation, branching=branching)
 
     def left(boxes_used):
         """The verifier for the next phase, with what is left of both budgets (None: spent)."""
@@ -249,7 +253,8 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
         t = None if time_limit is None else time_limit - (time.perf_counter() - t0)
         if t is not None and t <= 0:
             return None, "time_limit"
-        return IntervalVerifier(max_boxes=max_boxes - boxes_used, time_limit=t), None
+        return IntervalVerifier(max_boxes=max_boxes - boxes_used, time_limit=t, relaxation=relaxation,
+                                branching=branching), None
 
     base = Problem(system, v64, c64, Region(system.domain, 0.0), Condition())
     n = system.n_states
@@ -263,7 +268,7 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     r_in = loc.inner_radius
     for _ in range(80):
         box_hi = float(bound_value(base, torch.full((1, n), -r_in, dtype=torch.float64),
-                                   torch.full((1, n), r_in, dtype=torch.float64)).hi[0])
+                                   torch.full((1, n), r_in, dtype=torch.float64), relaxation).hi[0])
         if box_hi < c1:
             break
         r_in *= 0.7
@@ -272,14 +277,15 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
                            wall_time_s=time.perf_counter() - t0)
     # {V <= c1} inside E: V > c1 on the domain outside E's inscribed ball
     out_e = branch_and_bound(Region(system.domain, loc.inner_radius),
-                             lambda lo, hi: bound_value(base, lo, hi).lo > c1, None, settings)
+                             lambda lo, hi: bound_value(base, lo, hi, relaxation).lo > c1, None, settings)
     boxes = out_e.stats["boxes"]
     if not out_e.complete:
         return Certificate(False, "unknown", f"could not prove V > {c1:.3g} outside the local ellipsoid "
                            f"({out_e.stop_reason}); V is too flat near the origin for the local certificate",
                            loc, inner_level=c1, boxes=boxes, wall_time_s=time.perf_counter() - t0,
                            stopped_by=out_e.stop_reason, unproved=out_e.unproved)
-    c_boundary, used = _boundary_lower_bound(base, max_boxes=max(1, min(50_000, max_boxes - boxes)))
+    c_boundary, used = _boundary_lower_bound(base, max_boxes=max(1, min(50_000, max_boxes - boxes)),
+                                             relaxation=relaxation)
     boxes += used
     if c_boundary <= c1:
         return Certificate(False, "unknown", "V's lower bound on the domain boundary is below the inner level",

@@ -10,7 +10,7 @@ import nlc.vnets as vnets
 import systems
 from falsifiers import Condition, Problem, Region, Status
 from falsifiers.interval import INTERVAL, Interval, Jet, JetOps
-from falsifiers.verify import bound_value, bound_violation
+from falsifiers.verify import RELAXATIONS, bound_value, bound_violation
 from nlc.lqr import lyapunov_lmi
 
 GEN = lambda s=0: torch.Generator().manual_seed(s)
@@ -103,12 +103,12 @@ def test_violation_bounds_enclose_sampled_values(system, vnet, ctrl):
     xf = x.reshape(-1, n)
     vio = prob.violation(xf).detach().reshape(1000, 150)
     val = v(xf).detach().reshape(1000, 150)
-    for mv in (True, False):
-        upper, V = bound_violation(prob, lo, hi, mean_value=mv)
-        assert (vio <= upper[:, None]).all()
-        assert ((val >= V.lo[:, None]) & (val <= V.hi[:, None])).all()
-    Vb = bound_value(prob, lo, hi)
-    assert ((val >= Vb.lo[:, None]) & (val <= Vb.hi[:, None])).all()
+    for relaxation in RELAXATIONS:
+        upper, V = bound_violation(prob, lo, hi, relaxation)
+        assert (vio <= upper[:, None]).all(), relaxation
+        assert ((val >= V.lo[:, None]) & (val <= V.hi[:, None])).all(), relaxation
+        Vb = bound_value(prob, lo, hi, relaxation)
+        assert ((val >= Vb.lo[:, None]) & (val <= Vb.hi[:, None])).all(), relaxation
 
 
 def _linear_quadratic(box=0.1, radius=0.01):
@@ -153,10 +153,42 @@ def test_both_branching_rules_verify_and_refute_alike(branching):
 
 
 def test_sensitivity_branching_needs_fewer_boxes_on_an_anisotropic_problem():
-    # V' depends on x2 much more than on x1 near the corner: splitting the widest side wastes boxes
+    # with the centred form, V' depends on x2 much more than on x1 near the corner: splitting
+    # the widest side wastes boxes
     prob = _linear_quadratic(box=0.3)
-    boxes = {b: falsifiers.make("interval", branching=b)(prob).stats["boxes"] for b in ("sensitivity", "widest")}
+    boxes = {b: falsifiers.make("interval", branching=b, relaxation="centred")(prob).stats["boxes"]
+             for b in ("sensitivity", "widest")}
     assert boxes["sensitivity"] <= boxes["widest"]
+
+
+@pytest.mark.parametrize("system,vnet,ctrl", CASES[:4])
+def test_linear_relaxation_is_tighter_than_the_interval_forms_on_small_boxes(system, vnet, ctrl):
+    """On boxes 1% of the domain wide, the affine bound of V' is at most the centred form's
+    (which is at most the natural one's) on nearly every box, and the median gap is large."""
+    torch.manual_seed(1)
+    sys_ = systems.make(system)
+    v = vnets.make(vnet, sys_.n_states).double()
+    u = controllers.make(ctrl, sys_).double()
+    prob = Problem(sys_, v, u, Region(sys_.domain, 0.0), Condition())
+    c = sys_.domain.sample(500, GEN(4))
+    dlo, dhi = sys_.domain.tensors(torch.float64)
+    w = 0.005 * (dhi - dlo)
+    lo, hi = c - w, c + w
+    up = {r: bound_violation(prob, lo, hi, r)[0] for r in RELAXATIONS}
+    x = lo[:, None] + (hi - lo)[:, None] * torch.rand(500, 64, sys_.n_states, generator=GEN(5), dtype=torch.float64)
+    sampled = prob.violation(x.reshape(-1, sys_.n_states)).detach().reshape(500, 64).max(1).values
+    excess = {r: up[r] - sampled for r in RELAXATIONS}
+    assert (excess["affine"] >= 0).all()
+    assert float((up["affine"] <= up["centred"] + 1e-12).double().mean()) >= 0.95
+    assert float(excess["affine"].median()) <= 0.8 * float(excess["centred"].median())
+
+
+def test_linear_relaxation_certifies_with_fewer_boxes():
+    prob = _linear_quadratic(box=0.3)
+    boxes = {r: falsifiers.make("interval", relaxation=r)(prob).stats["boxes"] for r in ("affine", "centred")}
+    assert boxes["affine"] < boxes["centred"]
+    with pytest.raises(ValueError, match="relaxation"):
+        falsifiers.make("interval", relaxation="crown")
 
 
 def test_inner_level_excludes_the_proved_inner_set():

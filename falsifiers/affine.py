@@ -1,0 +1,537 @@
+"""First-order Taylor models in float64: the verifier's linear relaxation.
+
+On a box with centre ``x0`` and half-widths ``h``, an :class:`Affine` holds for every entry a
+value ``c``, slopes ``a`` (one per state coordinate, the trailing axis) and a remainder radius
+``e >= 0``, such that the exact function lies in ``c + a . (x - x0) + [-e, e]`` at every point
+``x`` of the box. Each operation propagates that relaxation (the idea of CROWN / LiRPA bound
+propagation, forward and with one shared slope per bound):
+
+- sums and linear layers carry the slopes exactly (their rounding goes into ``e``);
+- a product ``(c1 + L1 + E1)(c2 + L2 + E2)`` keeps ``c1 L2 + c2 L1`` and bounds the rest;
+  a square keeps ``2 c L`` and encloses ``(L + E)^2`` in ``[0, rho^2]``;
+- a smooth unary ``f`` is linearised at the centre value, ``f(z) = f(c) + alpha (z - c) +
+  (f'(xi) - alpha)(z - c)``, with ``[f']`` enclosed by interval arithmetic on the range of ``z``;
+- ``abs`` across 0 uses the chord slope ``s`` and ``|z| - s z`` in ``[0, t]``; ``where`` across a
+  switch uses the mean of the branches with half their (affine) difference as remainder, which
+  is small because the branches agree at the switch (``nlc.premises`` checks that).
+
+Every model also carries the plain interval enclosure of its entry, computed by the interval
+operation on its arguments' enclosures (so the models run the natural interval evaluation
+alongside), and its range is the intersection of the two: near a minimum of ``V = ||Psi||^2``
+the square's interval ``[0, ...]`` is what a line cannot give, away from it the line is far
+tighter, and an intersection of two enclosures is an enclosure.
+
+The bound of an entry on the box is ``c -+ (|a| . h + e)`` (in closed form) intersected with that interval. Its excess over the
+true range shrinks with the square of the box width, and unlike a centred interval form it keeps
+the correlation of every intermediate value with the state, so deep compositions (coupling
+layers, a controller, the dynamics, ``grad V . F``) do not multiply their overestimates.
+
+Every float operation rounds to nearest; its error is bounded by ``(k + 2) eps`` of the
+magnitudes it was computed from (``k`` terms) and added to ``e``, which is itself rounded up,
+so the relaxation holds for the exact real functions. ``AFFINE`` is the ``systems.expr``
+namespace over these models, and ``JetOps(AFFINE)`` gives gradients over them.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from .interval import INTERVAL, Interval, Jet, JetOps, nan_to
+
+__all__ = ["Affine", "AffineOps", "AFFINE", "AFFINE_JET"]
+
+_EPS = float(np.finfo(np.float64).eps)
+_TINY = float(np.finfo(np.float64).tiny)
+_INF = math.inf
+
+
+def _up(x):
+    return torch.nextafter(x, torch.full_like(x, _INF))
+
+
+def _down(x):
+    return torch.nextafter(x, torch.full_like(x, -_INF))
+
+
+def _t(x):
+    if isinstance(x, torch.Tensor):
+        return x.to(torch.float64)
+    return torch.as_tensor(np.asarray(x, dtype=np.float64))
+
+
+def _lin(a, h):
+    """``|a| . h`` over the slope axis (rounded up), 0 for no slopes."""
+    if a is None:
+        return 0.0
+    hb = h.reshape(h.shape[0], *([1] * (a.dim() - 2)), h.shape[-1])
+    n = h.shape[-1]
+    return (a.abs() * hb).sum(-1) * (1 + (n + 2) * _EPS) + _TINY
+
+
+def _slopes(a, shape, n):
+    """``a`` broadcast to ``shape + (n,)``; zeros for no slopes."""
+    if a is None:
+        return None
+    return torch.broadcast_to(a, (*shape, n))
+
+
+def _make(c, a, e, h, err, k: int = 2, iv=None):
+    """The model with ``e`` enlarged by the rounding of ``c`` and ``a`` (at most ``(k + 2) eps``
+    of ``err``, the magnitudes they were computed from) and rounded up."""
+    e = (e + err * ((k + 2) * _EPS)) * (1 + (k + 4) * _EPS) + _TINY
+    return Affine(c, a, e, h, iv)
+
+
+def _value_dim(dim: int) -> int:
+    """A value axis as an axis of the slopes (which carry one trailing axis more)."""
+    return dim - 1 if dim < 0 else dim
+
+
+class Affine:
+    """``c + a . (x - x0) + [-e, e]`` on a batch of boxes with half-widths ``h`` (``(B, n)``).
+
+    ``c`` and ``e`` have the value shape ``S``; ``a`` has ``S + (n,)`` or is ``None`` (a constant);
+    ``iv`` is an interval enclosure of the same entries (or ``None``).
+    """
+
+    __array_priority__ = 1000
+    _outranks_interval = True  # Interval's operators hand a mixed operation over to this class
+
+    def __init__(self, c, a, e, h, iv=None):
+        self.c, self.a, self.e, self.h, self.iv = c, a, e, h, iv
+        self._range = None
+
+    @classmethod
+    def variables(cls, lo: torch.Tensor, hi: torch.Tensor) -> "Affine":
+        """The state on the boxes ``[lo, hi]`` (``(B, n)``): ``x_i = x0_i + d_i`` exactly."""
+        lo, hi = _t(lo), _t(hi)
+        x0 = 0.5 * (lo + hi)
+        h = _up(torch.maximum(hi - x0, x0 - lo))  # covers the box although x0 is rounded
+        B, n = lo.shape
+        a = torch.eye(n, dtype=torch.float64).expand(B, n, n)
+        return cls(x0, a, torch.zeros_like(x0), h, Interval(lo, hi))
+
+    @property
+    def n(self):
+        return None if self.h is None else self.h.shape[-1]
+
+    @property
+    def shape(self):
+        return self.c.shape
+
+    # -- the enclosure ---------------------------------------------------------------------------
+    def radius(self):
+        return (_lin(self.a, self.h) + self.e) * (1 + 2 * _EPS) + _TINY
+
+    def _bounds(self):
+        if self._range is None:
+            r = self.radius()
+            lo, hi = _down(self.c - r), _up(self.c + r)
+            lo, hi = nan_to(lo, -_INF), nan_to(hi, _INF)  # inf - inf
+            if self.iv is not None:
+                lo = torch.maximum(lo, nan_to(self.iv.lo, -_INF))
+                hi = torch.minimum(hi, nan_to(self.iv.hi, _INF))
+            self._range = (lo, hi)
+        return self._range
+
+    @property
+    def lo(self):
+        return self._bounds()[0]
+
+    @property
+    def hi(self):
+        return self._bounds()[1]
+
+    def interval(self) -> Interval:
+        return Interval(self.lo, self.hi)
+
+    def mag(self):
+        return torch.maximum(self.lo.abs(), self.hi.abs())
+
+    def sensitivity(self):
+        """``|a_j| h_j``: how much of the enclosure's width each state axis carries."""
+        if self.a is None:
+            return torch.zeros(*self.c.shape, self.n, dtype=torch.float64)
+        hb = self.h.reshape(self.h.shape[0], *([1] * (self.a.dim() - 2)), self.h.shape[-1])
+        return self.a.abs() * hb
+
+    def __repr__(self):
+        return f"Affine(c={self.c}, e={self.e})"
+
+    # -- lifting ---------------------------------------------------------------------------------
+    def _lift(self, other) -> "Affine":
+        return lift(other, self.h)
+
+    # -- shape -----------------------------------------------------------------------------------
+    def __getitem__(self, idx):
+        if isinstance(idx, tuple) and any(i is Ellipsis for i in idx):
+            ia = (*idx, slice(None))
+        else:
+            ia = idx
+        iv = None if self.iv is None else self.iv[idx]
+        return Affine(self.c[idx], None if self.a is None else self.a[ia], self.e[idx], self.h, iv)
+
+    def unsqueeze(self, dim):
+        a = None if self.a is None else self.a.unsqueeze(_value_dim(dim))
+        iv = None if self.iv is None else self.iv.unsqueeze(dim)
+        return Affine(self.c.unsqueeze(dim), a, self.e.unsqueeze(dim), self.h, iv)
+
+    def sum(self, dim):
+        k = self.c.shape[dim]
+        lin = _lin(self.a, self.h)
+        err = (self.c.abs() + lin).sum(dim)
+        a = None if self.a is None else self.a.sum(_value_dim(dim))
+        return _make(self.c.sum(dim), a, self.e.sum(dim), self.h, err, k, self.interval().sum(dim))
+
+    def const(self, value):
+        value = _t(value)
+        return Affine(value, None, torch.zeros_like(value), self.h)
+
+    def zeros_like(self):
+        z = torch.zeros_like(self.c)
+        return Affine(z, None, z, self.h)
+
+    def full_like(self, value):
+        return Affine(torch.full_like(self.c, float(value)), None, torch.zeros_like(self.c), self.h)
+
+    @staticmethod
+    def cat_along(items, axis):
+        return _join(items, axis, torch.cat)
+
+    @staticmethod
+    def stack_along(items, axis):
+        return _join(items, axis, torch.stack)
+
+    def take_along(self, indices, axis):
+        idx = torch.as_tensor(list(indices), dtype=torch.long)
+        a = None if self.a is None else self.a.index_select(_value_dim(axis) % self.a.dim(), idx)
+        d = axis % self.c.dim()
+        iv = None if self.iv is None else self.iv.take_along(indices, axis)
+        return Affine(self.c.index_select(d, idx), a, self.e.index_select(d, idx), self.h, iv)
+
+    def linear_along(self, weight, bias=None, axis=-1):
+        """``W v + b`` along the value axis ``axis``."""
+        W = _t(weight)
+        absW = W.abs()
+        c = self.c.movedim(axis, -1)
+        e = self.e.movedim(axis, -1)
+        lin = _lin(self.a, self.h)
+        lin = lin.movedim(axis, -1) if isinstance(lin, torch.Tensor) else torch.zeros_like(c)
+        out_c = c @ W.T
+        err = (c.abs() + lin) @ absW.T
+        if bias is not None:
+            b = _t(bias)
+            err = err + out_c.abs() + b.abs()
+            out_c = out_c + b
+        out_e = e @ absW.T
+        a = None
+        if self.a is not None:
+            ad = _value_dim(axis) % self.a.dim()
+            a = torch.matmul(W, self.a.movedim(ad, -2)).movedim(-2, ad)
+        k = W.shape[1] + 1
+        iv = self.interval().linear_along(weight, bias, axis)
+        return _make(out_c.movedim(-1, axis), a, out_e.movedim(-1, axis), self.h, err.movedim(-1, axis), k, iv)
+
+    # -- arithmetic ------------------------------------------------------------------------------
+    def __add__(self, other):
+        if isinstance(other, Jet):
+            return NotImplemented
+        o = self._lift(other)
+        h = self.h if self.h is not None else o.h
+        c = self.c + o.c
+        n = None if h is None else h.shape[-1]
+        if self.a is not None and o.a is not None:
+            a = self.a + o.a
+        else:
+            a = _slopes(self.a if self.a is not None else o.a, c.shape, n)
+        err = self.c.abs() + o.c.abs() + _lin(self.a, h) + _lin(o.a, h)
+        return _make(c, a, self.e + o.e, h, err, 2, self.interval() + o.interval())
+
+    __radd__ = __add__
+
+    def __neg__(self):
+        return Affine(-self.c, None if self.a is None else -self.a, self.e, self.h, None if self.iv is None else -self.iv)
+
+    def __sub__(self, other):
+        if isinstance(other, Jet):
+            return NotImplemented
+        return self + (-self._lift(other))
+
+    def __rsub__(self, other):
+        return self._lift(other) - self
+
+    def _scale(self, k):
+        k = _t(k)
+        c = self.c * k
+        a = None if self.a is None else self.a * (k.unsqueeze(-1) if k.dim() else k)
+        e = self.e * k.abs()
+        err = c.abs() + _lin(a, self.h)
+        return _make(c, a, e, self.h, err, 1, self.interval() * k)
+
+    def __mul__(self, other):
+        if isinstance(other, Jet):
+            return NotImplemented
+        if other is self:
+            return self._square()
+        if not isinstance(other, (Affine, Interval)):
+            return self._scale(other)
+        o = self._lift(other)
+        h = self.h if self.h is not None else o.h
+        c1, c2 = self.c, o.c
+        l1, l2 = _lin(self.a, h), _lin(o.a, h)
+        c = c1 * c2
+        n = None if h is None else h.shape[-1]
+        terms = []
+        if o.a is not None:
+            terms.append(c1.unsqueeze(-1) * o.a)
+        if self.a is not None:
+            terms.append(c2.unsqueeze(-1) * self.a)
+        a = None
+        if terms:
+            a = terms[0] if len(terms) == 1 else terms[0] + terms[1]
+            a = _slopes(a, c.shape, n)
+        e = c1.abs() * o.e + c2.abs() * self.e + (l1 + self.e) * (l2 + o.e)
+        err = c.abs() + c1.abs() * l2 + c2.abs() * l1
+        return _make(c, a, e, h, err, 3, self.interval() * o.interval())
+
+    __rmul__ = __mul__
+
+    def _square(self):
+        rho = _lin(self.a, self.h) + self.e
+        q = 0.5 * rho * rho
+        c = self.c * self.c + q
+        a = None if self.a is None else (2.0 * self.c).unsqueeze(-1) * self.a
+        e = 2.0 * self.c.abs() * self.e + q
+        err = c + _lin(a, self.h)
+        return _make(c, a, e, self.h, err, 3, INTERVAL.square(self.interval()))
+
+    def __truediv__(self, other):
+        if isinstance(other, (Affine, Interval)):
+            return self * AFFINE.reciprocal(other)
+        k = float(other)
+        if k == 0:
+            raise ZeroDivisionError("affine division by zero")
+        c = self.c / k
+        a = None if self.a is None else self.a / k
+        err = c.abs() + _lin(a, self.h)
+        return _make(c, a, self.e / abs(k), self.h, err, 1, self.interval() / k)
+
+    # -- the linearisation of a unary function -----------------------------------------------------
+    def unary(self, f_c: Interval, alpha: torch.Tensor, deriv: Interval, fallback: Interval) -> "Affine":
+        """``f(self)`` from an enclosure of ``f`` at the centre value, a slope ``alpha`` (any
+        finite value is sound; ``f'(c)`` is best) and an enclosure of ``f'`` on the range;
+        ``fallback`` (an enclosure of ``f`` on the range) where the derivative is unbounded."""
+        rho = (_lin(self.a, self.h) + self.e) * (1 + 2 * _EPS)
+        dev = torch.maximum((deriv.hi - alpha).abs(), (alpha - deriv.lo).abs())
+        mid = 0.5 * (f_c.lo + f_c.hi)
+        rad = _up(torch.maximum(f_c.hi - mid, mid - f_c.lo))
+        a = None if self.a is None else alpha.unsqueeze(-1) * self.a
+        e = rad + alpha.abs() * self.e + dev * rho
+        out = _make(mid, a, e, self.h, _lin(a, self.h), 3, fallback)
+        fb = lift(fallback, self.h)
+        # where the line is far wider than the interval enclosure (a wide range of a steep
+        # function) or unbounded, the interval enclosure is kept; elsewhere the line, whose
+        # slopes carry the correlation with the state that an interval loses
+        worse = ~(out.radius() <= 4.0 * fb.e) | ~torch.isfinite(alpha) | torch.isnan(out.c)
+        return _select(worse, fb, out) if bool(worse.any()) else out
+
+
+def lift(x, h) -> Affine:
+    """An interval or a constant as a model without slopes (centre and radius)."""
+    if isinstance(x, Affine):
+        return x
+    if isinstance(x, Jet):
+        raise TypeError("a jet cannot be lifted to an affine model")
+    if isinstance(x, Interval):
+        mid = 0.5 * (x.lo + x.hi)
+        rad = _up(torch.maximum(x.hi - mid, mid - x.lo))
+        rad = torch.where(torch.isnan(rad), torch.full_like(rad, _INF), rad)
+        return Affine(nan_to(mid, 0.0), None, rad, h, x)  # an unbounded enclosure: e = inf
+    c = _t(x)
+    return Affine(c, None, torch.zeros_like(c), h)
+
+
+def _select(mask, a: Affine, b: Affine) -> Affine:
+    """Entry-wise ``a`` where ``mask`` else ``b``."""
+    c = torch.where(mask, a.c, b.c)
+    e = torch.where(mask, a.e, b.e)
+    h = a.h if a.h is not None else b.h
+    ia, ib = a.interval(), b.interval()
+    iv = Interval(torch.where(mask, ia.lo, ib.lo), torch.where(mask, ia.hi, ib.hi))
+    if a.a is None and b.a is None:
+        s = None
+    else:
+        n = h.shape[-1]
+        za = a.a if a.a is not None else torch.zeros(1, dtype=torch.float64)
+        zb = b.a if b.a is not None else torch.zeros(1, dtype=torch.float64)
+        s = torch.where(mask.unsqueeze(-1), za, zb)
+        s = torch.broadcast_to(s, (*c.shape, n))
+    return Affine(c, s, e, h, iv)
+
+
+def _join(items, axis, fn):
+    ref = next(i for i in items if isinstance(i, Affine))
+    h = next((i.h for i in items if isinstance(i, Affine) and i.h is not None), None)
+    items = [lift(i, h) for i in items]
+    shape = torch.broadcast_shapes(*[i.c.shape for i in items]) if fn is torch.stack else None
+    if fn is torch.stack:
+        cs = [torch.broadcast_to(i.c, shape) for i in items]
+        es = [torch.broadcast_to(i.e, shape) for i in items]
+    else:
+        cs, es = [i.c for i in items], [i.e for i in items]
+    c, e = fn(cs, axis), fn(es, axis)
+    ivs = [i.interval() for i in items]
+    if fn is torch.stack:
+        ivs = [Interval(torch.broadcast_to(v.lo, shape), torch.broadcast_to(v.hi, shape)) for v in ivs]
+        iv = Interval.stack_along(ivs, axis)
+    else:
+        iv = Interval.cat_along(ivs, axis)
+    if all(i.a is None for i in items):
+        return Affine(c, None, e, ref.h, iv)
+    n = h.shape[-1]
+    slopes = [torch.broadcast_to(i.a, (*ci.shape, n)) if i.a is not None
+              else torch.zeros(*ci.shape, n, dtype=torch.float64) for i, ci in zip(items, cs)]
+    ad = _value_dim(axis) if axis < 0 else axis
+    return Affine(c, fn(slopes, ad), e, h, iv)
+
+
+class AffineOps:
+    """The ``systems.expr`` namespace over :class:`Affine` (scalars ``(B,)``, vectors ``(B, k)``)."""
+
+    name = "affine"
+
+    @staticmethod
+    def _h(*xs):
+        return next((x.h for x in xs if isinstance(x, Affine) and x.h is not None), None)
+
+    def _in(self, x) -> Affine:
+        return lift(x, self._h(x))
+
+    def tanh(self, x):
+        x = self._in(x)
+        z = x.interval()
+        t_c = INTERVAL.tanh(Interval(x.c, x.c))
+        d = 1.0 - INTERVAL.square(INTERVAL.tanh(z))
+        alpha = 1.0 - t_c.mid() ** 2
+        return x.unary(t_c, alpha, d, INTERVAL.tanh(z))
+
+    def exp(self, x):
+        x = self._in(x)
+        z = x.interval()
+        e_c = INTERVAL.exp(Interval(x.c, x.c))
+        ez = INTERVAL.exp(z)
+        return x.unary(e_c, e_c.mid(), ez, ez)
+
+    def sin(self, x):
+        x = self._in(x)
+        z = x.interval()
+        return x.unary(INTERVAL.sin(Interval(x.c, x.c)), torch.cos(x.c), INTERVAL.cos(z), INTERVAL.sin(z))
+
+    def cos(self, x):
+        x = self._in(x)
+        z = x.interval()
+        return x.unary(INTERVAL.cos(Interval(x.c, x.c)), -torch.sin(x.c), -INTERVAL.sin(z), INTERVAL.cos(z))
+
+    def sqrt(self, x):
+        x = self._in(x)
+        z = x.interval()
+        s = INTERVAL.sqrt(z)  # raises below 0, as the interval namespace does
+        s_c = INTERVAL.sqrt(Interval(x.c, x.c))
+        pos = z.lo > 0
+        safe_lo = torch.where(pos, z.lo, torch.ones_like(z.lo))
+        d = 0.5 * INTERVAL.reciprocal(INTERVAL.sqrt(Interval(safe_lo, torch.where(pos, z.hi, safe_lo))))
+        d = Interval(d.lo, torch.where(pos, d.hi, torch.full_like(d.hi, _INF)))
+        alpha = torch.where(pos, 0.5 / s_c.mid(), torch.full_like(x.c, _INF))
+        return x.unary(s_c, alpha, d, s)
+
+    def reciprocal(self, x):
+        x = self._in(x)
+        z = x.interval()
+        r = INTERVAL.reciprocal(z)  # raises across 0
+        r_c = INTERVAL.reciprocal(Interval(x.c, x.c))
+        return x.unary(r_c, -r_c.mid() ** 2, -INTERVAL.square(r), r)
+
+    def abs(self, x):
+        x = self._in(x)
+        lo, hi = x.lo, x.hi
+        if not bool((torch.isfinite(lo) & torch.isfinite(hi)).all()):
+            return lift(INTERVAL.abs(x.interval()), x.h)  # unbounded somewhere: no line to draw
+        # the chord slope s of |z| on [lo, hi] (clamped to [-1, 1]: then |z| >= s z everywhere)
+        width = hi - lo
+        s = torch.where(width > 0, (hi + lo) / torch.where(width > 0, width, torch.ones_like(width)),
+                        torch.sign(x.c))
+        s = torch.clamp(s, -1.0, 1.0)
+        s = torch.where(lo >= 0, torch.ones_like(s), torch.where(hi <= 0, -torch.ones_like(s), s))
+        # |z| - s z is convex: its maximum on [lo, hi] is at an end, its minimum >= 0
+        t = torch.maximum(_up(torch.clamp(-lo, min=0) * (1 + s)), _up(torch.clamp(hi, min=0) * (1 - s)))
+        t = _up(t * (1 + 4 * _EPS))
+        t = torch.where((lo >= 0) | (hi <= 0), torch.zeros_like(t), t)
+        half = 0.5 * t
+        c = s * x.c + half
+        a = None if x.a is None else s.unsqueeze(-1) * x.a
+        err = (s * x.c).abs() + half + _lin(a, x.h)
+        return _make(c, a, x.e + half, x.h, err, 2, INTERVAL.abs(x.interval()))
+
+    def square(self, x):
+        return self._in(x)._square()
+
+    def lt(self, a, b):
+        """Three-valued ``a < b`` from the model of ``a - b``: ``(surely, possibly)``."""
+        h = self._h(a, b)
+        d = lift(a, h) - lift(b, h)
+        return (d.hi < 0, d.lo < 0)
+
+    def where(self, cond, a, b, c1=False):
+        """Across a switch: the mean of the branches, with half their difference's enclosure
+        as remainder (the value is one of the two branches)."""
+        surely, possibly = cond
+        h = self._h(a, b)
+        A, B = lift(a, h), lift(b, h)
+        diff = (A - B).mag()
+        mix = (A + B) * 0.5
+        mix = Affine(mix.c, mix.a, _up((mix.e + 0.5 * diff) * (1 + 4 * _EPS)), mix.h, A.interval().hull(B.interval()))
+        shape = torch.broadcast_shapes(A.c.shape, B.c.shape, surely.shape)
+        s = torch.broadcast_to(surely, shape)
+        p = torch.broadcast_to(possibly, shape)
+        return _select(s, _bcast_model(A, shape), _select(p, _bcast_model(mix, shape), _bcast_model(B, shape)))
+
+    def clamp(self, a, lo, hi):
+        return self.where(self.lt(a, lo), lo, self.where(self.lt(hi, a), hi, a))
+
+    def centred(self, fn, v):
+        # the constant fn(0) is evaluated on the point 0 by interval arithmetic
+        return fn(v, self) - fn(Interval.point(torch.zeros(1, v.shape[-1], dtype=torch.float64)), INTERVAL)
+
+    def stack(self, items):
+        return Affine.stack_along(items, -1)
+
+    def unstack(self, v):
+        return [v[..., i] for i in range(v.shape[-1])]
+
+    def linear(self, v, weight, bias=None):
+        return self._in(v).linear_along(weight, bias, -1)
+
+    def cat(self, vectors):
+        return Affine.cat_along(list(vectors), -1)
+
+    def take(self, v, indices):
+        return self._in(v).take_along(indices, -1)
+
+    def sum(self, v):
+        return self._in(v).sum(-1)
+
+
+def _bcast_model(m: Affine, shape) -> Affine:
+    c = torch.broadcast_to(m.c, shape)
+    e = torch.broadcast_to(m.e, shape)
+    a = None if m.a is None else torch.broadcast_to(m.a, (*shape, m.a.shape[-1]))
+    iv = m.interval()
+    iv = Interval(torch.broadcast_to(iv.lo, shape), torch.broadcast_to(iv.hi, shape))
+    return Affine(c, a, e, m.h, iv)
+
+
+AFFINE = AffineOps()
+#: gradients over affine models: ``V`` and ``grad V`` on a box as linear relaxations
+AFFINE_JET = JetOps(AFFINE)

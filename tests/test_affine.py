@@ -1,0 +1,161 @@
+"""The linear relaxation (``falsifiers.affine``): every model is a pointwise enclosure.
+
+For each operation and for every V back end and controller, at 10^4 sampled points per box:
+``|f(x) - (c + a . (x - x0))| <= e`` (the affine bounds hold as functions, not only as a range)
+and ``f(x)`` lies in the model's range (the intersection with the interval it carries).
+"""
+import math
+
+import pytest
+import torch
+
+import nlc.controllers as controllers
+import nlc.vnets as vnets
+import systems
+from falsifiers.affine import AFFINE, AFFINE_JET, Affine
+from falsifiers.interval import Jet
+from systems.expr import TORCH
+
+
+def _gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+def _boxes(n, B=6, width=0.3, centre=0.0, seed=0):
+    g = _gen(seed)
+    c = centre + (torch.rand(B, n, generator=g, dtype=torch.float64) * 2 - 1)
+    w = torch.rand(B, n, generator=g, dtype=torch.float64) * width + 1e-3
+    return c - w, c + w
+
+
+def _points(lo, hi, k=10_000, seed=1):
+    g = _gen(seed)
+    t = torch.rand(lo.shape[0], k, lo.shape[1], generator=g, dtype=torch.float64)
+    if lo.shape[1] == 2:  # the corners too
+        t[:, :4] = torch.tensor([[0.0, 0.0], [1.0, 1.0], [0.0, 1.0], [1.0, 0.0]], dtype=torch.float64)
+    return lo[:, None] + (hi - lo)[:, None] * t  # (B, k, n)
+
+
+def _holds(model: Affine, values: torch.Tensor, lo, hi):
+    """``values``: ``(B, k, *S)`` exact-ish function values at the points; the model ``(B, *S)``."""
+    pts = _points(lo, hi)
+    x0 = 0.5 * (lo + hi)
+    d = pts - x0[:, None]  # (B, k, n)
+    c = model.c.unsqueeze(1)
+    if model.a is None:
+        lin = c
+    else:
+        a = model.a.unsqueeze(1)  # (B, 1, *S, n)
+        dd = d.reshape(d.shape[0], d.shape[1], *([1] * (a.dim() - 3)), d.shape[-1])
+        lin = c + (a * dd).sum(-1)
+    tol = 1e-12 * (1 + values.abs())
+    assert ((values - lin).abs() <= model.e.unsqueeze(1) + tol).all()
+    assert ((values >= model.lo.unsqueeze(1) - tol) & (values <= model.hi.unsqueeze(1) + tol)).all()
+
+
+UNARY = {
+    "tanh": (lambda x: AFFINE.tanh(x), torch.tanh, 0.0),
+    "exp": (lambda x: AFFINE.exp(x), torch.exp, 0.0),
+    "sin": (lambda x: AFFINE.sin(x * 3.0), lambda x: torch.sin(x * 3.0), 0.0),
+    "cos": (lambda x: AFFINE.cos(x * 3.0), lambda x: torch.cos(x * 3.0), 0.0),
+    "sqrt": (lambda x: AFFINE.sqrt(x), torch.sqrt, 2.5),
+    "reciprocal": (lambda x: AFFINE.reciprocal(x), torch.reciprocal, 2.5),
+    "abs": (lambda x: AFFINE.abs(x), torch.abs, 0.0),
+    "square": (lambda x: AFFINE.square(x), lambda x: x * x, 0.0),
+}
+
+
+@pytest.mark.parametrize("name", list(UNARY))
+def test_unary_operations_enclose_their_function(name):
+    op, ref, centre = UNARY[name]
+    lo, hi = _boxes(2, centre=centre)
+    X = Affine.variables(lo, hi)
+    # a correlated argument: x1 - 0.5 x2 + 0.2 x1 x2
+    z = X[..., 0] - X[..., 1] * 0.5 + X[..., 0] * X[..., 1] * 0.2
+    pts = _points(lo, hi)
+    zt = pts[..., 0] - pts[..., 1] * 0.5 + pts[..., 0] * pts[..., 1] * 0.2
+    _holds(op(z), ref(zt), lo, hi)
+
+
+def test_products_sums_linear_where_and_clamp_enclose():
+    lo, hi = _boxes(2, width=0.5)
+    X = Affine.variables(lo, hi)
+    pts = _points(lo, hi)
+    x1, x2 = pts[..., 0], pts[..., 1]
+    _holds(X[..., 0] * X[..., 1] - X[..., 1] / 3.0, x1 * x2 - x2 / 3.0, lo, hi)
+    W, b = [[1.5, -2.0], [0.25, 0.75], [-1.0, 0.1]], [0.3, -0.2, 0.0]
+    _holds(AFFINE.linear(X, W, b), TORCH.linear(pts, torch.tensor(W, dtype=torch.float64), torch.tensor(b, dtype=torch.float64)), lo, hi)
+    _holds(AFFINE.sum(AFFINE.square(X)), (pts * pts).sum(-1), lo, hi)
+    # a continuous switch (the branches agree at x1 = 0.2)
+    w = AFFINE.where(AFFINE.lt(X[..., 0], 0.2), X[..., 0] * 2.0 - 0.2, X[..., 0] * X[..., 0] + 0.16)
+    _holds(w, torch.where(x1 < 0.2, 2 * x1 - 0.2, x1 * x1 + 0.16), lo, hi)
+    _holds(AFFINE.clamp(X[..., 1] * 3.0, -0.5, 0.4), torch.clamp(3 * x2, -0.5, 0.4), lo, hi)
+    _holds(AFFINE.take(AFFINE.cat([X, AFFINE.stack([X[..., 0] * X[..., 1], 1.0])]), [3, 2, 0]),
+           torch.stack([torch.ones_like(x1), x1 * x2, x1], -1), lo, hi)
+
+
+def test_the_argument_that_is_not_correlated_is_not_made_so():
+    """A product of the two state axes: the relaxation's range is the exact hull at most."""
+    lo = torch.tensor([[-1.0, -1.0]], dtype=torch.float64)
+    hi = torch.tensor([[1.0, 1.0]], dtype=torch.float64)
+    X = Affine.variables(lo, hi)
+    p = X[..., 0] * X[..., 1]
+    assert float(p.lo) >= -1.0 - 1e-12 and float(p.hi) <= 1.0 + 1e-12
+    sq = AFFINE.square(X[..., 0])
+    assert float(sq.lo) >= -1e-300 and float(sq.hi) <= 1.0 + 1e-12  # [0, 1], the interval's lower end
+
+
+def test_rounding_is_outward_for_an_exact_rational_case():
+    # (x + 0.1)^2 on [0.2, 0.2]: the float result is not exact; the model must contain 0.09
+    lo = hi = torch.tensor([[0.2]], dtype=torch.float64)
+    X = Affine.variables(lo, hi)
+    y = AFFINE.square(X[..., 0] + 0.1)
+    from fractions import Fraction
+    exact = (Fraction(0.2) + Fraction(0.1)) ** 2
+    assert Fraction(float(y.lo)) <= exact <= Fraction(float(y.hi))
+    assert float(y.lo) < float(y.hi)
+
+
+def _networks():
+    for name in vnets.names():
+        for cname in ("mlp", "lqr_mlp", "linear"):
+            yield name, cname
+
+
+@pytest.mark.parametrize("vname,cname", list(_networks()))
+def test_networks_and_closed_loop_models_enclose_dense_samples(vname, cname):
+    """V, grad V (first-order jets over models), u and F = f(x, u(x)) for every V back end, at
+    10^4 points per box, on the saturating paper_appendix with perturbed weights."""
+    torch.manual_seed(3)
+    sys_ = systems.make("paper_appendix")
+    v = vnets.make(vname, 2).double()
+    u = controllers.make(cname, sys_).double()
+    with torch.no_grad():
+        for p in list(v.parameters()) + list(u.parameters()):
+            p.add_(0.3 * torch.randn(p.shape, generator=_gen(2), dtype=p.dtype))
+    lo, hi = _boxes(2, B=4, width=0.2, seed=5)
+    X = Affine.variables(lo, hi)
+    pts = _points(lo, hi).reshape(-1, 2).requires_grad_(True)
+    Vt = v(pts)
+    (gt,) = torch.autograd.grad(Vt.sum(), pts)
+    with torch.no_grad():
+        ut = u(pts)
+        Ft = sys_.f(pts, ut)
+    B = lo.shape[0]
+    J = v.symbolic(Jet.variables(X, order=1), AFFINE_JET)
+    _holds(v.symbolic(X, AFFINE), Vt.detach().reshape(B, -1), lo, hi)
+    _holds(J.v, Vt.detach().reshape(B, -1), lo, hi)
+    _holds(J.g, gt.reshape(B, -1, 2), lo, hi)
+    U = u.symbolic(X, AFFINE)
+    _holds(U, ut.reshape(B, -1, ut.shape[-1]), lo, hi)
+    _holds(sys_.f_vector(X, U, AFFINE), Ft.reshape(B, -1, 2), lo, hi)
+
+
+def test_unbounded_arguments_give_unbounded_not_wrong_models():
+    lo = torch.tensor([[-40.0, -1.0]], dtype=torch.float64)
+    hi = torch.tensor([[800.0, 1.0]], dtype=torch.float64)
+    X = Affine.variables(lo, hi)
+    y = AFFINE.exp(AFFINE.exp(X[..., 0]))  # overflows
+    assert float(y.hi) == math.inf and float(y.lo) <= math.exp(math.exp(-40.0))
+    z = AFFINE.abs(y - y)
+    assert float(z.lo) <= 0.0
