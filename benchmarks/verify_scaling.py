@@ -28,6 +28,22 @@ def _rows(name, system, vnet, ctrl, settings, max_boxes):
                f"| {wall:.1f} | {level} | {frac} |")
 
 
+def _lqr_closed_form(name, scale):
+    """``u = -Kx`` from LQR on the linearisation and ``V = x'Px`` with ``(A - BK)'P + P(A - BK) = -I``."""
+    import nlc.controllers as controllers
+    import nlc.vnets as vnets
+    import systems
+    from nlc.lqr import lqr, lyapunov_lmi
+    base = systems.make(name)
+    half = [scale * float(h) for h in base.domain.upper]
+    sys_ = systems.make(name, domain=half)
+    A, B = sys_.linearize()
+    K, _ = lqr(A, B)
+    u = controllers.make("linear", sys_, K=K.tolist()).double()
+    v = vnets.make("quadratic", sys_.n_states, P=lyapunov_lmi(A - B @ K).tolist()).double()
+    return sys_, u, v
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.verify_scaling", description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="*")
@@ -36,6 +52,9 @@ def main(argv=None) -> int:
                         "branching: sensitivity, widest)")
     p.add_argument("--max-boxes", type=int, default=1_000_000)
     p.add_argument("--rigid-body", action="store_true")
+    p.add_argument("--lqr", nargs="+", default=[], metavar="SYSTEM[:HALF_WIDTH]",
+                   help="add the closed form u = -Kx (LQR on the linearisation) with the quadratic V of "
+                        "the closed loop's Lyapunov equation, on the system's box scaled to HALF_WIDTH")
     a = p.parse_args(argv)
     from falsifiers.verify import RELAXATIONS
     settings = [tuple(x.split("/")) for x in a.settings]
@@ -65,6 +84,12 @@ def main(argv=None) -> int:
         A, B = sys_.linearize()
         v = vnets.make("quadratic", 3, P=lyapunov_lmi(A - B @ np.eye(3)).tolist()).double()
         for row in _rows("rigid_body (u = -w, LMI quadratic V)", sys_, v, u, settings, a.max_boxes):
+            print(row, flush=True)
+    for spec in a.lqr:
+        name, _, scale = spec.partition(":")
+        sys_, u, v = _lqr_closed_form(name, float(scale) if scale else 1.0)
+        label = f"{name} (LQR u = -Kx, Lyapunov-equation V{', box x' + scale if scale else ''})"
+        for row in _rows(label, sys_, v, u, settings, a.max_boxes):
             print(row, flush=True)
     return 0
 

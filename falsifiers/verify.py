@@ -184,7 +184,10 @@ def _positive(name, value, kind=int):
 
 @dataclass
 class BranchAndBound:
-    """What :func:`branch_and_bound` found: ``complete`` when every box was decided."""
+    """What :func:`branch_and_bound` found: ``complete`` when every box was decided.
+
+    ``unproved``: every box left undecided, ``(K, 2, n)``; ``frontier``: those of them that can
+    still be split (the rest reached the minimum width)."""
 
     complete: bool
     stop_reason: str | None
@@ -192,46 +195,54 @@ class BranchAndBound:
     points: torch.Tensor | None
     values: torch.Tensor | None
     stats: dict
+    frontier: torch.Tensor | None = None
 
 
-def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBound:
-    """Split the region's box until ``decide(lo, hi) -> (B,) bool`` holds on every box that
-    meets the region (boxes inside the excluded ball are skipped).
+@dataclass(frozen=True)
+class _Budget:
+    """The settings one branch and bound needs (picklable: no executor, no closures)."""
 
-    ``confirm(points) -> (points, values)`` receives the centres of undecided boxes and returns
-    those that provably break the property; the search stops once ``max_points`` are found.
-    ``settings`` supplies ``max_boxes, time_limit, batch, min_width, initial_splits, max_points``.
-    The stop rule is the number of boxes (deterministic for given networks); ``time_limit``
-    (seconds, ``None`` for none) is an explicit extra, reported as the stop reason when it fired.
-    """
-    s = settings or IntervalVerifier()
-    t0 = time.perf_counter()
-    deadline = None if s.time_limit is None else t0 + s.time_limit
+    max_boxes: int
+    deadline_s: float | None  # seconds from the start of this piece of work
+    batch: int
+    min_width: float
+    max_points: int
+
+
+def _initial_boxes(region, k: int):
     dlo, dhi = region.domain.tensors(torch.float64)
     n = len(dlo)
-    k = s.initial_splits
     edges = [torch.linspace(float(a), float(b), k + 1, dtype=torch.float64) for a, b in zip(dlo, dhi)]
     idx = torch.cartesian_prod(*[torch.arange(k)] * n).reshape(-1, n)
     lo = torch.stack([edges[i][idx[:, i]] for i in range(n)], -1)
     hi = torch.stack([edges[i][idx[:, i] + 1] for i in range(n)], -1)
-    stack = [(lo, hi)]
+    return lo, hi
+
+
+def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
+    """Depth-first branch and bound from the boxes ``[lo, hi]`` within the budget ``b``."""
+    t0 = time.perf_counter()
+    deadline = None if b.deadline_s is None else t0 + b.deadline_s
+    dlo, dhi = region.domain.tensors(torch.float64)
+    n = len(dlo)
+    stack = [(lo, hi)] if len(lo) else []
     processed = proved = 0
-    min_w = s.min_width * (dhi - dlo)
+    min_w = b.min_width * (dhi - dlo)
     found, found_val, unknown = [], [], []
     r = region.exclude_radius
     stop_reason = None
     with torch.no_grad():
         while stack:
-            if processed >= s.max_boxes:
+            if processed >= b.max_boxes:
                 stop_reason = "max_boxes"
                 break
             if deadline is not None and time.perf_counter() > deadline:
                 stop_reason = "time_limit"
                 break
             lo, hi = stack.pop()
-            if len(lo) > s.batch:
-                stack.append((lo[s.batch:], hi[s.batch:]))
-                lo, hi = lo[:s.batch], hi[:s.batch]
+            if len(lo) > b.batch:
+                stack.append((lo[b.batch:], hi[b.batch:]))
+                lo, hi = lo[:b.batch], hi[:b.batch]
             processed += len(lo)
             far = torch.maximum(lo.abs(), hi.abs()).norm(dim=-1)
             outside = ~(far < r)  # boxes wholly inside the open ball need no proof
@@ -252,7 +263,7 @@ def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBo
                 if len(pts):
                     found.append(pts)
                     found_val.append(vals)
-                    if sum(len(p) for p in found) >= s.max_points:
+                    if sum(len(p) for p in found) >= b.max_points:
                         stop_reason = "counterexamples"
                         break
             width = hi - lo
@@ -276,17 +287,99 @@ def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBo
             hi_left[rows, axis] = mid
             lo_right[rows, axis] = mid
             stack.append((torch.cat([lo, lo_right]), torch.cat([hi_left, hi])))
-    remaining = [torch.stack([a, b], 1) for a, b in stack] + unknown
-    unproved = torch.cat(remaining) if remaining else torch.zeros(0, 2, n, dtype=torch.float64)
+    empty = torch.zeros(0, 2, n, dtype=torch.float64)
+    frontier = [torch.stack([a, c], 1) for a, c in stack]
+    frontier = torch.cat(frontier) if frontier else empty
+    unknown = torch.cat(unknown) if unknown else empty
+    unproved = torch.cat([frontier, unknown])
     stats = {"boxes": processed, "evaluations": processed, "proved_boxes": proved, "unproved_boxes": int(len(unproved)),
              "wall_time_s": time.perf_counter() - t0}
     if found:
         pts, vals = torch.cat(found), torch.cat(found_val)
-        order = torch.argsort(vals, descending=True)[: s.max_points]
-        return BranchAndBound(False, stop_reason or "counterexamples", unproved, pts[order], vals[order], stats)
-    if stop_reason is None and unknown:
+        order = torch.argsort(vals, descending=True)[: b.max_points]
+        return BranchAndBound(False, stop_reason or "counterexamples", unproved, pts[order], vals[order], stats, frontier)
+    if stop_reason is None and len(unknown):
         stop_reason = "min_width"
-    return BranchAndBound(stop_reason is None, stop_reason, unproved, None, None, stats)
+    return BranchAndBound(stop_reason is None, stop_reason, unproved, None, None, stats, frontier)
+
+
+def _piece(args):
+    """One worker's share of a parallel branch and bound (a module-level function: picklable)."""
+    region, decide, confirm, budget, boxes = args
+    torch.set_num_threads(1)
+    return _serial(region, decide, confirm, budget, boxes[:, 0], boxes[:, 1])
+
+
+def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBound:
+    """Split the region's box until ``decide(lo, hi) -> (B,) bool`` holds on every box that
+    meets the region (boxes inside the excluded ball are skipped).
+
+    ``confirm(points) -> (points, values)`` receives the centres of undecided boxes and returns
+    those that provably break the property; the search stops once ``max_points`` are found.
+    ``settings`` supplies ``max_boxes, time_limit, batch, min_width, initial_splits, max_points``
+    and ``executor``. The stop rule is the number of boxes (deterministic for given networks);
+    ``time_limit`` (seconds, ``None`` for none) is an explicit extra, reported as the stop reason
+    when it fired.
+
+    With an ``executor`` (anything with ``map(fn, items) -> list``, such as
+    :class:`nlc.cluster.DaskExecutor`), the frontier is dealt out in rounds: each round splits
+    the undecided boxes into ``4 x workers`` pieces, each worker runs this same search on its
+    piece with an equal share of what is left of the budget, and the boxes its share did not
+    decide go back into the next round's frontier. Every box is bounded and split exactly as in
+    the serial search (its fate depends on it alone), so a search that completes processes the
+    same boxes and gives the same verdict; with counterexamples the points found may differ.
+    """
+    s = settings or IntervalVerifier()
+    t0 = time.perf_counter()
+    lo, hi = _initial_boxes(region, s.initial_splits)
+    executor = getattr(s, "executor", None)
+    budget = lambda boxes, secs: _Budget(boxes, secs, s.batch, s.min_width, s.max_points)
+    if executor is None:
+        return _serial(region, decide, confirm, budget(s.max_boxes, s.time_limit), lo, hi)
+    workers = max(1, int(getattr(executor, "workers", 1)))
+    frontier = torch.stack([lo, hi], 1)
+    n = lo.shape[-1]
+    used = proved = 0
+    unknown, points, values = [], [], []
+    stop_reason = None
+    while len(frontier):
+        left = s.max_boxes - used
+        secs = None if s.time_limit is None else s.time_limit - (time.perf_counter() - t0)
+        if left <= 0:
+            stop_reason = "max_boxes"
+            break
+        if secs is not None and secs <= 0:
+            stop_reason = "time_limit"
+            break
+        k = min(4 * workers, len(frontier))
+        pieces = torch.tensor_split(frontier, k)
+        share = max(1, left // k)
+        outs = executor.map(_piece, [(region, decide, confirm, budget(share, secs), p) for p in pieces])
+        frontier = torch.cat([o.frontier for o in outs])
+        for o in outs:
+            used += o.stats["boxes"]
+            proved += o.stats["proved_boxes"]
+            unknown.append(o.unproved[len(o.frontier):])
+            if o.points is not None:
+                points.append(o.points)
+                values.append(o.values)
+        if any(o.stop_reason == "time_limit" for o in outs):
+            stop_reason = "time_limit"
+            break
+        if points:
+            stop_reason = "counterexamples"
+            break
+    unknown = torch.cat(unknown) if unknown else torch.zeros(0, 2, n, dtype=torch.float64)
+    unproved = torch.cat([frontier, unknown])
+    stats = {"boxes": used, "evaluations": used, "proved_boxes": proved, "unproved_boxes": int(len(unproved)),
+             "wall_time_s": time.perf_counter() - t0, "workers": workers}
+    if points:
+        pts, vals = torch.cat(points), torch.cat(values)
+        order = torch.argsort(vals, descending=True)[: s.max_points]
+        return BranchAndBound(False, "counterexamples", unproved, pts[order], vals[order], stats, frontier)
+    if stop_reason is None and len(unknown):
+        stop_reason = "min_width"
+    return BranchAndBound(stop_reason is None, stop_reason, unproved, None, None, stats, frontier)
 
 
 @register("interval")
@@ -309,13 +402,15 @@ class IntervalVerifier(Falsifier):
             bound's width (``|a_j| h_j``, or the centred form's ``|[dV'/dx_j]| width_j``).
             Measured in ``benchmarks/README.md``: with the linear relaxation the widest side
             needs 1.1-8x fewer boxes, with the centred form sensitivity needs up to 1.3x fewer.
+        executor: run the search on several processes (see :func:`branch_and_bound`):
+            ``nlc.cluster.DaskExecutor`` on a local or a remote Dask cluster; ``None``: serial.
     """
 
     sound = True
 
     def __init__(self, max_boxes: int = DEFAULT_MAX_BOXES, time_limit: float | None = None, batch: int = 8192,
                  min_width: float = 1e-7, initial_splits: int = 8, relaxation: str = "affine",
-                 max_points: int = 512, branching: str = "widest"):
+                 max_points: int = 512, branching: str = "widest", executor=None):
         self.max_boxes = _positive("interval max_boxes", max_boxes)
         self.time_limit = None if time_limit is None else _positive("interval time_limit", time_limit, float)
         self.batch = _positive("interval batch", batch)
@@ -328,14 +423,18 @@ class IntervalVerifier(Falsifier):
         if branching not in ("sensitivity", "widest"):
             raise ParameterError(f"interval branching must be 'sensitivity' or 'widest', got {branching!r}")
         self.branching = branching
+        if executor is not None and not callable(getattr(executor, "map", None)):
+            raise ParameterError(f"interval executor must have a map(fn, items) method, got {type(executor).__name__}")
+        self.executor = executor
 
     def _run(self, problem: Problem, warm_starts=None) -> Result:
         region = problem.region
         check_pos = problem.condition.check_positivity
+        by_sensitivity, relaxation = self.branching == "sensitivity", self.relaxation  # no self in the closures:
+        # they travel to the workers of a parallel search
 
         def decide(lo, hi):
-            by_sensitivity = self.branching == "sensitivity"
-            out = bound_violation(problem, lo, hi, self.relaxation, sensitivity=by_sensitivity)
+            out = bound_violation(problem, lo, hi, relaxation, sensitivity=by_sensitivity)
             upper, value = out[:2]
             ok = upper < 0
             if check_pos:
@@ -347,7 +446,8 @@ class IntervalVerifier(Falsifier):
                 ok = ok | (value.hi < region.inner_level)
             return (ok, out[2]) if by_sensitivity else ok
 
-        out = branch_and_bound(region, decide, lambda pts: self._confirm(problem, pts), self)
+        confirm = IntervalVerifier._confirm
+        out = branch_and_bound(region, decide, lambda pts: confirm(problem, pts), self)
         n = region.domain.dim
         if out.points is not None:
             return Result(Status.COUNTEREXAMPLES, out.points, out.values, out.stats,

@@ -216,7 +216,7 @@ def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float
 
 def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int = DEFAULT_MAX_BOXES,
             level_steps: int = 6, annulus_verifier=None, relaxation: str = "affine",
-            branching: str = "widest") -> Certificate:
+            branching: str = "widest", executor=None) -> Certificate:
     """Certify asymptotic stability of the origin with region of attraction ``{V <= c2}``.
 
     The certified level ``c2`` is searched downwards from a sound lower bound of ``V`` on the
@@ -225,7 +225,8 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     ``falsifiers.make("dreal")`` asks dReal instead). The other steps always use intervals.
 
     ``relaxation`` and ``branching``: how every branch-and-bound phase bounds and splits its
-    boxes (``falsifiers.verify.IntervalVerifier``).
+    boxes (``falsifiers.verify.IntervalVerifier``); ``executor``: run those phases on several
+    processes (``nlc.cluster.DaskExecutor``; the verdict is the serial one).
 
     Budgets: ``max_boxes`` boxes in all (every phase draws on the same count), so the verdict
     is a function of the networks alone; ``time_limit`` seconds, off by default, is an explicit
@@ -244,17 +245,20 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     loc = local_certificate(system, c64)
     if not loc.ok:
         return Certificate(False, "unknown", loc.reason, loc, wall_time_s=time.perf_counter() - t0)
-    settings = IntervalVerifier(max_boxes=max_boxes, time_limit=time_limit, relaxation=relaxation, branching=branching)
+    settings = IntervalVerifier(max_boxes=max_boxes, time_limit=time_limit, relaxation=relaxation, branching=branching,
+                                executor=executor)
 
-    def left(boxes_used):
-        """The verifier for the next phase, with what is left of both budgets (None: spent)."""
+    def left(boxes_used, share=1.0):
+        """The verifier for the next phase, with ``share`` of what is left of the box budget and
+        all that is left of the time (None: spent)."""
         if boxes_used >= max_boxes:
             return None, "max_boxes"
         t = None if time_limit is None else time_limit - (time.perf_counter() - t0)
         if t is not None and t <= 0:
             return None, "time_limit"
-        return IntervalVerifier(max_boxes=max_boxes - boxes_used, time_limit=t, relaxation=relaxation,
-                                branching=branching), None
+        boxes = max(1, int((max_boxes - boxes_used) * share))
+        return IntervalVerifier(max_boxes=boxes, time_limit=t, relaxation=relaxation,
+                                branching=branching, executor=executor), None
 
     base = Problem(system, v64, c64, Region(system.domain, 0.0), Condition())
     n = system.n_states
@@ -294,10 +298,12 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     if annulus_verifier is not None and not getattr(annulus_verifier, "sound", False):
         raise ValueError(f"certify needs a sound verifier for the annulus, got {type(annulus_verifier).__name__}")
     last, stopped_by = None, None
-    for _ in range(level_steps):
+    for step in range(level_steps):
         if level <= c1:
             break
-        verifier, stopped_by = left(boxes)
+        # every level but the last gets half of what is left, so that a level too high to prove
+        # within the budget leaves the lower ones something to be proved with
+        verifier, stopped_by = left(boxes, 1.0 if step == level_steps - 1 else 0.5)
         if verifier is None:
             break
         verifier = annulus_verifier or verifier
@@ -319,8 +325,8 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
             level = min(0.5 * level, lower * _SAFETY) if lower > c1 else 0.5 * level
         else:
             stopped_by = res.stats.get("stop_reason")
-            if stopped_by in ("max_boxes", "time_limit"):
-                break  # the budget is spent: a lower level would get nothing
+            if stopped_by == "time_limit":
+                break  # the clock is spent: a lower level would get nothing
             level *= 0.5
     status = "counterexamples" if last is not None and last.status == Status.COUNTEREXAMPLES else "unknown"
     if status == "counterexamples":

@@ -3,8 +3,11 @@
 Writes ``RUN_DIR/verify.json`` and prints the verdict (``--json``: one JSON object on stdout
 instead of the text). The budget is ``--max-boxes`` boxes (deterministic: the same networks get
 the same verdict on any machine, idle or busy); ``--time-limit`` adds a wall-clock limit,
-reported as ``stopped_by: time_limit`` when it is what ended the run. Exit codes: 0 certified,
-1 not certified (unknown, counterexamples or a refused premise), 2 usage error.
+reported as ``stopped_by: time_limit`` when it is what ended the run. ``--jobs N`` runs the
+branch and bound on N local worker processes (a Dask ``LocalCluster``), ``--scheduler ADDRESS``
+on an existing Dask cluster; a search that completes processes the same boxes as the serial one.
+Exit codes: 0 certified, 1 not certified (unknown, counterexamples or a refused premise), 2 usage
+error, 3 a runtime failure (a cluster lost mid-run).
 """
 from __future__ import annotations
 
@@ -13,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from falsifiers.verify import DEFAULT_MAX_BOXES
+from falsifiers.verify import DEFAULT_MAX_BOXES, RELAXATIONS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -43,6 +46,13 @@ def main(argv=None) -> int:
     p.add_argument("--time-limit", type=_positive(float), default=None,
                    help="seconds before giving up (default: no clock)")
     p.add_argument("--json", action="store_true", help="print one JSON object (status, reason, boxes, ...)")
+    p.add_argument("--relaxation", choices=RELAXATIONS, default="affine",
+                   help="how a box is bounded (default affine: the linear relaxation)")
+    p.add_argument("--branching", choices=("widest", "sensitivity"), default="widest",
+                   help="which side of a box is split (default widest)")
+    p.add_argument("--jobs", type=_positive(int), default=1,
+                   help="worker processes for the branch and bound (a local Dask cluster; needs dask)")
+    p.add_argument("--scheduler", help="address of a Dask scheduler to run the branch and bound on")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (default 1, as nlc.run: two threads beside a busy process were 4.6x slower)")
     try:
@@ -68,7 +78,30 @@ def main(argv=None) -> int:
     except (ValueError, KeyError, TypeError, RuntimeError) as e:
         print(f"error: cannot load {d}: {e}", file=sys.stderr)
         return 2
-    cert = certify(system, vnet, ctrl, time_limit=args.time_limit, max_boxes=args.max_boxes)
+    if args.jobs > 1 and args.scheduler:
+        print("error: give --jobs (local processes) or --scheduler (a cluster), not both", file=sys.stderr)
+        return 2
+    from nlc_registry import ParameterError
+    executor = None
+    try:
+        if args.scheduler:
+            from .cluster import DaskExecutor
+            executor = DaskExecutor.connect(args.scheduler)
+        elif args.jobs > 1:
+            from .cluster import DaskExecutor
+            executor = DaskExecutor.local(args.jobs)
+    except ParameterError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    try:
+        cert = certify(system, vnet, ctrl, time_limit=args.time_limit, max_boxes=args.max_boxes,
+                       relaxation=args.relaxation, branching=args.branching, executor=executor)
+    except (OSError, RuntimeError) as e:
+        print(f"error: the verification failed: {e}", file=sys.stderr)
+        return 3
+    finally:
+        if executor is not None:
+            executor.close()
     out = cert.as_dict()
     out["seconds"] = out["wall_time_s"]
     try:

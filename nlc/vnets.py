@@ -482,4 +482,7 @@ class Quadratic(VNet):
         return ((x @ self.matrix()) * x).sum(-1)
 
     def symbolic(self, x, ops):
-        return ops.sum(x * ops.linear(x, self.matrix().detach().double().cpu().numpy()))
+        # ||L^T x||^2 + eps ||x||^2, the same real function as x^T P x: as a sum of squares its
+        # enclosures stay >= 0 and follow an ill-conditioned P (cross terms x_i (P x)_i do not)
+        Lt = torch.tril(self.L).detach().double().cpu().numpy().T
+        return ops.sum(ops.square(ops.linear(x, Lt))) + self.eps * ops.sum(ops.square(x))

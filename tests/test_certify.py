@@ -122,3 +122,25 @@ def test_nlc_verify_json_and_budgets(tmp_path, capsys):
     for bad in (["--max-boxes", "0"], ["--max-boxes", "x"], ["--time-limit", "-1"]):
         assert verify_main([str(tmp_path), *bad]) == 2
         assert "expected a positive" in capsys.readouterr().err
+
+
+def test_nlc_verify_jobs_and_scheduler(tmp_path, capsys):
+    pytest.importorskip("dask.distributed", reason="the parallel verifier needs dask: pip install 'dask[distributed]'")
+    _saved_lqr_run(tmp_path)
+    capsys.readouterr()
+    assert verify_main([str(tmp_path), "--json"]) == 0
+    serial = json.loads(capsys.readouterr().out)
+    assert verify_main([str(tmp_path), "--json", "--jobs", "2"]) == 0
+    par = json.loads(capsys.readouterr().out)
+    assert (par["status"], par["boxes"], par["level"]) == (serial["status"], serial["boxes"], serial["level"])
+    assert verify_main([str(tmp_path), "--scheduler", "tcp://127.0.0.1:9"]) == 2
+    assert "could not reach the Dask scheduler" in capsys.readouterr().err
+    assert verify_main([str(tmp_path), "--jobs", "2", "--scheduler", "tcp://127.0.0.1:9"]) == 2
+    assert verify_main([str(tmp_path), "--relaxation", "crown"]) == 2
+
+
+@pytest.mark.parametrize("relaxation", ["affine", "centred"])
+def test_relaxations_certify_the_same_pair(relaxation):
+    sys_, v, u, _ = _lqr_pair()
+    cert = certify(sys_, v, u, relaxation=relaxation)
+    assert cert.certified, cert.reason

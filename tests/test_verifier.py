@@ -220,3 +220,24 @@ def test_boundary_lower_bound_is_below_and_close_to_the_sampled_minimum(vnet):
     assert bound <= sampled
     assert bound >= 0.97 * sampled - 1e-9  # refined until within rtol of the best centre value
     assert 0 < used <= 50_000
+
+
+def test_parallel_search_on_a_local_cluster_gives_the_serial_verdict_and_boxes():
+    pytest.importorskip("dask.distributed", reason="the parallel verifier needs dask: pip install 'dask[distributed]'")
+    from nlc.cluster import DaskExecutor
+    prob = _linear_quadratic(box=0.3)
+    from tests.test_falsifiers import _problem
+    bad = _problem(threshold=1e-7)
+    serial = falsifiers.make("interval")(prob)
+    serial_bad = falsifiers.make("interval")(bad)
+    with DaskExecutor.local(2) as ex:
+        par = falsifiers.make("interval", executor=ex)(prob)
+        par_bad = falsifiers.make("interval", executor=ex)(bad)
+        small = falsifiers.make("interval", executor=ex, max_boxes=10, initial_splits=2)(prob)
+    assert serial.status == par.status == Status.VERIFIED
+    assert par.stats["boxes"] == serial.stats["boxes"] and par.stats["workers"] == 2
+    assert serial_bad.status == par_bad.status == Status.COUNTEREXAMPLES
+    assert (bad.violation(par_bad.points).detach() >= 0).all()
+    assert small.status == Status.UNKNOWN and small.stats["stop_reason"] == "max_boxes"
+    with pytest.raises(ValueError, match="executor"):
+        falsifiers.make("interval", executor=object())
