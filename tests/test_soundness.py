@@ -14,12 +14,14 @@ import torch
 
 import nlc.controllers as controllers
 import nlc.vnets as vnets
+import falsifiers
 import systems
-from falsifiers import Condition, Problem, Region
+from falsifiers import Condition, Problem, Region, Status
 from falsifiers.exact import EXACT, ExactInterval, is_exact_zero
 from falsifiers.interval import Interval, Jet, JetOps
 from falsifiers.verify import bound_value, bound_violation
 from nlc.certify import certify, local_certificate
+from nlc.lqr import lyapunov_lmi
 from nlc.controllers import Controller
 from nlc.premises import check_premises
 from nlc.vnets import PolarNet, VNet
@@ -387,3 +389,46 @@ def test_python_flint_agrees_where_installed():
                 # arb compares "certainly": a value outside [lo, hi] by more than the ball's
                 # radius would make one of these true
                 assert not (ball < flint.arb(lo)) and not (ball > flint.arb(hi))
+
+
+class Bumped(VNet):
+    """A certified quadratic V plus a Gaussian bump at ``p``: V' > 0 on the bump's near side."""
+
+    def __init__(self, P, p=(0.35, 0.2), height=0.05, width2=0.004):
+        super().__init__(2)
+        self.P = torch.as_tensor(P, dtype=torch.float64)
+        self.p, self.height, self.width2 = p, height, width2
+
+    def _forward(self, x):
+        d2 = ((x - torch.tensor(self.p, dtype=x.dtype)) ** 2).sum(-1)
+        return ((x @ self.P.to(x.dtype)) * x).sum(-1) + self.height * torch.exp(-d2 / self.width2)
+
+    def symbolic(self, x, ops):
+        x1, x2 = ops.unstack(x)
+        d2 = ops.square(x1 - self.p[0]) + ops.square(x2 - self.p[1])
+        Px = ops.linear(x, self.P.numpy())
+        return ops.sum(x * Px) + self.height * ops.exp(d2 * (-1.0 / self.width2))
+
+
+@pytest.mark.parametrize("relaxation", ["affine", "centred"])
+def test_a_bump_added_to_a_certified_v_is_refuted_near_the_bump(relaxation):
+    sys_ = systems.make("paper_eq12")
+    u = controllers.make("linear", sys_).double()
+    A, B = sys_.linearize()
+    P = lyapunov_lmi(A - B @ u.K.detach().double().numpy())
+    plain = certify(sys_, vnets.make("quadratic", 2, P=P.tolist()).double(), u, relaxation=relaxation)
+    assert plain.certified
+    d = np.array([1.0, 0.5])
+    p = d * math.sqrt(0.4 * plain.level / float(d @ P @ d))  # V(p) = 0.4 c: inside the certified set
+    r = 0.3 * float(np.linalg.norm(p))
+    v = Bumped(P, p=tuple(p), height=0.5 * plain.level, width2=r * r).double()
+    prob = Problem(sys_, v, u, Region(sys_.domain, 0.02, level=plain.level), Condition())
+    x = sys_.domain.sample(200_000, GEN(9))
+    assert float(prob.violation(x).max()) > 0  # the bump breaks the decrease condition
+    res = falsifiers.make("interval", relaxation=relaxation)(prob)
+    assert res.status == Status.COUNTEREXAMPLES
+    near = (res.points - torch.tensor(p, dtype=torch.float64)).norm(dim=-1)
+    assert float(near.min()) < 3 * r and (prob.violation(res.points).detach() >= 0).all()
+    cert = certify(sys_, v, u, relaxation=relaxation)
+    if cert.certified:  # a lower level may still hold; the bump's violations are then outside it
+        assert _holds_on_samples(sys_, v, u, cert)
