@@ -51,57 +51,95 @@ def _check_finite(value: float, where: str):
         raise TrainingDiverged(f"the loss became {value} in {where}; lower the learning rates")
 
 
-@TRAINERS.register("wei2023")
-def wei2023(system, vnet, ctrl, gen, *, outer: int = 200, inner: int = 100, batch: int = 32, lr: float = 5e-6,
-            pretrain_steps: int = 10_000, level_multiplier: float = 2.0, cutoff_radius: float = 0.1,
-            grid: int = 100, progress=None) -> list[dict]:
-    """Wei et al. 2023 as in the PolarNet paper (Sec. 4.3, Appendix C).
+def _exp_stable_level(v, vdot, X, alpha, safe_ball, boundary, floor=1e-4) -> float:
+    """Wei et al.'s "largest exponentially stable level" on the grid: the points sorted by V are
+    safe while ``V' + alpha ||x||^2 < 0`` (the points of the initial safe ball always are); the
+    level is V at the last safe point before the first unsafe one, capped at V's minimum on the
+    grid's boundary and floored at ``floor``."""
+    order = torch.argsort(v)
+    safe = ((vdot + alpha * (X * X).sum(-1)) < 0) | safe_ball
+    safe = safe[order]
+    first_bad = int((~safe).nonzero()[0, 0]) if (~safe).any() else len(safe)
+    c = float(v[order][max(first_bad - 1, 0)])
+    return max(min(c, float(v[boundary].min())), floor)
 
-    V pre-trained by MSE to ``0.1 ||x||^2`` (SGD, lr 1e-3, batch 32); then ``outer`` iterations:
-    estimate the largest level ``c`` of ``V`` on whose sublevel set ``V' + 0.1 ||x||^2 < 0`` holds at
-    the grid points (sorted by V, stopped at the first failure, capped at V's minimum on the box
-    boundary); train ``inner`` SGD steps (lr ``lr`` for both networks, halved every 50 outer
-    iterations) on grid points with ``V <= c * level_multiplier`` plus the initial ball of
-    ``cutoff_radius``. Loss: ``1000 mean relu(V' + 0.1 ||x||^2 + 0.01) + 0.1 mean |slope of V|``
-    (finite differences over random steps of 1e-2). The level multiplier stays fixed
-    (``roa_adaptive_level_multiplier = False``); its value is not stated in the paper.
+
+@TRAINERS.register("wei2023")
+def wei2023(system, vnet, ctrl, gen, *, outer: int = 200, inner: int = 100, batch: int = 32,
+            lr_v: float = 5e-6, lr_u: float = 5e-6, lr_step: int = 50, lr_gamma: float = 0.5,
+            pretrain_steps: int = 10_000, pretrain_lr: float = 1e-3, pretrain_batch: int = 32,
+            pretrain_scale: float = 0.1, level_multiplier: float = 5.0, decrease_coeff: float = 1000.0,
+            alpha: float = 0.1, offset: float = 0.01, lipschitz_coeff: float = 0.1, lipschitz_step: float = 0.1,
+            cutoff_radius: float = 0.1, grid: int = 100, level_floor: float = 1e-4, lr: float | None = None,
+            progress=None) -> list[dict]:
+    """Wei et al. 2023 at the settings of their released inverted-pendulum experiment
+    (``eg1_inverted_pendulum_2d/inv_pend_2d_sum4_nn_controller.py`` in
+    shiqingw/Neural-Lyapunov-Uncertainties), with the PolarNet paper's changes (Appendix C).
+
+    Every default is the released value unless it says otherwise:
+
+    - ``pretrain_*``: V fitted by MSE to ``0.1 ||x||^2`` on points drawn from the grid, SGD, lr
+      1e-3, batch 32, 10,000 steps (``roa_pre_*``).
+    - ``outer`` 200, ``inner`` 100, ``batch`` 32 (``roa_outer_iters``, ``roa_inner_iters``,
+      ``roa_batchsize``); SGD with ``lr_v`` = ``lr_u`` = 5e-6 (``roa_train_lr``,
+      ``controller_train_lr``), halved (``lr_gamma``) every ``lr_step`` = 50 outer iterations
+      (a StepLR stepped every inner step with step size 50 x 100). ``lr`` sets both at once.
+    - each outer iteration recomputes the largest exponentially stable level ``c`` on the
+      ``grid`` x ``grid`` grid (100, ``roa_gridsize``; see :func:`_exp_stable_level`, floored at
+      1e-4 as released) and trains on the grid points with ``V <= level_multiplier * c`` plus
+      the initial safe ball. ``level_multiplier`` 5 (``roa_level_multiplier``): the released
+      code shrinks it over time (``roa_adaptive_level_multiplier True``), the paper turns that
+      off, so the training set is ``{V <= 5 c}``.
+    - ``cutoff_radius`` 0.1: the paper's value (released: 0.05).
+    - loss ``decrease_coeff * mean relu(V' + alpha ||x||^2 + offset) + lipschitz_coeff * mean
+      |V(x + lipschitz_step 1) - V(x)| / lipschitz_step``: 1000, 0.1, 0.01, 0.1 and a step of
+      0.1 added to every coordinate (``roa_decrease_loss_coeff``, ``roa_decrease_alpha``, the
+      fixed offset, ``roa_lipschitz_loss_coeff``, and ``e = 0.1`` in ``train_largest_ROA_SGD``;
+      the size loss has coefficient 0 there and is left out).
+
+    Where the released code differs and the paper changes it, the paper is followed: the
+    nominal dynamics equal the true ones (so Wei et al.'s dynamics-error networks, which would
+    learn zero, are not trained), the controller's loose output saturation is removed (the
+    ``lqr_mlp`` controller, ``u = -K x + h(x)``), and ``c`` is not intersected with a simulated
+    region of attraction (the released level also requires each safe point's simulated
+    trajectory to converge; on ``{V <= c}`` with ``V' < -0.1 ||x||^2`` it does). The released
+    main script pre-trains no controller, and neither does this.
     """
+    if lr is not None:
+        lr_v = lr_u = float(lr)
     dtype = next(vnet.parameters()).dtype
     X = _grid(system, grid, dtype)
     boundary = ~system.domain.contains(X, strict=True)
-    ball = X[X.norm(dim=-1) <= cutoff_radius]
-    opt_pre = torch.optim.SGD(vnet.parameters(), lr=1e-3)
+    in_ball = X.norm(dim=-1) <= cutoff_radius
+    ball = X[in_ball]
+    opt_pre = torch.optim.SGD(vnet.parameters(), lr=pretrain_lr)
     for _ in range(pretrain_steps):
-        x = system.domain.sample(batch, gen, dtype=dtype)
-        loss = ((vnet(x) - 0.1 * (x * x).sum(-1)) ** 2).mean()
+        x = X[torch.randint(0, len(X), (pretrain_batch,), generator=gen)]
+        loss = ((vnet(x) - pretrain_scale * (x * x).sum(-1)) ** 2).mean()
         opt_pre.zero_grad(set_to_none=True)
         loss.backward()
         opt_pre.step()
     params_v = [p for p in vnet.parameters() if p.requires_grad]
     params_u = [p for p in ctrl.parameters() if p.requires_grad]
-    opt = torch.optim.SGD([{"params": params_v}, {"params": params_u}], lr=lr)
+    opt = torch.optim.SGD([{"params": params_v, "lr": lr_v}, {"params": params_u, "lr": lr_u}])
+    shift = torch.full((system.n_states,), float(lipschitz_step), dtype=dtype)
     history = []
     for it in range(outer):
         t0 = time.perf_counter()
-        if it and it % 50 == 0:
+        if it and it % lr_step == 0:
             for g in opt.param_groups:
-                g["lr"] *= 0.5
+                g["lr"] *= lr_gamma
         v, vdot, _ = lie_derivative(vnet, system, ctrl, X)
         v, vdot = v.detach(), vdot.detach()
-        cond = vdot + 0.1 * (X * X).sum(-1) < 0
-        order = torch.argsort(v)
-        bad = (~cond[order]) & (X[order].norm(dim=-1) > 1e-9)
-        c = float(v[order][bad.nonzero()[0, 0]]) if bad.any() else float(v.max())
-        c = min(c, float(v[boundary].min()))
+        c = _exp_stable_level(v, vdot, X, alpha, in_ball, boundary, level_floor)
         train = torch.cat([X[v <= c * level_multiplier], ball])
         losses, gnorm = [], []
         for _ in range(inner):
             x = train[torch.randint(0, len(train), (batch,), generator=gen)]
             fx = system.f(x, ctrl(x))
             vx, vd = vnet.value_and_lie(x, fx)
-            step = 1e-2 * torch.randn(x.shape, generator=gen, dtype=dtype)
-            slope = ((vnet(x + step) - vx).abs() / step.norm(dim=-1)).mean()
-            loss = 1000 * torch.relu(vd + 0.1 * (x * x).sum(-1) + 0.01).mean() + 0.1 * slope
+            slope = ((vnet(x + shift) - vx).abs() / lipschitz_step).mean()
+            loss = decrease_coeff * torch.relu(vd + alpha * (x * x).sum(-1) + offset).mean() + lipschitz_coeff * slope
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gnorm.append(_grad_norm(params_v) + _grad_norm(params_u))

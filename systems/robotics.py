@@ -15,7 +15,7 @@ from nlc_registry import ParameterError
 from .base import Box, System, register
 from .paper import _positive
 
-__all__ = ["CartPole", "Quadrotor2D"]
+__all__ = ["CartPole", "Quadrotor2D", "PVTOL"]
 
 
 def _limit(name: str, u_limit, m: int) -> Box | None:
@@ -133,6 +133,68 @@ class Quadrotor2D(System):
                 -s * (self.mass * self.g + thrust) * (1.0 / self.mass),
                 (c - 1.0) * self.g + c * thrust * (1.0 / self.mass),
                 (v1 - v2) * (self.length / self.inertia)]
+
+    def f(self, x, u):
+        from .expr import TORCH
+        return self.f_vector(x, u, TORCH)
+
+
+@register("pvtol")
+class PVTOL(System):
+    r"""Planar vertical take-off and landing aircraft, hovering at the origin, with body-frame
+    velocities (the model of Yang et al. 2024's released ``PvtolDynamics``, in continuous time).
+
+    State ``(x, y, theta, vx, vy, omega)``: position, roll, the velocity in the body frame and
+    the roll rate; inputs ``(v1, v2)``: the two rotor thrusts' deviations from hover
+    (``u_i = m g / 2 + v_i``)::
+
+        x'     = vx cos(theta) - vy sin(theta)
+        y'     = vx sin(theta) + vy cos(theta)
+        theta' = omega
+        vx'    = vy omega - g sin(theta)
+        vy'    = -vx omega - g cos(theta) + (m g + v1 + v2) / m  =  -vx omega + g (1 - cos(theta)) + (v1 + v2) / m
+        omega' = d (v1 - v2) / I
+
+    (the second form of ``vy'`` is computed: it is 0 at the origin exactly).
+
+    Arguments:
+        mass 4.0, inertia 0.0475, dist 0.25 (the rotors' distance from the centre), g 9.8: the
+            released values.
+        u_limit: a limit ``|v_i| <= u_limit`` on the thrust deviations (``None``: unbounded).
+        domain: half-widths of the box; the default ``(0.75, 0.75, pi/2, 4, 4, 3)`` is the one this
+            module uses for the 2-D quadrotor, not a value from the PVTOL paper.
+
+    References:
+        L. Yang, H. Dai, Z. Shi, C.-J. Hsieh, R. Tedrake, H. Zhang, "Lyapunov-stable neural
+        control for state and output feedback: a novel formulation", ICML 2024.
+
+    Version history: v1.
+    """
+
+    n_states = 6
+    n_inputs = 2
+    state_names = ("x", "y", "theta", "vx", "vy", "omega")
+    input_names = ("v1", "v2")
+
+    def __init__(self, mass: float = 4.0, inertia: float = 0.0475, dist: float = 0.25, g: float = 9.8,
+                 u_limit=None, domain=(0.75, 0.75, 1.5707963267948966, 4.0, 4.0, 3.0)):
+        self.mass, self.inertia = _positive("pvtol mass", mass), _positive("pvtol inertia", inertia)
+        self.dist, self.g = _positive("pvtol dist", dist), _positive("pvtol g", g)
+        self.input_bounds = _limit("pvtol", u_limit, 2)
+        self.domain = _box("pvtol", domain, 6)
+        self._params = {"mass": self.mass, "inertia": self.inertia, "dist": self.dist, "g": self.g,
+                        "u_limit": u_limit, "domain": [float(h) for h in domain]}
+
+    def f_symbolic(self, x, u, ops):
+        _, _, th, vx, vy, om = x
+        v1, v2 = u
+        s, c = ops.sin(th), ops.cos(th)
+        return [vx * c - vy * s,
+                vx * s + vy * c,
+                om,
+                vy * om - s * self.g,
+                (1.0 - c) * self.g - vx * om + (v1 + v2) * (1.0 / self.mass),
+                (v1 - v2) * (self.dist / self.inertia)]
 
     def f(self, x, u):
         from .expr import TORCH

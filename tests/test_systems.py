@@ -165,12 +165,40 @@ def test_robotics_linearisations_match_their_closed_forms():
     np.testing.assert_allclose(B[5], [q.length / q.inertia, -q.length / q.inertia], rtol=1e-12)
     # hover: no thrust deviation, no acceleration, exactly
     assert (q.f(torch.zeros(6, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)) == 0).all()
+    # PVTOL, against the released model's stated linearisation (A[0,3] = A[1,4] = A[2,5] = 1,
+    # A[3,2] = -g; B[4,:] = 1/m, B[5] = +-d/I)
+    p = systems.make("pvtol")
+    A, B = p.linearize()
+    A_ref = np.zeros((6, 6))
+    A_ref[0, 3] = A_ref[1, 4] = A_ref[2, 5] = 1.0
+    A_ref[3, 2] = -p.g
+    B_ref = np.zeros((6, 2))
+    B_ref[4, :] = 1.0 / p.mass
+    B_ref[5] = [p.dist / p.inertia, -p.dist / p.inertia]
+    np.testing.assert_allclose(A, A_ref, atol=1e-12)
+    np.testing.assert_allclose(B, B_ref, rtol=1e-12, atol=1e-12)
+    assert (p.f(torch.zeros(6, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)) == 0).all()
+
+
+def test_pvtol_agrees_with_the_released_model_written_out():
+    """The body-frame model at random states, against its equations with the hover thrust added."""
+    p = systems.make("pvtol")
+    g = torch.Generator().manual_seed(0)
+    x = p.domain.sample(100, g)
+    u = torch.randn(100, 2, generator=g, dtype=torch.float64)
+    th, vx, vy, om = x[:, 2], x[:, 3], x[:, 4], x[:, 5]
+    T = u + p.mass * p.g / 2  # the released model's inputs are the thrusts themselves
+    ref = torch.stack([vx * torch.cos(th) - vy * torch.sin(th), vx * torch.sin(th) + vy * torch.cos(th), om,
+                       vy * om - p.g * torch.sin(th), -vx * om - p.g * torch.cos(th) + (T[:, 0] + T[:, 1]) / p.mass,
+                       (T[:, 0] - T[:, 1]) * p.dist / p.inertia], -1)
+    torch.testing.assert_close(p.f(x, u), ref, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("name,params,match", [
     ("cartpole", {"mp": -0.1}, "cartpole mp must be a finite number > 0"),
     ("cartpole", {"u_limit": 0}, "u_limit must be a finite number > 0"),
     ("quadrotor2d", {"domain": (1.0, 1.0)}, "needs 6 half-widths"),
+    ("pvtol", {"inertia": 0.0}, "pvtol inertia must be a finite number > 0"),
 ])
 def test_robotics_parameters_out_of_range(name, params, match):
     with pytest.raises(systems.ParameterError, match=match):
