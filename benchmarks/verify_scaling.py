@@ -29,18 +29,19 @@ def _rows(name, system, vnet, ctrl, settings, max_boxes):
 
 
 def _lqr_closed_form(name, scale):
-    """``u = -Kx`` from LQR on the linearisation and ``V = x'Px`` with ``(A - BK)'P + P(A - BK) = -I``."""
+    """``u = -Kx`` from LQR on the linearisation and ``V = x'Sx``, the Riccati solution (the LQR
+    cost-to-go: ``V' = -x'(Q + K'RK)x`` on the linearisation)."""
     import nlc.controllers as controllers
     import nlc.vnets as vnets
     import systems
-    from nlc.lqr import lqr, lyapunov_lmi
+    from nlc.lqr import lqr
     base = systems.make(name)
     half = [scale * float(h) for h in base.domain.upper]
     sys_ = systems.make(name, domain=half)
     A, B = sys_.linearize()
-    K, _ = lqr(A, B)
+    K, S = lqr(A, B)
     u = controllers.make("linear", sys_, K=K.tolist()).double()
-    v = vnets.make("quadratic", sys_.n_states, P=lyapunov_lmi(A - B @ K).tolist()).double()
+    v = vnets.make("quadratic", sys_.n_states, P=np.asarray(S).tolist()).double()
     return sys_, u, v
 
 
@@ -88,7 +89,7 @@ def main(argv=None) -> int:
     for spec in a.lqr:
         name, _, scale = spec.partition(":")
         sys_, u, v = _lqr_closed_form(name, float(scale) if scale else 1.0)
-        label = f"{name} (LQR u = -Kx, Lyapunov-equation V{', box x' + scale if scale else ''})"
+        label = f"{name} (LQR u = -Kx, V = Riccati x'Sx{', box x' + scale if scale else ''})"
         for row in _rows(label, sys_, v, u, settings, a.max_boxes):
             print(row, flush=True)
     return 0

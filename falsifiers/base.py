@@ -45,6 +45,9 @@ class Region:
     exclude_radius: float = 0.1
     level: float | None = None
     inner_level: float | None = None
+    #: ``falsifiers.coords.Coordinates``: the branch and bound splits boxes of ``z`` with
+    #: ``x = T z`` instead of boxes of ``x`` (``None``: the state's own coordinates)
+    transform: Any = None
 
     def __post_init__(self):
         if not isinstance(self.domain, Box):

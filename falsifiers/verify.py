@@ -46,7 +46,7 @@ __all__ = ["DEFAULT_MAX_BOXES", "RELAXATIONS", "IntervalVerifier", "bound_violat
 
 _JET = JetOps()
 #: the bounds of V' a box can be given: linear relaxation, centred interval form, natural interval form
-RELAXATIONS = ("affine", "centred", "natural")
+RELAXATIONS = ("affine", "affine+centred", "centred", "natural")
 #: the verifier's default budget: about 10x the 102,466 boxes of the default paper_eq12 certificate
 DEFAULT_MAX_BOXES = 1_000_000
 
@@ -87,7 +87,11 @@ def bound_value(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxation
     (``"affine"``), or the natural enclosure intersected with the centred form
     ``V(c) + [grad V](X) . (X - c)`` (V is Lipschitz)."""
     if relaxation == "affine":
-        return problem.vnet.symbolic(Affine.variables(lo, hi), AFFINE).interval()
+        return problem.vnet.symbolic(_state(problem, lo, hi), AFFINE).interval()
+    lo, hi = _x_box(problem, lo, hi)
+    if relaxation == "affine+centred":
+        a, c = bound_value(problem, lo, hi, "affine"), bound_value(problem, lo, hi, "centred")
+        return Interval(torch.maximum(a.lo, c.lo), torch.minimum(a.hi, c.hi))
     X = Jet.variables(Interval(lo, hi), order=1)
     J = problem.vnet.symbolic(X, _JET)
     c = 0.5 * (lo + hi)
@@ -98,9 +102,24 @@ def bound_value(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxation
     return Interval(lo_b, hi_b)
 
 
+def _state(problem: Problem, lo, hi) -> Affine:
+    """The state on the boxes as first-order models (through the region's coordinates)."""
+    t = problem.region.transform
+    return Affine.variables(lo, hi) if t is None else t.x_affine(lo, hi)
+
+
+def _x_box(problem: Problem, lo, hi):
+    """Boxes of the state enclosing the branch and bound's boxes (themselves, without coordinates)."""
+    t = problem.region.transform
+    if t is None:
+        return lo, hi
+    box = t.x_hull(lo, hi)
+    return box.lo, box.hi
+
+
 def _affine_violation(problem: Problem, lo, hi):
     """The linear relaxation of ``V' + margin + margin_rate ||x||^2`` and of ``V`` on the boxes."""
-    X = Affine.variables(lo, hi)
+    X = _state(problem, lo, hi)
     V = problem.vnet.symbolic(Jet.variables(X, order=1), AFFINE_JET)
     F = _closed_loop(problem, X)
     vdot = _sum([V.g[..., i] * F[..., i] for i in range(lo.shape[-1])])
@@ -129,6 +148,15 @@ def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxa
     """
     if relaxation not in RELAXATIONS:
         raise ParameterError(f"relaxation must be one of {', '.join(RELAXATIONS)}, got {relaxation!r}")
+    if relaxation == "affine+centred":
+        # the tighter of the two: the linear relaxation bounds each product of grad V and F on
+        # its own, the centred form integrates the Hessian of V' (small where V' is a quadratic
+        # form whose terms cancel, as for an LQR closed loop with an ill-conditioned P)
+        up_a, v_a, s_a = bound_violation(problem, lo, hi, "affine", sensitivity=True)
+        up_c, v_c = bound_violation(problem, lo, hi, "centred")
+        upper = torch.minimum(up_a, up_c)
+        value = Interval(torch.maximum(v_a.lo, v_c.lo), torch.minimum(v_a.hi, v_c.hi))
+        return (upper, value, s_a) if sensitivity else (upper, value)
     if relaxation == "affine":
         vdot, V = _affine_violation(problem, lo, hi)
         upper = nan_to(vdot.hi, math.inf)
@@ -146,6 +174,7 @@ def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxa
             value = Interval(lo_v, hi_v)
             sens = torch.where(wide[:, None], math.nan, sens)
         return (upper, value, sens) if sensitivity else (upper, value)
+    lo, hi = _x_box(problem, lo, hi)
     box = Interval(lo, hi)
     n = lo.shape[-1]
     cond = problem.condition
@@ -209,8 +238,15 @@ class _Budget:
     max_points: int
 
 
+def _frame(region):
+    """The box the search splits: the domain, or a box of ``z`` covering it (``x = T z``)."""
+    if region.transform is not None:
+        return region.transform.z_box()
+    return region.domain.tensors(torch.float64)
+
+
 def _initial_boxes(region, k: int):
-    dlo, dhi = region.domain.tensors(torch.float64)
+    dlo, dhi = _frame(region)
     n = len(dlo)
     edges = [torch.linspace(float(a), float(b), k + 1, dtype=torch.float64) for a, b in zip(dlo, dhi)]
     idx = torch.cartesian_prod(*[torch.arange(k)] * n).reshape(-1, n)
@@ -223,8 +259,11 @@ def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
     """Depth-first branch and bound from the boxes ``[lo, hi]`` within the budget ``b``."""
     t0 = time.perf_counter()
     deadline = None if b.deadline_s is None else t0 + b.deadline_s
-    dlo, dhi = region.domain.tensors(torch.float64)
+    dlo, dhi = _frame(region)
     n = len(dlo)
+    t = region.transform
+    if t is not None:
+        d_lo, d_hi = region.domain.tensors(torch.float64)
     stack = [(lo, hi)] if len(lo) else []
     processed = proved = 0
     min_w = b.min_width * (dhi - dlo)
@@ -244,8 +283,15 @@ def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
                 stack.append((lo[b.batch:], hi[b.batch:]))
                 lo, hi = lo[:b.batch], hi[:b.batch]
             processed += len(lo)
-            far = torch.maximum(lo.abs(), hi.abs()).norm(dim=-1)
-            outside = ~(far < r)  # boxes wholly inside the open ball need no proof
+            if t is None:
+                far = torch.maximum(lo.abs(), hi.abs()).norm(dim=-1)
+                outside = ~(far < r)  # boxes wholly inside the open ball need no proof
+            else:
+                xb = t.x_hull(lo, hi)
+                far = torch.maximum(xb.lo.abs(), xb.hi.abs()).norm(dim=-1)
+                # ... nor boxes of z whose state lies wholly outside the domain
+                missed = ((xb.hi < d_lo) | (xb.lo > d_hi)).any(-1)
+                outside = ~(far < r) & ~missed
             proved += int((~outside).sum())
             lo, hi = lo[outside], hi[outside]
             if not len(lo):
@@ -273,7 +319,9 @@ def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
             lo, hi, width = lo[splittable], hi[splittable], width[splittable]
             if not len(lo):
                 continue
-            key = width / (dhi - dlo)
+            # widest relative to the domain; in whitened coordinates, where the sublevel sets are
+            # nearly balls but the frame covering the domain is not, widest in absolute terms
+            key = width / (dhi - dlo) if t is None else width
             if score is not None:
                 # split where the bound's excess comes from; the widest side where no score is known
                 score = score[splittable]
@@ -438,7 +486,8 @@ class IntervalVerifier(Falsifier):
             upper, value = out[:2]
             ok = upper < 0
             if check_pos:
-                near = torch.clamp(torch.maximum(lo, -hi), min=0).norm(dim=-1)  # distance to the origin
+                xlo, xhi = _x_box(problem, lo, hi)
+                near = torch.clamp(torch.maximum(xlo, -xhi), min=0).norm(dim=-1)  # distance to the origin
                 ok = ok & (value.lo > 0) & (near > 0)
             if region.level is not None:
                 ok = ok | (value.lo > region.level)
@@ -447,7 +496,8 @@ class IntervalVerifier(Falsifier):
             return (ok, out[2]) if by_sensitivity else ok
 
         confirm = IntervalVerifier._confirm
-        out = branch_and_bound(region, decide, lambda pts: confirm(problem, pts), self)
+        to_x = (lambda z: z) if region.transform is None else region.transform.points
+        out = branch_and_bound(region, decide, lambda pts: confirm(problem, to_x(pts)), self)
         n = region.domain.dim
         if out.points is not None:
             return Result(Status.COUNTEREXAMPLES, out.points, out.values, out.stats,
@@ -458,6 +508,9 @@ class IntervalVerifier(Falsifier):
         res = Result(Status.UNKNOWN, torch.zeros(0, n, dtype=torch.float64), torch.zeros(0, dtype=torch.float64),
                      out.stats, f"stopped by {out.stop_reason} with {len(out.unproved)} unproved boxes")
         res.unproved = out.unproved
+        if region.transform is not None and len(out.unproved):  # as boxes of the state
+            xb = region.transform.x_hull(out.unproved[:, 0], out.unproved[:, 1])
+            res.unproved = torch.stack([xb.lo, xb.hi], 1)
         res.stats["stop_reason"] = out.stop_reason
         return res
 

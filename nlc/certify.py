@@ -32,6 +32,7 @@ import torch
 
 from falsifiers import Condition, Problem, Region, Status
 from falsifiers.interval import INTERVAL, Interval, Jet, JetOps
+from falsifiers.coords import Coordinates
 from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bound_value, branch_and_bound
 from .lqr import LMIError, lyapunov_lmi
 from .premises import check_premises
@@ -214,9 +215,21 @@ def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float
     return float(torch.cat(settled).min()), used
 
 
+def _whitening(v64, loc: LocalCertificate, domain) -> Coordinates:
+    """``z = L^T x`` for ``H = L L^T`` the Hessian of V at 0 (where it is positive definite; the
+    local certificate's ``P`` otherwise): V's small sublevel sets are then nearly balls. Any
+    non-singular choice is sound; this one only decides how many boxes the search takes."""
+    n = domain.dim
+    H = torch.autograd.functional.hessian(lambda x: v64(x[None])[0], torch.zeros(n, dtype=torch.float64)).numpy()
+    H = 0.5 * (H + H.T)
+    if np.isfinite(H).all() and np.linalg.eigvalsh(H).min() > 1e-9 * max(1.0, float(np.abs(H).max())):
+        return Coordinates.whitening(H, domain)
+    return Coordinates.whitening(loc.P, domain)
+
+
 def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int = DEFAULT_MAX_BOXES,
             level_steps: int = 6, annulus_verifier=None, relaxation: str = "affine",
-            branching: str = "widest", executor=None) -> Certificate:
+            branching: str = "widest", executor=None, coordinates: str = "state") -> Certificate:
     """Certify asymptotic stability of the origin with region of attraction ``{V <= c2}``.
 
     The certified level ``c2`` is searched downwards from a sound lower bound of ``V`` on the
@@ -226,7 +239,10 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
 
     ``relaxation`` and ``branching``: how every branch-and-bound phase bounds and splits its
     boxes (``falsifiers.verify.IntervalVerifier``); ``executor``: run those phases on several
-    processes (``nlc.cluster.DaskExecutor``; the verdict is the serial one).
+    processes (``nlc.cluster.DaskExecutor``; the verdict is the serial one). ``coordinates``:
+    ``"state"`` splits boxes of the state; ``"whitened"`` boxes of ``z = L^T x`` with the local
+    certificate's ``P = L L^T`` (``falsifiers.coords``), where sublevel sets of a V close to
+    ``x^T P x`` are nearly balls however ill-conditioned ``P`` is.
 
     Budgets: ``max_boxes`` boxes in all (every phase draws on the same count), so the verdict
     is a function of the networks alone; ``time_limit`` seconds, off by default, is an explicit
@@ -260,6 +276,9 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
         return IntervalVerifier(max_boxes=boxes, time_limit=t, relaxation=relaxation,
                                 branching=branching, executor=executor), None
 
+    if coordinates not in ("state", "whitened"):
+        raise ValueError(f"certify coordinates must be 'state' or 'whitened', got {coordinates!r}")
+    transform = _whitening(v64, loc, system.domain) if coordinates == "whitened" else None
     base = Problem(system, v64, c64, Region(system.domain, 0.0), Condition())
     n = system.n_states
     # c1: half the smallest V sampled on E's inscribed sphere, so {V <= c1} can fit inside E;
@@ -280,8 +299,9 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
         return Certificate(False, "unknown", "no ball around the origin found inside {V <= c1}", loc,
                            wall_time_s=time.perf_counter() - t0)
     # {V <= c1} inside E: V > c1 on the domain outside E's inscribed ball
-    out_e = branch_and_bound(Region(system.domain, loc.inner_radius),
-                             lambda lo, hi: bound_value(base, lo, hi, relaxation).lo > c1, None, settings)
+    outer = Region(system.domain, loc.inner_radius, transform=transform)
+    framed = Problem(system, v64, c64, outer, Condition())
+    out_e = branch_and_bound(outer, lambda lo, hi: bound_value(framed, lo, hi, relaxation).lo > c1, None, settings)
     boxes = out_e.stats["boxes"]
     if not out_e.complete:
         return Certificate(False, "unknown", f"could not prove V > {c1:.3g} outside the local ellipsoid "
@@ -308,7 +328,8 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
             break
         verifier = annulus_verifier or verifier
         # {V < c1} lies in E (proved above), so the annulus is {c1 <= V <= level} minus the ball
-        prob = Problem(system, v64, c64, Region(system.domain, r_in, level=level, inner_level=c1), Condition())
+        prob = Problem(system, v64, c64, Region(system.domain, r_in, level=level, inner_level=c1, transform=transform),
+                       Condition())
         res = verifier(prob)
         boxes += res.stats.get("boxes", 0)
         last = res

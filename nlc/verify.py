@@ -50,6 +50,8 @@ def main(argv=None) -> int:
                    help="how a box is bounded (default affine: the linear relaxation)")
     p.add_argument("--branching", choices=("widest", "sensitivity"), default="widest",
                    help="which side of a box is split (default widest)")
+    p.add_argument("--coordinates", choices=("state", "whitened"), default="state",
+                   help="split boxes of the state (default) or of z = L^T x, with L L^T the Hessian of V at 0")
     p.add_argument("--jobs", type=_positive(int), default=1,
                    help="worker processes for the branch and bound (a local Dask cluster; needs dask)")
     p.add_argument("--scheduler", help="address of a Dask scheduler to run the branch and bound on")
@@ -95,7 +97,8 @@ def main(argv=None) -> int:
         return 2
     try:
         cert = certify(system, vnet, ctrl, time_limit=args.time_limit, max_boxes=args.max_boxes,
-                       relaxation=args.relaxation, branching=args.branching, executor=executor)
+                       relaxation=args.relaxation, branching=args.branching, executor=executor,
+                       coordinates=args.coordinates)
     except (OSError, RuntimeError) as e:
         print(f"error: the verification failed: {e}", file=sys.stderr)
         return 3

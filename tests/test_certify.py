@@ -144,3 +144,13 @@ def test_relaxations_certify_the_same_pair(relaxation):
     sys_, v, u, _ = _lqr_pair()
     cert = certify(sys_, v, u, relaxation=relaxation)
     assert cert.certified, cert.reason
+
+
+def test_whitened_coordinates_certify_the_same_level():
+    sys_, v, u, _ = _lqr_pair()
+    plain = certify(sys_, v, u)
+    white = certify(sys_, v, u, coordinates="whitened")
+    assert plain.certified and white.certified
+    assert white.level == pytest.approx(plain.level)
+    with pytest.raises(ValueError, match="coordinates"):
+        certify(sys_, v, u, coordinates="polar")

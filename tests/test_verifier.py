@@ -241,3 +241,55 @@ def test_parallel_search_on_a_local_cluster_gives_the_serial_verdict_and_boxes()
     assert small.status == Status.UNKNOWN and small.stats["stop_reason"] == "max_boxes"
     with pytest.raises(ValueError, match="executor"):
         falsifiers.make("interval", executor=object())
+
+
+# -- whitened coordinates (falsifiers.coords) ---------------------------------------------------
+def test_coordinates_cover_the_domain_and_enclose_the_state():
+    from falsifiers.coords import Coordinates
+    dom = systems.Box((-1.0, -0.5, -2.0), (1.0, 0.5, 2.0))
+    g = GEN(11)
+    A = torch.randn(3, 3, generator=g, dtype=torch.float64)
+    P = (A @ A.T + 1e-3 * torch.eye(3, dtype=torch.float64)).numpy()  # ill-conditioned
+    co = Coordinates.whitening(P, dom)
+    zlo, zhi = co.z_box()
+    x = dom.sample(20_000, g)
+    z = x @ torch.as_tensor(co.M).T
+    assert ((z >= zlo) & (z <= zhi)).all()
+    # vertices of the domain, where the covering box is tight
+    import itertools
+    corners = torch.tensor(list(itertools.product(*zip(dom.lower, dom.upper))), dtype=torch.float64)
+    zc = corners @ torch.as_tensor(co.M).T
+    assert ((zc >= zlo) & (zc <= zhi)).all()
+    lo = zlo + (zhi - zlo) * torch.rand(50, 3, generator=g, dtype=torch.float64)
+    hi = lo + 0.05 * torch.rand(50, 3, generator=g, dtype=torch.float64)
+    pts = lo[:, None] + (hi - lo)[:, None] * torch.rand(50, 400, 3, generator=g, dtype=torch.float64)
+    xs = co.points(pts.reshape(-1, 3)).reshape(50, 400, 3)
+    hull, aff = co.x_hull(lo, hi), co.x_affine(lo, hi)
+    assert ((xs >= hull.lo[:, None]) & (xs <= hull.hi[:, None])).all()
+    assert ((xs >= aff.lo[:, None]) & (xs <= aff.hi[:, None])).all()
+    with pytest.raises(ValueError, match="non-singular"):
+        Coordinates([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 0.0, 1.0]], dom)
+    with pytest.raises(ValueError, match="matrix"):
+        Coordinates([[1.0, 0.0], [0.0, 1.0]], dom)
+
+
+def test_whitened_search_verifies_and_refutes_like_the_state_search():
+    from falsifiers.coords import Coordinates
+    prob = _linear_quadratic(box=0.3)
+    co = Coordinates.whitening(prob.vnet.matrix().detach().double().numpy(), prob.region.domain)
+    wprob = Problem(prob.system, prob.vnet, prob.controller,
+                    Region(prob.region.domain, prob.region.exclude_radius, transform=co), prob.condition)
+    assert falsifiers.make("interval")(wprob).status == Status.VERIFIED
+    from tests.test_falsifiers import _problem
+    bad = _problem(threshold=1e-7)
+    wbad = Problem(bad.system, bad.vnet, bad.controller,
+                   Region(bad.region.domain, bad.region.exclude_radius,
+                          transform=Coordinates([[1.0, 0.3], [-0.2, 0.5]], bad.region.domain)), bad.condition)
+    res = falsifiers.make("interval")(wbad)
+    assert res.status == Status.COUNTEREXAMPLES
+    assert (res.points - torch.tensor([0.5, 0.3], dtype=torch.float64)).norm(dim=-1).max() < 2e-3  # in x
+    assert (bad.violation(res.points).detach() >= 0).all()
+    small = falsifiers.make("interval", max_boxes=10, initial_splits=2)(wprob)
+    assert small.status == Status.UNKNOWN
+    inside = small.unproved  # boxes of the state that enclose the undecided z-boxes
+    assert inside.shape[1:] == (2, 2) and (inside[:, 0] <= inside[:, 1]).all()
