@@ -56,7 +56,13 @@ def _table(out: Path, command: str) -> str:
         s = json.loads(f.read_text())
         vnet = cell.split("__")[2]
         rows.setdefault((variant, vnet), []).append(s)
-    lines = [f"Command: `{command}`", "",
+    log = out / "commands.txt"
+    previous = log.read_text().splitlines() if log.is_file() else []
+    if command not in previous:
+        log.write_text("\n".join(previous + [command]) + "\n")
+        previous.append(command)
+    lines = ["Commands (one after the other; each runs the cells not yet finished):", "",
+             *[f"    {c}" for c in previous], "",
              "| variant | V | seeds | certified | no spurious equilibrium | all starts converge | median certified level | statuses |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for (variant, vnet), ss in sorted(rows.items(), key=lambda kv: (list(VARIANTS).index(kv[0][0]), kv[0][1])):
@@ -64,7 +70,10 @@ def _table(out: Path, command: str) -> str:
         levels = [s["certificate"]["level"] for s in cert]
         no_spur = sum(1 for s in ss if s.get("spurious_equilibria") == [])
         conv = sum(1 for s in ss if s.get("converged_fraction") == 1.0)
-        statuses = ", ".join(sorted({s.get("status", "?") for s in ss}))
+        counts = {}
+        for s in ss:
+            counts[s.get("status", "?")] = counts.get(s.get("status", "?"), 0) + 1
+        statuses = ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
         med = f"{statistics.median(levels):.4g}" if levels else "-"
         lines.append(f"| {variant} | `{vnet}` | {len(ss)} | {len(cert)} | {no_spur} | {conv} | {med} | {statuses} |")
     return "\n".join(lines) + "\n"
