@@ -55,6 +55,8 @@ def main(argv=None) -> int:
     p.add_argument("--jobs", type=_positive(int), default=1,
                    help="worker processes for the branch and bound (a local Dask cluster; needs dask)")
     p.add_argument("--scheduler", help="address of a Dask scheduler to run the branch and bound on")
+    p.add_argument("--scheduler-timeout", type=_positive(float), default=5.0,
+                   help="seconds to wait for the scheduler (default 5)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (default 1, as nlc.run: two threads beside a busy process were 4.6x slower)")
     try:
@@ -88,7 +90,7 @@ def main(argv=None) -> int:
     try:
         if args.scheduler:
             from .cluster import DaskExecutor
-            executor = DaskExecutor.connect(args.scheduler)
+            executor = DaskExecutor.connect(args.scheduler, timeout=args.scheduler_timeout)
         elif args.jobs > 1:
             from .cluster import DaskExecutor
             executor = DaskExecutor.local(args.jobs)

@@ -36,24 +36,24 @@ def test_detectors_count_the_analytic_fields_minima(name, minima):
 
 
 def test_synthesis_quick_grid_writes_tables_and_skips_finished_cells(tmp_path, capsys):
-    argv = ["--quick", "--out", str(tmp_path), "--systems", "scalar_fig1", "--vnets", "polarnet", "quadratic_form",
+    # one V back end through all three trainers: every row, partition and re-run rule is there
+    argv = ["--quick", "--out", str(tmp_path), "--systems", "scalar_fig1", "--vnets", "polarnet",
             "--trainers", "cegis", "wei2023", "wei2025", "--verify-time", "5"]
     assert synthesis.main(argv) == 0
     table = (tmp_path / "table_scalar_fig1.md").read_text()
-    for vnet in ("polarnet", "quadratic_form"):
-        for trainer in ("cegis", "wei2023", "wei2025"):
-            assert f"| {vnet} | {trainer} |" in table
+    for trainer in ("cegis", "wei2023", "wei2025"):
+        assert f"| polarnet | {trainer} |" in table
     for line in table.splitlines():  # falsifier clean, stalled, counterexamples, diverged/error partition the runs
-        if line.startswith(("| polarnet", "| quadratic_form")):
+        if line.startswith("| polarnet"):
             cols = [c.strip() for c in line.strip("|").split("|")]
             parts = [tuple(map(int, c.split("/"))) for c in cols[3:7]]
             assert sum(k for k, _ in parts) == parts[0][1] == 1, line
     rows = (tmp_path / "results.csv").read_text().strip().splitlines()
-    assert len(rows) == 1 + 6
+    assert len(rows) == 1 + 3
     assert list((tmp_path / "figures").glob("*.png"))
     capsys.readouterr()
     assert synthesis.main(argv) == 0
-    assert "0 cells to run (6 already finished)" in capsys.readouterr().out
+    assert "0 cells to run (3 already finished)" in capsys.readouterr().out
 
     # --reanalyse recomputes the detectors' entries from the saved networks: a corrupted
     # summary gets back what the run itself found, and the change is reported
@@ -85,7 +85,7 @@ def test_synthesis_on_a_dask_local_cluster(tmp_path):
 
 def test_stress_scenario_starts_from_a_multi_minimum_fit(tmp_path):
     argv = ["--quick", "--stress", "--out", str(tmp_path), "--systems", "paper_eq12", "--vnets", "polarnet",
-            "quadratic_form", "--trainers", "cegis", "--verify-time", "5"]
+            "--trainers", "cegis", "--verify-time", "5"]
     assert synthesis.main(argv) == 0
     cfg = json.loads(next(tmp_path.glob("cells/*polarnet*/config.json")).read_text())
     assert cfg["loop"]["pretrain_target"] == "field:c_nine_minima"

@@ -133,7 +133,7 @@ def test_nlc_verify_jobs_and_scheduler(tmp_path, capsys):
     assert verify_main([str(tmp_path), "--json", "--jobs", "2"]) == 0
     par = json.loads(capsys.readouterr().out)
     assert (par["status"], par["boxes"], par["level"]) == (serial["status"], serial["boxes"], serial["level"])
-    assert verify_main([str(tmp_path), "--scheduler", "tcp://127.0.0.1:9"]) == 2
+    assert verify_main([str(tmp_path), "--scheduler", "tcp://127.0.0.1:9", "--scheduler-timeout", "0.5"]) == 2
     assert "could not reach the Dask scheduler" in capsys.readouterr().err
     assert verify_main([str(tmp_path), "--jobs", "2", "--scheduler", "tcp://127.0.0.1:9"]) == 2
     assert verify_main([str(tmp_path), "--relaxation", "crown"]) == 2

@@ -89,16 +89,22 @@ def test_loop_ends_clean_when_falsifier_finds_nothing(tmp_path):
         assert res.history[-1]["n_counterexamples"] == 0 and res.history[-1]["final_check"]
 
 
-def test_same_seed_same_numbers_different_seed_differs(tmp_path):
-    a = synthesise(tiny(tmp_path / "a"), progress=False).summary
+@pytest.fixture(scope="module")
+def tiny_seed0(tmp_path_factory):
+    """One uninterrupted tiny run at seed 0, shared by the reproducibility and resume tests."""
+    return synthesise(tiny(tmp_path_factory.mktemp("seed0")), progress=False)
+
+
+def test_same_seed_same_numbers_different_seed_differs(tmp_path, tiny_seed0):
+    a = tiny_seed0.summary
     b = synthesise(tiny(tmp_path / "b"), progress=False).summary
     c = synthesise(tiny(tmp_path / "c", seed=1), progress=False).summary
     assert _numbers(a) == _numbers(b)
     assert _numbers(a) != _numbers(c)
 
 
-def test_resume_after_stop_matches_uninterrupted(tmp_path):
-    full = synthesise(tiny(tmp_path / "full"), progress=False)
+def test_resume_after_stop_matches_uninterrupted(tmp_path, tiny_seed0):
+    full = tiny_seed0
     part = synthesise(tiny(tmp_path / "part"), progress=False, stop_after=2)
     assert part.summary["status"] == "incomplete"
     resumed = synthesise(resume=part.run_dir, progress=False)
