@@ -35,39 +35,27 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 
-from .interval import INTERVAL, Interval, Jet, JetOps, nan_to
+# the float64 rounding helpers are the interval module's: one definition of "outward"
+from .interval import _EPS, _TINY, INTERVAL, Interval, Jet, JetOps, _down, _t, _up, nan_to
 
 __all__ = ["Affine", "AffineOps", "AFFINE", "AFFINE_JET"]
 
-_EPS = float(np.finfo(np.float64).eps)
-_TINY = float(np.finfo(np.float64).tiny)
 _INF = math.inf
 
 
-def _up(x):
-    return torch.nextafter(x, torch.full_like(x, _INF))
-
-
-def _down(x):
-    return torch.nextafter(x, torch.full_like(x, -_INF))
-
-
-def _t(x):
-    if isinstance(x, torch.Tensor):
-        return x.to(torch.float64)
-    return torch.as_tensor(np.asarray(x, dtype=np.float64))
+def _hb(a, h):
+    """The half-widths ``(B, n)`` shaped to broadcast against the slopes ``a`` (``S + (n,)``)."""
+    return h.reshape(h.shape[0], *([1] * (a.dim() - 2)), h.shape[-1])
 
 
 def _lin(a, h):
     """``|a| . h`` over the slope axis (rounded up), 0 for no slopes."""
     if a is None:
         return 0.0
-    hb = h.reshape(h.shape[0], *([1] * (a.dim() - 2)), h.shape[-1])
     n = h.shape[-1]
-    return (a.abs() * hb).sum(-1) * (1 + (n + 2) * _EPS) + _TINY
+    return (a.abs() * _hb(a, h)).sum(-1) * (1 + (n + 2) * _EPS) + _TINY
 
 
 def _slopes(a, shape, n):
@@ -154,8 +142,7 @@ class Affine:
         """``|a_j| h_j``: how much of the enclosure's width each state axis carries."""
         if self.a is None:
             return torch.zeros(*self.c.shape, self.n, dtype=torch.float64)
-        hb = self.h.reshape(self.h.shape[0], *([1] * (self.a.dim() - 2)), self.h.shape[-1])
-        return self.a.abs() * hb
+        return self.a.abs() * _hb(self.a, self.h)
 
     def __repr__(self):
         return f"Affine(c={self.c}, e={self.e})"

@@ -74,12 +74,12 @@ def _offsets(lo, hi, c, j) -> Interval:
     return Interval(lo[..., j], hi[..., j]) - Interval.point(c[..., j])
 
 
-def _margin(cond, box: Interval) -> Interval:
-    """``margin + margin_rate ||x||^2`` on the boxes, an enclosure."""
-    extra = Interval.point(torch.full_like(box.lo[..., 0], float(cond.margin)))
+def _margin(cond, x, ops=INTERVAL):
+    """``margin + margin_rate ||x||^2`` on the boxes ``x`` (an Interval or Affine vector) in the
+    namespace ``ops``, an enclosure."""
     if cond.margin_rate:
-        extra = extra + INTERVAL.sum(INTERVAL.square(box)) * float(cond.margin_rate)
-    return extra
+        return ops.sum(ops.square(x)) * float(cond.margin_rate) + float(cond.margin)
+    return float(cond.margin)
 
 
 def bound_value(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxation: str = "affine") -> Interval:
@@ -123,11 +123,7 @@ def _affine_violation(problem: Problem, lo, hi):
     V = problem.vnet.symbolic(Jet.variables(X, order=1), AFFINE_JET)
     F = _closed_loop(problem, X)
     vdot = _sum([V.g[..., i] * F[..., i] for i in range(lo.shape[-1])])
-    cond = problem.condition
-    extra = float(cond.margin)
-    if cond.margin_rate:
-        vdot = vdot + AFFINE.sum(AFFINE.square(X)) * float(cond.margin_rate)
-    return vdot + extra, V.v
+    return vdot + _margin(problem.condition, X, AFFINE), V.v
 
 
 def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxation: str = "affine",

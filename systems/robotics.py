@@ -32,8 +32,24 @@ def _box(name: str, half_widths, n: int) -> Box:
     return Box.symmetric([_positive(f"{name} domain half-width", h) for h in hw])
 
 
+class _Robot(System):
+    """What the robotics models share: physical parameters validated as positive numbers, the
+    input limit and the box, and torch dynamics that are the symbolic form on tensors."""
+
+    def _configure(self, name: str, u_limit, domain, **physical):
+        for key, value in physical.items():
+            setattr(self, key, _positive(f"{name} {key}", value))
+        self.input_bounds = _limit(name, u_limit, self.n_inputs)
+        self.domain = _box(name, domain, self.n_states)
+        self._params = {**{k: getattr(self, k) for k in physical}, "u_limit": u_limit,
+                        "domain": [float(h) for h in domain]}
+
+    def f(self, x, u):
+        return self.f_symbolic_torch(x, u)
+
+
 @register("cartpole")
-class CartPole(System):
+class CartPole(_Robot):
     r"""Cart-pole, pole upright at the origin (Tedrake, Underactuated Robotics, Sec. 3.2).
 
     State ``(p, theta, p_dot, theta_dot)``: cart position, pole angle from upright, and their
@@ -64,12 +80,7 @@ class CartPole(System):
 
     def __init__(self, mc: float = 1.0, mp: float = 0.1, l: float = 1.0, g: float = 9.81, u_limit=None,
                  domain=(1.0, 1.0, 1.0, 1.0)):
-        self.mc, self.mp = _positive("cartpole mc", mc), _positive("cartpole mp", mp)
-        self.l, self.g = _positive("cartpole l", l), _positive("cartpole g", g)
-        self.input_bounds = _limit("cartpole", u_limit, 1)
-        self.domain = _box("cartpole", domain, 4)
-        self._params = {"mc": self.mc, "mp": self.mp, "l": self.l, "g": self.g, "u_limit": u_limit,
-                        "domain": [float(h) for h in domain]}
+        self._configure("cartpole", u_limit, domain, mc=mc, mp=mp, l=l, g=g)
 
     def f_symbolic(self, x, u, ops):
         _, th, pd, thd = x
@@ -81,13 +92,9 @@ class CartPole(System):
         thdd = (-f * c - self.mp * self.l * thd * thd * c * s + (self.mc + self.mp) * self.g * s) * inv * (1.0 / self.l)
         return [pd, thd, pdd, thdd]
 
-    def f(self, x, u):
-        from .expr import TORCH
-        return self.f_vector(x, u, TORCH)
-
 
 @register("quadrotor2d")
-class Quadrotor2D(System):
+class Quadrotor2D(_Robot):
     r"""Planar quadrotor hovering at the origin, two rotor thrusts about the hover thrust.
 
     State ``(x, y, theta, x_dot, y_dot, theta_dot)``; input ``v = (v1, v2)``, each rotor's
@@ -117,12 +124,7 @@ class Quadrotor2D(System):
 
     def __init__(self, mass: float = 0.486, inertia: float = 0.00383, length: float = 0.25, g: float = 9.81,
                  u_limit=None, domain=(0.75, 0.75, 1.5707963267948966, 4.0, 4.0, 3.0)):
-        self.mass, self.inertia = _positive("quadrotor2d mass", mass), _positive("quadrotor2d inertia", inertia)
-        self.length, self.g = _positive("quadrotor2d length", length), _positive("quadrotor2d g", g)
-        self.input_bounds = _limit("quadrotor2d", u_limit, 2)
-        self.domain = _box("quadrotor2d", domain, 6)
-        self._params = {"mass": self.mass, "inertia": self.inertia, "length": self.length, "g": self.g,
-                        "u_limit": u_limit, "domain": [float(h) for h in domain]}
+        self._configure("quadrotor2d", u_limit, domain, mass=mass, inertia=inertia, length=length, g=g)
 
     def f_symbolic(self, x, u, ops):
         _, _, th, xd, yd, thd = x
@@ -134,13 +136,9 @@ class Quadrotor2D(System):
                 (c - 1.0) * self.g + c * thrust * (1.0 / self.mass),
                 (v1 - v2) * (self.length / self.inertia)]
 
-    def f(self, x, u):
-        from .expr import TORCH
-        return self.f_vector(x, u, TORCH)
-
 
 @register("pvtol")
-class PVTOL(System):
+class PVTOL(_Robot):
     r"""Planar vertical take-off and landing aircraft, hovering at the origin, with body-frame
     velocities (the model of Yang et al. 2024's released ``PvtolDynamics``, in continuous time).
 
@@ -178,12 +176,7 @@ class PVTOL(System):
 
     def __init__(self, mass: float = 4.0, inertia: float = 0.0475, dist: float = 0.25, g: float = 9.8,
                  u_limit=None, domain=(0.75, 0.75, 1.5707963267948966, 4.0, 4.0, 3.0)):
-        self.mass, self.inertia = _positive("pvtol mass", mass), _positive("pvtol inertia", inertia)
-        self.dist, self.g = _positive("pvtol dist", dist), _positive("pvtol g", g)
-        self.input_bounds = _limit("pvtol", u_limit, 2)
-        self.domain = _box("pvtol", domain, 6)
-        self._params = {"mass": self.mass, "inertia": self.inertia, "dist": self.dist, "g": self.g,
-                        "u_limit": u_limit, "domain": [float(h) for h in domain]}
+        self._configure("pvtol", u_limit, domain, mass=mass, inertia=inertia, dist=dist, g=g)
 
     def f_symbolic(self, x, u, ops):
         _, _, th, vx, vy, om = x
@@ -195,7 +188,3 @@ class PVTOL(System):
                 vy * om - s * self.g,
                 (1.0 - c) * self.g - vx * om + (v1 + v2) * (1.0 / self.mass),
                 (v1 - v2) * (self.dist / self.inertia)]
-
-    def f(self, x, u):
-        from .expr import TORCH
-        return self.f_vector(x, u, TORCH)

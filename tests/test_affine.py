@@ -9,12 +9,12 @@ import math
 import pytest
 import torch
 
-import nlc.controllers as controllers
 import nlc.vnets as vnets
 import systems
 from falsifiers.affine import AFFINE, AFFINE_JET, Affine
 from falsifiers.interval import Jet
 from systems.expr import TORCH
+from tests.networks import perturbed_networks
 
 
 def _gen(seed=0):
@@ -127,12 +127,7 @@ def test_networks_and_closed_loop_models_enclose_dense_samples(vname, cname):
     """V, grad V (first-order jets over models), u and F = f(x, u(x)) for every V back end, at
     10^4 points per box, on the saturating paper_appendix with perturbed weights."""
     torch.manual_seed(3)
-    sys_ = systems.make("paper_appendix")
-    v = vnets.make(vname, 2).double()
-    u = controllers.make(cname, sys_).double()
-    with torch.no_grad():
-        for p in list(v.parameters()) + list(u.parameters()):
-            p.add_(0.3 * torch.randn(p.shape, generator=_gen(2), dtype=p.dtype))
+    sys_, v, u = perturbed_networks(vname, cname, scale=0.3, seed=2)
     lo, hi = _boxes(2, B=4, width=0.2, seed=5)
     X = Affine.variables(lo, hi)
     pts = _points(lo, hi).reshape(-1, 2).requires_grad_(True)

@@ -26,6 +26,7 @@ from nlc.controllers import Controller
 from nlc.premises import check_premises
 from nlc.vnets import PolarNet, VNet
 from systems.expr import TORCH, check_where_continuity
+from tests.networks import perturbed_networks
 
 GEN = lambda s=0: torch.Generator().manual_seed(s)
 UNIT = systems.Box((-1.0, -1.0), (1.0, 1.0))
@@ -350,14 +351,7 @@ def test_bounds_enclose_dense_samples(vname, cname):
     """bound_value and bound_violation enclose V and V' on random boxes, for random networks of
     every V back end and controller on the saturating paper_appendix (inputs in (-5, 5))."""
     torch.manual_seed(7)
-    sys_ = systems.make("paper_appendix")
-    v = vnets.make(vname, 2).double()
-    u = controllers.make(cname, sys_).double()
-    with torch.no_grad():
-        for p in list(v.parameters()) + list(u.parameters()):
-            p.add_(0.5 * torch.randn(p.shape, generator=GEN(2), dtype=p.dtype))
-        if hasattr(u, "K"):
-            u.K.mul_(20.0)  # saturate
+    sys_, v, u = perturbed_networks(vname, cname, scale=0.5, seed=2, gain=20.0)  # gain: saturate
     prob = Problem(sys_, v, u, Region(UNIT, 0.0), Condition())
     gen = GEN(8)
     c = torch.rand(24, 2, generator=gen, dtype=torch.float64) * 1.6 - 0.8
