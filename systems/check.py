@@ -24,6 +24,31 @@ def _random_inputs(system: System, n: int, gen: torch.Generator, dtype) -> torch
     return torch.randn(n, system.n_inputs, generator=gen, dtype=dtype)
 
 
+def _equilibrium_input_hint(system: System) -> str:
+    """What to pass when f(0, 0) != 0: the input u* with f(0, u*) = 0 if a least-squares solve
+    finds one, so that the user can write f in the deviation u - u*."""
+    if system.n_inputs == 0:
+        return "; move the equilibrium to the origin (write f in x - x*)"
+    from scipy.optimize import least_squares
+
+    x0 = torch.zeros(system.n_states, dtype=torch.float64)
+
+    def residual(u):
+        with torch.no_grad():
+            return system.f(x0, torch.as_tensor(u, dtype=torch.float64)).numpy()
+
+    try:
+        sol = least_squares(residual, np.zeros(system.n_inputs), max_nfev=200)
+    except Exception:  # the user's f may not take every input: no hint then
+        sol = None
+    if sol is not None and np.abs(sol.fun).max() < 1e-9:
+        u_star = [float(f"{v:.6g}") for v in sol.x]
+        return (f". f(0, u*) = 0 at u* = {u_star}: the equilibrium input is not zero. Write f in the "
+                "deviation v = u - u* (f(x, v + u*)), as systems.PathTracking does with its input L / R, "
+                "and give input limits in v")
+    return "; no input u* with f(0, u*) = 0 was found either: move the equilibrium to the origin"
+
+
 def check_system(system: System, n_points: int = 256, seed: int = 0, rtol: float = 1e-9,
                  sympy_points: int = 3) -> None:
     """Raise :class:`SystemCheckError` unless ``system`` satisfies the ``System`` contract.
@@ -71,7 +96,8 @@ def check_system(system: System, n_points: int = 256, seed: int = 0, rtol: float
 
     f00 = system.f(torch.zeros(n, dtype=torch.float64), torch.zeros(m, dtype=torch.float64))
     if not torch.allclose(f00, torch.zeros_like(f00), atol=1e-12):
-        _fail(system, f"f(0, 0) must be 0 (the origin is the equilibrium), got {f00.tolist()}")
+        _fail(system, f"f(0, 0) must be 0 (the origin is the equilibrium, with u = 0), got {f00.tolist()}"
+                      + _equilibrium_input_hint(system))
 
     x = system.domain.sample(n_points, gen)
     u = _random_inputs(system, n_points, gen, torch.float64)

@@ -4,41 +4,58 @@ from __future__ import annotations
 import torch
 
 from .base import Box, System, register
-from .paper import _positive
+from .params import half_width_box, input_limit, positive as _positive
 from nlc_registry import ParameterError
 
-__all__ = ["InvertedPendulum", "VanDerPol", "PathFollowing", "RigidBody"]
+__all__ = ["InvertedPendulum", "PendulumLargeTorque", "PendulumSmallTorque", "VanDerPol", "PathFollowing",
+           "PathTracking", "PathTrackingSmallTorque", "RigidBody"]
 
 
 @register("inverted_pendulum")
 class InvertedPendulum(System):
     r"""Inverted pendulum with torque input (Chang, Roohi, Gao 2019, "Neural Lyapunov Control").
 
-    State ``x = (theta, theta_dot)``, angle from upright, in ``X = (-3, 3)^2``; input torque
-    ``u`` in ``R``::
+    State ``x = (theta, theta_dot)``, angle from upright, in ``X = (-3, 3)^2`` unless
+    ``domain`` says otherwise; input torque ``u``, in ``|u| <= u_limit`` when a limit is given::
 
         theta'     = theta_dot
         theta_dot' = (m g l sin(theta) - b theta_dot + u) / (m l^2)
 
     Arguments:
-        m: mass (0.15), l: length (0.5), g: gravity (9.81), b: friction (0.1) — NLC's values.
+        m: mass (0.15), l: length (0.5), g: gravity (9.81), b: friction (0.1) — NLC's values,
+            which are also those of Yang et al. 2024 and Li et al. 2025.
+        u_limit: a torque limit ``|u| <= u_limit`` (``None``: unbounded, NLC's set-up).
+        domain: half-widths of the box (``(3, 3)``).
+
+    ``pendulum_large_torque`` and ``pendulum_small_torque`` are this model at the torque limits
+    of those papers (6 and 0.75 N m) on their box ``(-12, 12)^2``. The gravity torque peaks at
+    ``m g l = 0.736`` N m, so the small limit can barely hold the pendulum horizontal.
 
     References:
-        Y.-C. Chang, N. Roohi, S. Gao. Neural Lyapunov Control. NeurIPS 2019 (pendulum example).
+        Y.-C. Chang, N. Roohi, S. Gao. Neural Lyapunov Control. NeurIPS 2019 (pendulum example);
+        L. Yang et al. Lyapunov-stable Neural Control for State and Output Feedback. ICML 2024;
+        H. Li, X. Zhong, B. Hu, H. Zhang. Two-Stage Learning of Stabilizing Neural Controllers
+        via Zubov Sampling and Iterative Domain Expansion. NeurIPS 2025.
 
-    Version history: v1.
+    Version history: v1; v2 adds ``u_limit`` and ``domain`` (the defaults are v1's model).
     """
 
     n_states = 2
     n_inputs = 1
-    domain = Box((-3.0, -3.0), (3.0, 3.0))
     state_names = ("theta", "theta_dot")
     input_names = ("torque",)
 
-    def __init__(self, m: float = 0.15, l: float = 0.5, g: float = 9.81, b: float = 0.1):
-        self.m, self.l = _positive("inverted_pendulum m", m), _positive("inverted_pendulum l", l)
-        self.g, self.b = float(g), float(b)
-        self._params = {"m": self.m, "l": self.l, "g": self.g, "b": self.b}
+    def __init__(self, m: float = 0.15, l: float = 0.5, g: float = 9.81, b: float = 0.1, u_limit=None,
+                 domain=(3.0, 3.0)):
+        name = self.name
+        self.m, self.l = _positive(f"{name} m", m), _positive(f"{name} l", l)
+        self.g, self.b = _positive(f"{name} g", g), float(b)
+        if not (self.b >= 0):
+            raise ParameterError(f"{name} b (friction) must be >= 0, got {b!r}")
+        self.input_bounds = input_limit(name, u_limit, 1)
+        self.domain = half_width_box(name, domain, 2)
+        self._params = {"m": self.m, "l": self.l, "g": self.g, "b": self.b, "u_limit": u_limit,
+                        "domain": [float(h) for h in domain]}
 
     def f(self, x, u):
         th, om = x[..., 0], x[..., 1]
@@ -50,6 +67,42 @@ class InvertedPendulum(System):
         (tau,) = u
         inertia = self.m * self.l ** 2
         return [om, (self.m * self.g * self.l * ops.sin(th) - self.b * om + tau) * (1.0 / inertia)]
+
+
+@register("pendulum_large_torque")
+class PendulumLargeTorque(InvertedPendulum):
+    r"""The inverted pendulum at the large torque limit of Yang et al. 2024 and Li et al. 2025.
+
+    State ``x = (theta, theta_dot)`` in ``X = (-12, 12)^2``; torque ``|u| <= 6``; otherwise
+    :class:`InvertedPendulum` (``m = 0.15, l = 0.5, b = 0.1, g = 9.81``).
+
+    References:
+        L. Yang et al., ICML 2024 (``u_max = 6``, box ``[-12, 12]^2``); H. Li et al., NeurIPS 2025
+        (``pendulum_bigtorque``, controller range 6).
+
+    Version history: v1.
+    """
+
+    def __init__(self, u_limit=6.0, domain=(12.0, 12.0), **physical):
+        super().__init__(u_limit=u_limit, domain=domain, **physical)
+
+
+@register("pendulum_small_torque")
+class PendulumSmallTorque(InvertedPendulum):
+    r"""The inverted pendulum at the small torque limit of Yang et al. 2024 and Li et al. 2025.
+
+    State ``x = (theta, theta_dot)`` in ``X = (-12, 12)^2``; torque ``|u| <= 0.75``, barely above
+    the peak gravity torque ``m g l = 0.736``; otherwise :class:`InvertedPendulum`.
+
+    References:
+        L. Yang et al., ICML 2024 (the small-torque configuration, ``u_max = 0.75``); H. Li et
+        al., NeurIPS 2025 (``pendulum_smalltorque``, controller range 0.75).
+
+    Version history: v1.
+    """
+
+    def __init__(self, u_limit=0.75, domain=(12.0, 12.0), **physical):
+        super().__init__(u_limit=u_limit, domain=domain, **physical)
 
 
 @register("van_der_pol")
@@ -143,6 +196,90 @@ class PathFollowing(System):
         (w,) = u
         vk = self.v * self.kappa
         return [self.v * ops.sin(th), vk + w - vk * ops.cos(th) * ops.reciprocal(1.0 - self.kappa * d)]
+
+
+@register("path_tracking")
+class PathTracking(System):
+    r"""Path tracking of a vehicle on a circle, the model of Yang et al. 2024 and Li et al. 2025.
+
+    State ``x = (d_e, theta_e)``: distance and heading error, in ``X = (-3, 3)^2`` unless
+    ``domain`` says otherwise; input ``u``: the steering command's deviation from its
+    equilibrium value ``L / R`` (the papers' input is ``u + L / R``, with ``|u + L/R| <= u_max``)::
+
+        d_e'     = v sin(theta_e)
+        theta_e' = v (u + L/R) / L - cos(theta_e) / (R / v - sin(theta_e))
+
+    written as ``(v / L) u + v (R (1 - cos theta_e) - v sin theta_e) / (R (R - v sin theta_e))``,
+    the same function with ``f(0, 0) = 0`` exactly in floating point. ``R > v`` keeps the
+    denominator positive.
+
+    Arguments:
+        speed: ``v`` (2.0), length: ``L`` (1.0), radius: ``R`` (10.0) — the papers' values.
+        u_max: the limit on the papers' input, ``-u_max <= u + L/R <= u_max`` (0.84, the large
+            limit; ``path_tracking_small_torque`` is 0.5; ``None``: unbounded). It must exceed
+            ``L / R`` so that the equilibrium input is inside the limits.
+        domain: half-widths of the box (``(3, 3)``, Yang et al.'s).
+
+    References:
+        L. Yang et al. Lyapunov-stable Neural Control for State and Output Feedback. ICML 2024
+        (path tracking, ``u`` in ``[-0.84, 0.84]``, box ``[-3, 3]^2``); H. Li et al., NeurIPS 2025
+        (``path_tracking_bigtorque`` 0.84, ``path_tracking_smalltorque`` 0.5).
+
+    Version history: v1.
+    """
+
+    n_states = 2
+    n_inputs = 1
+    state_names = ("d_e", "theta_e")
+    input_names = ("steering",)
+
+    def __init__(self, speed: float = 2.0, length: float = 1.0, radius: float = 10.0, u_max=0.84,
+                 domain=(3.0, 3.0)):
+        name = self.name
+        self.speed, self.length = _positive(f"{name} speed", speed), _positive(f"{name} length", length)
+        self.radius = _positive(f"{name} radius", radius)
+        if not self.radius > self.speed:
+            raise ParameterError(f"{name} radius must exceed speed (R / v - sin(theta_e) > 0), got "
+                                 f"radius={radius!r}, speed={speed!r}")
+        self.u_equilibrium = self.length / self.radius
+        if u_max is None:
+            self.input_bounds = None
+        else:
+            um = _positive(f"{name} u_max", u_max)
+            if not um > self.u_equilibrium:
+                raise ParameterError(f"{name} u_max must exceed the equilibrium input L / R = "
+                                     f"{self.u_equilibrium:g}, got {u_max!r}")
+            self.input_bounds = Box((-um - self.u_equilibrium,), (um - self.u_equilibrium,))
+        self.domain = half_width_box(name, domain, 2)
+        self._params = {"speed": self.speed, "length": self.length, "radius": self.radius, "u_max": u_max,
+                        "domain": [float(h) for h in domain]}
+
+    def f(self, x, u):
+        return self.f_symbolic_torch(x, u)
+
+    def f_symbolic(self, x, u, ops):
+        _, th = x
+        (w,) = u
+        v, R = self.speed, self.radius
+        s = ops.sin(th)
+        turn = v * (R * (1.0 - ops.cos(th)) - v * s) * ops.reciprocal(R * (R - v * s))
+        return [v * s, (v / self.length) * w + turn]
+
+
+@register("path_tracking_small_torque")
+class PathTrackingSmallTorque(PathTracking):
+    r"""Path tracking at the small input limit of Li et al. 2025 (``|u + L/R| <= 0.5``).
+
+    State ``x = (d_e, theta_e)`` in ``X = (-3, 3)^2``; otherwise :class:`PathTracking`.
+
+    References:
+        H. Li et al., NeurIPS 2025 (``path_tracking_smalltorque``, controller range 0.5).
+
+    Version history: v1.
+    """
+
+    def __init__(self, u_max=0.5, **params):
+        super().__init__(u_max=u_max, **params)
 
 
 @register("rigid_body")

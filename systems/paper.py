@@ -9,19 +9,10 @@ import torch
 from scipy.optimize import brentq
 
 from .base import Box, System, register
+from .params import positive as _positive
 from nlc_registry import ParameterError
 
 __all__ = ["PaperEq12", "PaperAppendix", "ScalarFig1", "fig1_roots"]
-
-
-def _positive(name: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ParameterError(f"{name} must be a number, got {value!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise ParameterError(f"{name} must be a finite number > 0, got {value!r}")
-    return v
 
 
 @register("paper_eq12")

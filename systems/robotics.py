@@ -13,23 +13,9 @@ import torch
 
 from nlc_registry import ParameterError
 from .base import Box, System, register
-from .paper import _positive
+from .params import half_width_box, input_limit, positive
 
 __all__ = ["CartPole", "Quadrotor2D", "PVTOL"]
-
-
-def _limit(name: str, u_limit, m: int) -> Box | None:
-    if u_limit is None:
-        return None
-    v = _positive(f"{name} u_limit", u_limit)
-    return Box((-v,) * m, (v,) * m)
-
-
-def _box(name: str, half_widths, n: int) -> Box:
-    hw = [float(h) for h in half_widths]
-    if len(hw) != n:
-        raise ParameterError(f"{name} domain needs {n} half-widths, got {half_widths!r}")
-    return Box.symmetric([_positive(f"{name} domain half-width", h) for h in hw])
 
 
 class _Robot(System):
@@ -38,9 +24,9 @@ class _Robot(System):
 
     def _configure(self, name: str, u_limit, domain, **physical):
         for key, value in physical.items():
-            setattr(self, key, _positive(f"{name} {key}", value))
-        self.input_bounds = _limit(name, u_limit, self.n_inputs)
-        self.domain = _box(name, domain, self.n_states)
+            setattr(self, key, positive(f"{name} {key}", value))
+        self.input_bounds = input_limit(name, u_limit, self.n_inputs)
+        self.domain = half_width_box(name, domain, self.n_states)
         self._params = {**{k: getattr(self, k) for k in physical}, "u_limit": u_limit,
                         "domain": [float(h) for h in domain]}
 

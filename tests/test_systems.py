@@ -194,8 +194,64 @@ def test_pvtol_agrees_with_the_released_model_written_out():
     torch.testing.assert_close(p.f(x, u), ref, rtol=1e-12, atol=1e-12)
 
 
+def test_torque_limited_pendulums_are_the_papers_configurations():
+    """Yang et al. 2024 / Li et al. 2025: m 0.15, l 0.5, b 0.1 on (-12, 12)^2, |u| <= 6 or 0.75;
+    the linearisation against its closed form [[0, 1], [g/l, -b/(m l^2)]], [0, 1/(m l^2)]."""
+    for name, limit in (("pendulum_large_torque", 6.0), ("pendulum_small_torque", 0.75)):
+        p = systems.make(name)
+        assert (p.m, p.l, p.b) == (0.15, 0.5, 0.1)
+        assert p.domain == systems.Box((-12.0, -12.0), (12.0, 12.0))
+        assert p.input_bounds == systems.Box((-limit,), (limit,))
+        A, B = p.linearize()
+        np.testing.assert_allclose(A, [[0, 1], [p.g / p.l, -p.b / (p.m * p.l ** 2)]], rtol=1e-12)
+        np.testing.assert_allclose(B, [[0], [1 / (p.m * p.l ** 2)]], rtol=1e-12)
+    # the default stays NLC's unbounded pendulum on (-3, 3)^2
+    assert systems.make("inverted_pendulum").input_bounds is None
+
+
+@pytest.mark.parametrize("name,u_max", [("path_tracking", 0.84), ("path_tracking_small_torque", 0.5)])
+def test_path_tracking_agrees_with_the_released_model_written_out(name, u_max):
+    """f(x, v) is the released model at the input v + L/R, at random states; the limits are
+    -u_max <= v + L/R <= u_max; the linearisation is the released closed form."""
+    p = systems.make(name)
+    g = torch.Generator().manual_seed(0)
+    x = p.domain.sample(200, g)
+    v = p.input_bounds.sample(200, g)
+    th, u = x[:, 1], v[:, 0] + p.length / p.radius
+    ref = torch.stack([p.speed * torch.sin(th),
+                       p.speed * u / p.length - torch.cos(th) / (p.radius / p.speed - torch.sin(th))], -1)
+    torch.testing.assert_close(p.f(x, v), ref, rtol=1e-12, atol=1e-12)
+    assert p.input_bounds.lower[0] + 0.1 == pytest.approx(-u_max) and p.input_bounds.upper[0] + 0.1 == pytest.approx(u_max)
+    A, B = p.linearize()
+    coef = p.radius / p.speed
+    np.testing.assert_allclose(A, [[0, p.speed], [0, -1 / coef ** 2]], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(B, [[0], [p.speed / p.length]], rtol=1e-12)
+    assert (p.f(torch.zeros(2, dtype=torch.float64), torch.zeros(1, dtype=torch.float64)) == 0).all()
+
+
+def test_an_unshifted_equilibrium_input_is_named_in_the_error():
+    class Unshifted(systems.System):
+        """State x."""
+        n_states, n_inputs = 2, 1
+        domain = systems.Box((-1, -1), (1, 1))
+
+        def f(self, x, u):
+            return self.f_symbolic_torch(x, u)
+
+        def f_symbolic(self, x, u, ops):
+            return [x[1], -x[0] + u[0] - 0.3]
+
+    with pytest.raises(systems.SystemCheckError, match=r"u\* = \[0.3\].*deviation v = u - u\*"):
+        systems.check_system(Unshifted())
+
+
 @pytest.mark.parametrize("name,params,match", [
     ("cartpole", {"mp": -0.1}, "cartpole mp must be a finite number > 0"),
+    ("pendulum_small_torque", {"u_limit": 0}, "u_limit must be a finite number > 0"),
+    ("inverted_pendulum", {"m": -1}, "inverted_pendulum m must be a finite number > 0"),
+    ("path_tracking", {"u_max": 0.05}, "must exceed the equilibrium input L / R = 0.1"),
+    ("path_tracking", {"radius": 1.0}, "radius must exceed speed"),
+    ("pendulum_large_torque", {"domain": (12.0,)}, "needs 2 half-widths"),
     ("cartpole", {"u_limit": 0}, "u_limit must be a finite number > 0"),
     ("quadrotor2d", {"domain": (1.0, 1.0)}, "needs 6 half-widths"),
     ("pvtol", {"inertia": 0.0}, "pvtol inertia must be a finite number > 0"),
