@@ -10,7 +10,6 @@ from scipy.optimize import brentq
 
 from .base import Box, System, register
 from .params import positive as _positive
-from nlc_registry import ParameterError
 
 __all__ = ["PaperEq12", "PaperAppendix", "ScalarFig1", "fig1_roots"]
 

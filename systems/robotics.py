@@ -9,10 +9,8 @@ and so in the verifier.
 """
 from __future__ import annotations
 
-import torch
 
-from nlc_registry import ParameterError
-from .base import Box, System, register
+from .base import System, register
 from .params import half_width_box, input_limit, positive
 
 __all__ = ["CartPole", "Quadrotor2D", "PVTOL"]
