@@ -23,6 +23,8 @@ import sys
 import time
 from pathlib import Path
 
+from benchmarks import log_command, run_cells
+
 STATED = [[[0.0, 1.0], [1.5707963267948966, 0.0]], [[0.0, 0.0], [10.0, -0.5]]]
 VARIANTS = {
     "released": ({}, {}),
@@ -42,13 +44,6 @@ def _config(system, vnet, seed, variant):
     return cfg
 
 
-def _cell(args):
-    from benchmarks.synthesis import run_cell
-    cfg, d = args
-    run_cell(cfg, d)
-    return d
-
-
 def _table(out: Path, command: str) -> str:
     rows = {}
     for f in sorted(out.glob("*/*/summary.json")):
@@ -56,11 +51,7 @@ def _table(out: Path, command: str) -> str:
         s = json.loads(f.read_text())
         vnet = cell.split("__")[2]
         rows.setdefault((variant, vnet), []).append(s)
-    log = out / "commands.txt"
-    previous = log.read_text().splitlines() if log.is_file() else []
-    if command not in previous:
-        log.write_text("\n".join(previous + [command]) + "\n")
-        previous.append(command)
+    previous = log_command(out, command)
     lines = ["Commands (one after the other; each runs the cells not yet finished):", "",
              *[f"    {c}" for c in previous], "",
              "| variant | V | seeds | certified | no spurious equilibrium | all starts converge | median certified level | statuses |",
@@ -98,15 +89,7 @@ def main(argv=None) -> int:
                 if not (d / "summary.json").is_file():
                     todo.append((_config(a.system, vnet, seed, variant), str(d)))
     t0 = time.perf_counter()
-    if a.jobs > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-        with ProcessPoolExecutor(a.jobs, mp_context=mp.get_context("spawn")) as pool:
-            for fut in as_completed([pool.submit(_cell, t) for t in todo]):
-                print(fut.result(), flush=True)
-    else:
-        for t in todo:
-            print(_cell(t), flush=True)
+    run_cells(todo, a.jobs, lambda row: print(f"{row['system']} {row['vnet']} s{row['seed']}: {row['status']}", flush=True))
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(_table(out, command))
     print((out / "table.md").read_text())

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from benchmarks import fit_fields, synthesis
+from benchmarks import ablation, fit_fields, synthesis
 from nlc.analysis import critical_points, local_minima
 from nlc.fields import FIELDS
 from nlc.vnets import VNet
@@ -112,6 +112,26 @@ def test_benchmark_scripts_reject_unknown_names_with_one_message(script, argv, m
     err = capsys.readouterr().err
     assert match in err and "Traceback" not in err
     assert not (tmp_path / "out").exists()  # nothing written before the names are checked
+
+
+def test_ablation_variants_are_config_changes_and_combine():
+    cfg = ablation.config("paper_eq12", "polarnet", 3, "lower_bound_0.1+lqr_start+loop.n_initial=100")
+    assert cfg["loss"] == {"lower_bound_rate": 0.1} and cfg["controller"]["name"] == "lqr_mlp"
+    assert cfg["loop"] == {"n_initial": 100} and cfg["seed"] == 3 and cfg["trainer"]["name"] == "cegis"
+    assert ablation.config("paper_eq12", "polarnet", 0, "default") == {
+        **synthesis.cell_config("paper_eq12", "polarnet", "cegis", 0), "figures": False}
+
+
+@pytest.mark.parametrize("variants,match", [
+    (["loss.decay_rate=-1"], "loss.decay_rate must be >= 0.0, got -1.0"),
+    (["lower_bound"], "unknown variant 'lower_bound'; choose from default, lower_bound_0.1"),
+    (["loop.itertions=3"], "unknown config key 'loop.itertions'. Did you mean 'loop.iterations'?"),
+])
+def test_ablation_rejects_a_lever_out_of_range_before_running(variants, match, tmp_path, capsys):
+    assert ablation.main(["--out", str(tmp_path / "out"), "--variants", *variants]) == 2
+    err = capsys.readouterr().err
+    assert match in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
 
 
 def test_fit_fields_on_one_field(tmp_path):
