@@ -10,10 +10,11 @@ and so in the verifier.
 from __future__ import annotations
 
 
+from nlc_registry import ParameterError
 from .base import System, register
 from .params import half_width_box, input_limit, positive
 
-__all__ = ["CartPole", "Quadrotor2D", "PVTOL"]
+__all__ = ["CartPole", "Acrobot", "Quadrotor2D", "PVTOL"]
 
 
 class _Robot(System):
@@ -75,6 +76,73 @@ class CartPole(_Robot):
         pdd = (f + self.mp * s * (self.l * thd * thd - self.g * c)) * inv
         thdd = (-f * c - self.mp * self.l * thd * thd * c * s + (self.mc + self.mp) * self.g * s) * inv * (1.0 / self.l)
         return [pd, thd, pdd, thdd]
+
+
+@register("acrobot")
+class Acrobot(_Robot):
+    r"""Acrobot, both links upright at the origin, torque at the elbow only (Spong 1995; Tedrake,
+    Underactuated Robotics, Ch. 3, Drake's ``AcrobotDynamics``).
+
+    State ``(theta1, theta2, theta1_dot, theta2_dot)``: the shoulder angle from upright, the
+    elbow angle relative to link 1, and their rates; input ``u``: the elbow torque. With
+    ``q = (theta1, theta2)``, ``a = m2 l1 lc2``, ``c2 = cos(theta2)``::
+
+        H(q) q'' = (0, u) - C(q, q') q' - G(q) - b q'
+        H = [[I1 + I2 + m2 l1^2 + 2 a c2, I2 + a c2], [I2 + a c2, I2]]
+        C q' = (-a sin(theta2) (2 theta1_dot theta2_dot + theta2_dot^2), a sin(theta2) theta1_dot^2)
+        G = -g (m1 lc1 sin(theta1) + m2 (l1 sin(theta1) + lc2 sin(theta1 + theta2)), m2 lc2 sin(theta1 + theta2))
+
+    (``G`` is Drake's gravity term with the shoulder angle measured from upright, ``q1 = theta1 + pi``).
+    ``H`` is inverted in closed form; ``det H = I1 I2 + m2 l1^2 I2 - a^2 c2^2 > 0`` for the
+    defaults, and the constructor checks it for any parameters.
+
+    Arguments:
+        m1, m2 1, l1 1, lc1 0.5, lc2 1, I1 1/3, I2 4/3 (inertias about the joints: solid rods of
+        lengths 1 and 2), g 9.81: Drake's values. b: joint damping (0, Drake's current default).
+        u_limit: a torque limit ``|u| <= u_limit`` (``None``: unbounded; Drake uses 3).
+        domain: half-widths of the box (default ``(0.5, 0.5, 1, 1)``: ours, no paper states one).
+
+    References:
+        M. W. Spong. The swing up control problem for the Acrobot. IEEE Control Systems 15(1),
+        1995; R. Tedrake, Underactuated Robotics, Ch. 3 (the Acrobot) and Drake's
+        ``examples/Acrobot/AcrobotDynamics``.
+
+    Version history: v1.
+    """
+
+    n_states = 4
+    n_inputs = 1
+    state_names = ("theta1", "theta2", "theta1_dot", "theta2_dot")
+    input_names = ("elbow_torque",)
+
+    def __init__(self, m1: float = 1.0, m2: float = 1.0, l1: float = 1.0, lc1: float = 0.5, lc2: float = 1.0,
+                 I1: float = 1.0 / 3.0, I2: float = 4.0 / 3.0, g: float = 9.81, b: float = 0.0, u_limit=None,
+                 domain=(0.5, 0.5, 1.0, 1.0)):
+        self._configure("acrobot", u_limit, domain, m1=m1, m2=m2, l1=l1, lc1=lc1, lc2=lc2, I1=I1, I2=I2, g=g)
+        self.b = float(b)
+        if not (self.b >= 0):
+            raise ParameterError(f"acrobot b (joint damping) must be >= 0, got {b!r}")
+        a = self.m2 * self.l1 * self.lc2
+        if not self.I1 * self.I2 + self.m2 * self.l1 ** 2 * self.I2 - a * a > 0:
+            raise ParameterError("acrobot: the mass matrix must be positive definite (I1 I2 + m2 l1^2 I2 > "
+                                 f"(m2 l1 lc2)^2), got I1={I1!r}, I2={I2!r}, m2={m2!r}, l1={l1!r}, lc2={lc2!r}")
+        self._params["b"] = self.b
+
+    def f_symbolic(self, x, u, ops):
+        th1, th2, w1, w2 = x
+        (tau,) = u
+        a = self.m2 * self.l1 * self.lc2
+        s1, s2, c2 = ops.sin(th1), ops.sin(th2), ops.cos(th2)
+        s12 = ops.sin(th1 + th2)
+        h11 = (self.I1 + self.I2 + self.m2 * self.l1 ** 2) + (2.0 * a) * c2
+        h12 = self.I2 + a * c2
+        h22 = self.I2
+        # right-hand side: B u - C q' - G - b q'
+        r1 = a * s2 * (2.0 * w1 * w2 + w2 * w2) + self.g * (
+            (self.m1 * self.lc1 + self.m2 * self.l1) * s1 + (self.m2 * self.lc2) * s12) - self.b * w1
+        r2 = tau - a * s2 * w1 * w1 + (self.g * self.m2 * self.lc2) * s12 - self.b * w2
+        inv_det = ops.reciprocal(h11 * h22 - h12 * h12)
+        return [w1, w2, (h22 * r1 - h12 * r2) * inv_det, (h11 * r2 - h12 * r1) * inv_det]
 
 
 @register("quadrotor2d")

@@ -194,6 +194,27 @@ def test_pvtol_agrees_with_the_released_model_written_out():
     torch.testing.assert_close(p.f(x, u), ref, rtol=1e-12, atol=1e-12)
 
 
+def test_acrobot_agrees_with_the_manipulator_equations_solved_numerically():
+    """Drake's form H(q) q'' + C(q, q') q' + G(q) = B u with the shoulder angle from hanging
+    (q1 = theta1 + pi), solved by numpy at random states, against the closed-form inverse."""
+    ac = systems.make("acrobot")
+    rng = np.random.default_rng(0)
+    m1, m2, l1, lc1, lc2, I1, I2, g = ac.m1, ac.m2, ac.l1, ac.lc1, ac.lc2, ac.I1, ac.I2, ac.g
+    for _ in range(50):
+        x, u = rng.uniform(-1, 1, 4), rng.normal()
+        q1, q2, qd = x[0] + np.pi, x[1], x[2:]
+        a, c2, s2, s12 = m2 * l1 * lc2, np.cos(q2), np.sin(q2), np.sin(q1 + q2)
+        H = np.array([[I1 + I2 + m2 * l1 ** 2 + 2 * a * c2, I2 + a * c2], [I2 + a * c2, I2]])
+        C = np.array([[-2 * a * s2 * qd[1], -a * s2 * qd[1]], [a * s2 * qd[0], 0.0]])
+        G = g * np.array([m1 * lc1 * np.sin(q1) + m2 * (l1 * np.sin(q1) + lc2 * s12), m2 * lc2 * s12])
+        ref = np.concatenate([qd, np.linalg.solve(H, np.array([0.0, u]) - C @ qd - G)])
+        got = ac.f(torch.tensor(x, dtype=torch.float64), torch.tensor([u], dtype=torch.float64)).numpy()
+        np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-12)
+    A, B = ac.linearize()  # controllable: the LQR start exists
+    ctrb = np.hstack([np.linalg.matrix_power(A, k) @ B for k in range(4)])
+    assert np.linalg.matrix_rank(ctrb) == 4
+
+
 def test_torque_limited_pendulums_are_the_papers_configurations():
     """Yang et al. 2024 / Li et al. 2025: m 0.15, l 0.5, b 0.1 on (-12, 12)^2, |u| <= 6 or 0.75;
     the linearisation against its closed form [[0, 1], [g/l, -b/(m l^2)]], [0, 1/(m l^2)]."""
@@ -252,6 +273,8 @@ def test_an_unshifted_equilibrium_input_is_named_in_the_error():
     ("path_tracking", {"u_max": 0.05}, "must exceed the equilibrium input L / R = 0.1"),
     ("path_tracking", {"radius": 1.0}, "radius must exceed speed"),
     ("pendulum_large_torque", {"domain": (12.0,)}, "needs 2 half-widths"),
+    ("acrobot", {"I2": 0.1}, "the mass matrix must be positive definite"),
+    ("acrobot", {"b": -0.1}, "acrobot b \\(joint damping\\) must be >= 0"),
     ("cartpole", {"u_limit": 0}, "u_limit must be a finite number > 0"),
     ("quadrotor2d", {"domain": (1.0, 1.0)}, "needs 6 half-widths"),
     ("pvtol", {"inertia": 0.0}, "pvtol inertia must be a finite number > 0"),
