@@ -40,7 +40,7 @@ import torch
 # the float64 rounding helpers are the interval module's: one definition of "outward"
 from .interval import _EPS, _TINY, INTERVAL, Interval, Jet, JetOps, _down, _t, _up, nan_to
 
-__all__ = ["Affine", "AffineOps", "AFFINE", "AFFINE_JET"]
+__all__ = ["Affine", "AffineOps", "AFFINE", "AFFINE_JET", "dot"]
 
 _INF = math.inf
 
@@ -338,6 +338,60 @@ def lift(x, h) -> Affine:
         return Affine(nan_to(mid, 0.0), None, rad, h, x)  # an unbounded enclosure: e = inf
     c = _t(x)
     return Affine(c, None, torch.zeros_like(c), h)
+
+
+def dot(xs, ys) -> Affine:
+    """``sum_i xs[i] * ys[i]`` with the products' quadratic parts bounded together.
+
+    Each product ``(c + a.d + E)(k + b.d + F)`` is ``c k + (c b + k a).d + (a.d)(b.d)`` plus
+    remainder terms; summed, the quadratic parts are one form ``d^T M d`` with
+    ``M = sum_i a_i b_i^T``, bounded over the box as a whole (the diagonal by its sign, the
+    off-diagonal by ``|M_jk + M_kj| h_j h_k``). Where the products' quadratic parts cancel
+    (``grad V . F`` near a quadratic V: ``M`` is the symmetric part of ``P A``, that is
+    ``-Q / 2``) that bound is far below the products' bounds summed, which it never exceeds.
+    """
+    h = next((z.h for z in (*xs, *ys) if isinstance(z, Affine) and z.h is not None), None)
+    if h is None or len(xs) != len(ys) or not xs:
+        raise ValueError("dot needs two equally long, non-empty lists with at least one affine model")
+    xs, ys = [lift(x, h) for x in xs], [lift(y, h) for y in ys]
+    shape = torch.broadcast_shapes(*[z.c.shape for z in (*xs, *ys)])
+    n = h.shape[-1]
+
+    def slopes(z):
+        return torch.zeros(*shape, n, dtype=torch.float64) if z.a is None else torch.broadcast_to(z.a, (*shape, n))
+
+    c = torch.zeros(shape, dtype=torch.float64)
+    a = torch.zeros(*shape, n, dtype=torch.float64)
+    m = torch.zeros(*shape, n, n, dtype=torch.float64)
+    e = torch.zeros(shape, dtype=torch.float64)
+    err = torch.zeros(shape, dtype=torch.float64)
+    quad = torch.zeros(shape, dtype=torch.float64)
+    iv = None
+    for x, y in zip(xs, ys):
+        ax, ay = slopes(x), slopes(y)
+        lx, ly = _lin(x.a, h), _lin(y.a, h)
+        c = c + x.c * y.c
+        a = a + x.c.unsqueeze(-1) * ay + y.c.unsqueeze(-1) * ax
+        m = m + ax.unsqueeze(-1) * ay.unsqueeze(-2)
+        e = e + x.e * (y.c.abs() + ly + y.e) + y.e * (x.c.abs() + lx)
+        err = err + (x.c * y.c).abs() + x.c.abs() * ly + y.c.abs() * lx
+        quad = quad + lx * ly  # bounds every |M_jk| h_j h_k sum below (its rounding's scale)
+        p = x.interval() * y.interval()
+        iv = p if iv is None else iv + p
+    hb = _hb(a, h)
+    hh = hb.unsqueeze(-1) * hb.unsqueeze(-2)
+    diag = torch.diagonal(m, dim1=-2, dim2=-1) * hb * hb
+    upper = torch.triu(torch.ones(n, n, dtype=torch.float64), diagonal=1)
+    off = ((m + m.transpose(-1, -2)).abs() * hh * upper).sum((-1, -2))  # sum over j < k of |M_jk + M_kj| h_j h_k
+    q_lo = diag.clamp(max=0.0).sum(-1) - off
+    q_hi = diag.clamp(min=0.0).sum(-1) + off
+    mid = 0.5 * (q_lo + q_hi)
+    c = c + mid
+    e = e + 0.5 * (q_hi - q_lo)
+    # rounding: every sum above has at most n^2 + 2n terms, each at most quad or err in size;
+    # _make adds (k + 2) eps of err and scales e by 1 + (k + 4) eps
+    err = err + quad * (n * n + 4) + mid.abs()
+    return _make(c, a, e, h, err, n * n + 4 * n + 8, iv)
 
 
 def _select(mask, a: Affine, b: Affine) -> Affine:

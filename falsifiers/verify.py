@@ -38,7 +38,7 @@ import torch
 
 from nlc_registry import ParameterError
 from .base import Falsifier, Problem, Result, Status, register
-from .affine import AFFINE, AFFINE_JET, Affine
+from .affine import AFFINE, AFFINE_JET, Affine, dot
 from .interval import INTERVAL, Interval, Jet, JetOps, nan_to
 
 __all__ = ["DEFAULT_MAX_BOXES", "RELAXATIONS", "IntervalVerifier", "bound_violation", "bound_value",
@@ -122,7 +122,8 @@ def _affine_violation(problem: Problem, lo, hi):
     X = _state(problem, lo, hi)
     V = problem.vnet.symbolic(Jet.variables(X, order=1), AFFINE_JET)
     F = _closed_loop(problem, X)
-    vdot = _sum([V.g[..., i] * F[..., i] for i in range(lo.shape[-1])])
+    # grad V . F with the products' quadratic parts bounded together: they cancel near 0
+    vdot = dot([V.g[..., i] for i in range(lo.shape[-1])], [F[..., i] for i in range(lo.shape[-1])])
     return vdot + _margin(problem.condition, X, AFFINE), V.v
 
 

@@ -11,7 +11,7 @@ import torch
 
 import nlc.vnets as vnets
 import systems
-from falsifiers.affine import AFFINE, AFFINE_JET, Affine
+from falsifiers.affine import AFFINE, AFFINE_JET, Affine, dot
 from falsifiers.interval import Jet
 from systems.expr import TORCH
 from tests.networks import perturbed_networks
@@ -143,7 +143,62 @@ def test_networks_and_closed_loop_models_enclose_dense_samples(vname, cname):
     _holds(J.g, gt.reshape(B, -1, 2), lo, hi)
     U = u.symbolic(X, AFFINE)
     _holds(U, ut.reshape(B, -1, ut.shape[-1]), lo, hi)
-    _holds(sys_.f_vector(X, U, AFFINE), Ft.reshape(B, -1, 2), lo, hi)
+    F = sys_.f_vector(X, U, AFFINE)
+    _holds(F, Ft.reshape(B, -1, 2), lo, hi)
+    vdot = dot([J.g[..., i] for i in range(2)], [F[..., i] for i in range(2)])  # the verifier's V'
+    _holds(vdot, (gt * Ft).sum(-1).reshape(B, -1), lo, hi)
+
+
+def _products_summed(xs, ys):
+    total = xs[0] * ys[0]
+    for x, y in zip(xs[1:], ys[1:]):
+        total = total + x * y
+    return total
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_dot_encloses_and_is_never_looser_than_the_products_summed(seed):
+    """Random correlated 4-D factors: the joint quadratic bound is an enclosure pointwise and
+    its remainder is at most the summed products' (up to rounding)."""
+    g = _gen(seed)
+    W = torch.randn(4, 4, generator=g, dtype=torch.float64)
+    lo, hi = _boxes(4, B=8, width=0.4, seed=seed)
+    X = Affine.variables(lo, hi)
+    xs = [X[..., i] for i in range(4)]
+    left = [sum(W[i, j] * xs[j] for j in range(4)) + 0.3 * AFFINE.sin(xs[i]) for i in range(4)]
+    right = [AFFINE.tanh(sum(-W[j, i] * xs[j] for j in range(4))) for i in range(4)]
+    d = dot(left, right)
+    pts = _points(lo, hi)
+    ref = ((pts @ W.T + 0.3 * torch.sin(pts)) * torch.tanh(-(pts @ W))).sum(-1)
+    _holds(d, ref, lo, hi)
+    assert (d.e <= _products_summed(left, right).e * (1 + 1e-9) + 1e-15).all()
+
+
+def test_dot_keeps_the_cancellation_of_a_quadratic_lyapunov_derivative():
+    """grad V . F for the cart-pole under LQR with V = x^T P x (P A + A^T P = -I): on a box
+    away from 0 the joint bound proves V' < 0 where the products summed cannot."""
+    import numpy as np
+    import scipy.linalg as sl
+    import nlc.controllers as controllers
+    cp = systems.make("cartpole")
+    A, B = cp.linearize()
+    K = B.T @ sl.solve_continuous_are(A, B, np.eye(4), np.eye(1))
+    P = sl.solve_continuous_lyapunov((A - B @ K).T, -np.eye(4))
+    u = controllers.make("linear", cp, K=K.tolist()).double()
+    v = vnets.make("quadratic", 4, P=P.tolist()).double()
+    c = torch.tensor([[0.05, 0.02, -0.03, 0.04]], dtype=torch.float64)
+    lo, hi = c - 0.002, c + 0.002
+    X = Affine.variables(lo, hi)
+    J = v.symbolic(Jet.variables(X, order=1), AFFINE_JET)
+    F = cp.f_vector(X, u.symbolic(X, AFFINE), AFFINE)
+    gs, fs = [J.g[..., i] for i in range(4)], [F[..., i] for i in range(4)]
+    joint, summed = dot(gs, fs), _products_summed(gs, fs)
+    pts = _points(lo, hi).reshape(-1, 4).requires_grad_(True)
+    (gv,) = torch.autograd.grad(v(pts).sum(), pts)
+    with torch.no_grad():
+        ref = (gv * cp.f(pts, u(pts))).sum(-1).reshape(1, -1)
+    _holds(joint, ref, lo, hi)
+    assert float(ref.max()) < 0 and float(joint.hi) < 0 < float(summed.hi)
 
 
 def test_unbounded_arguments_give_unbounded_not_wrong_models():
