@@ -41,7 +41,7 @@ from .base import Falsifier, Problem, Result, Status, register
 from .affine import AFFINE, AFFINE_JET, Affine, dot
 from .interval import INTERVAL, Interval, Jet, JetOps, nan_to
 
-__all__ = ["DEFAULT_MAX_BOXES", "RELAXATIONS", "IntervalVerifier", "bound_violation", "bound_value",
+__all__ = ["DEFAULT_MAX_BOXES", "RELAXATIONS", "IntervalVerifier", "bound_violation", "bound_value", "bound_quadratic",
            "branch_and_bound", "BranchAndBound"]
 
 _JET = JetOps()
@@ -100,6 +100,16 @@ def bound_value(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxation
     lo_b = torch.maximum(J.v.lo, nan_to(centred.lo, -math.inf))
     hi_b = torch.minimum(J.v.hi, nan_to(centred.hi, math.inf))
     return Interval(lo_b, hi_b)
+
+
+def bound_quadratic(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, P) -> Interval:
+    """An enclosure of ``x^T P x`` (``P`` symmetric, ``(n, n)``) on the boxes, shape ``(B,)``:
+    the linear relaxation of the state (through the region's coordinates) with the quadratic
+    form bounded as a whole (:func:`falsifiers.affine.dot`)."""
+    X = _state(problem, lo, hi)
+    PX = AFFINE.linear(X, torch.as_tensor(P, dtype=torch.float64))
+    n = lo.shape[-1]
+    return dot([X[..., i] for i in range(n)], [PX[..., i] for i in range(n)]).interval()
 
 
 def _state(problem: Problem, lo, hi) -> Affine:

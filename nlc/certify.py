@@ -6,9 +6,10 @@
    ``rho = (lambda_min(Q) - 2 |P| delta) / (|P| M)`` (capped at ``R``), ``Q = -(A^T P + P A)``.
    The ellipsoid ``E = {x^T P x <= lambda_min(P) rho^2}`` is then forward invariant and in the
    region of attraction.
-2. Neural: with ``r_in`` a radius inside ``E`` and ``c1`` an upper bound of ``V`` on
-   ``[-r_in, r_in]^n``, prove ``V > c1`` outside ``E``'s inscribed ball (so ``{V <= c1}`` lies
-   in ``E``) and ``V' < 0`` on ``{V <= c2}`` minus the ball of ``r_in``, with ``c2`` below a
+2. Neural: with ``c1`` below ``V`` on the boundary of ``E`` (sampled; the proof follows) and
+   ``r_in`` a radius whose box has ``V < c1`` (bounded), prove that every box of the domain
+   outside ``E``'s inscribed ball lies in ``E`` (``x^T P x <= gamma`` bounded on it) or has
+   ``V > c1`` (so ``{V <= c1}`` lies in ``E``), and ``V' < 0`` on ``{V <= c2}`` minus the ball of ``r_in``, with ``c2`` below a
    sound lower bound of ``V`` on the domain boundary (so ``{V <= c2}`` stays in the domain).
    Then every trajectory from ``{V <= c2}`` enters ``{V <= c1}`` and converges to the origin.
 
@@ -33,7 +34,7 @@ import torch
 from falsifiers import Condition, Problem, Region, Status
 from falsifiers.interval import INTERVAL, Interval, Jet, JetOps
 from falsifiers.coords import Coordinates
-from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bound_value, branch_and_bound
+from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bound_quadratic, bound_value, branch_and_bound
 from .lqr import LMIError, lyapunov_lmi
 from .premises import check_premises
 
@@ -53,6 +54,9 @@ class LocalCertificate:
     inner_radius: float = 0.0
     P: list = field(default_factory=list)
     hessian_bound: float = math.nan
+    #: ``E = {x^T P x <= gamma}``, ``gamma = lambda_min(P) rho^2`` with the sound lower bound
+    #: of ``lambda_min(P)``, so that ``E`` lies in the ball of radius ``rho``
+    gamma: float = 0.0
 
 
 @dataclass
@@ -138,7 +142,8 @@ def local_certificate(system, ctrl, splits: int | None = None, radii: int = 30) 
             return LocalCertificate(False, f"the local certificate's radius is not positive ({rho})", P=P.tolist())
         if rho >= 0.7 * R or rho > best.rho:
             inner = rho * math.sqrt(p_min / p_norm)
-            best = LocalCertificate(True, "quadratic certificate on the ball of radius rho", rho, inner, P.tolist(), M)
+            best = LocalCertificate(True, "quadratic certificate on the ball of radius rho", rho, inner, P.tolist(), M,
+                                    p_min * rho * rho * _SAFETY)
         if rho >= 0.7 * R:
             break
         R *= 0.7
@@ -281,13 +286,20 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     transform = _whitening(v64, loc, system.domain) if coordinates == "whitened" else None
     base = Problem(system, v64, c64, Region(system.domain, 0.0), Condition())
     n = system.n_states
-    # c1: half the smallest V sampled on E's inscribed sphere, so {V <= c1} can fit inside E;
+    # c1: half the smallest V sampled on a surface inside E, so that {V <= c1} can fit inside E:
+    # in whitened coordinates E's boundary (E is then close to a ball of z, cheap to resolve by
+    # boxes of z), in state coordinates E's inscribed sphere (E may be a thin ellipsoid there,
+    # whose boundary takes many boxes of x; the annulus then reaches further in instead);
     # r_in: a radius whose box has V below c1 (a sound upper bound), so it lies in {V <= c1}
+    P_loc = torch.tensor(loc.P, dtype=torch.float64)
     gen = torch.Generator().manual_seed(0)
     d = torch.randn(4096, n, generator=gen, dtype=torch.float64)
-    sphere = loc.inner_radius * d / d.norm(dim=-1, keepdim=True)
+    if transform is not None:
+        surface = d * (loc.gamma / ((d @ P_loc) * d).sum(-1, keepdim=True)).sqrt()
+    else:
+        surface = loc.inner_radius * d / d.norm(dim=-1, keepdim=True)
     with torch.no_grad():
-        c1 = 0.5 * float(v64(sphere).min())
+        c1 = 0.5 * float(v64(surface).min())
     r_in = loc.inner_radius
     for _ in range(80):
         box_hi = float(bound_value(base, torch.full((1, n), -r_in, dtype=torch.float64),
@@ -298,10 +310,15 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     else:
         return Certificate(False, "unknown", "no ball around the origin found inside {V <= c1}", loc,
                            wall_time_s=time.perf_counter() - t0)
-    # {V <= c1} inside E: V > c1 on the domain outside E's inscribed ball
+    # {V <= c1} inside E: every box of the domain outside E's inscribed ball either lies in E
+    # (x^T P x <= gamma on it) or has V > c1 on it
     outer = Region(system.domain, loc.inner_radius, transform=transform)
     framed = Problem(system, v64, c64, outer, Condition())
-    out_e = branch_and_bound(outer, lambda lo, hi: bound_value(framed, lo, hi, relaxation).lo > c1, None, settings)
+
+    def outside_e(lo, hi):
+        return (bound_value(framed, lo, hi, relaxation).lo > c1) | (bound_quadratic(framed, lo, hi, P_loc).hi <= loc.gamma)
+
+    out_e = branch_and_bound(outer, outside_e, None, settings)
     boxes = out_e.stats["boxes"]
     if not out_e.complete:
         return Certificate(False, "unknown", f"could not prove V > {c1:.3g} outside the local ellipsoid "

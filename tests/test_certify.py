@@ -36,6 +36,48 @@ def test_unstable_origin_is_not_certified(system, K):
     assert not cert.certified and cert.status == "unknown"
 
 
+def _cartpole_closed_form(scale=0.5):
+    import scipy.linalg as sl
+    cp = systems.make("cartpole", domain=[scale] * 4)
+    A, B = cp.linearize()
+    K = B.T @ sl.solve_continuous_are(A, B, np.eye(4), np.eye(1))
+    P = sl.solve_continuous_lyapunov((A - B @ K).T, -np.eye(4))
+    return cp, vnets.make("quadratic", 4, P=P.tolist()).double(), controllers.make("linear", cp, K=K.tolist()).double()
+
+
+@pytest.mark.parametrize("coordinates", ["state", "whitened"])
+def test_the_cart_pole_closed_form_is_certified_and_agrees_with_simulation(coordinates):
+    """4 states: LQR with the quadratic V of its Lyapunov equation (P A + A^T P = -I), on the
+    box scaled to half. Unknown after 20,000,000 boxes while grad V . F was bounded product by
+    product; certified once the products' quadratic parts are bounded together."""
+    cp, v, u = _cartpole_closed_form()
+    cert = certify(cp, v, u, max_boxes=400_000, coordinates=coordinates)
+    assert cert.certified, cert.reason
+    x = cp.domain.sample(200_000, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        inside = x[v(x) <= cert.level][:200]
+    assert len(inside) > 20
+    tr = simulate(cp, u, inside, t_final=20.0, dt=0.01, converge_tol=1e-3)
+    assert tr.converged.all()
+
+
+def test_bound_quadratic_encloses_the_form_on_dense_samples():
+    from falsifiers import Condition, Problem, Region
+    from falsifiers.verify import bound_quadratic
+    cp, v, u = _cartpole_closed_form()
+    P = torch.tensor([[4.0, 1.0, 0.5, 0.0], [1.0, 3.0, 0.2, 0.1], [0.5, 0.2, 2.0, -0.3], [0.0, 0.1, -0.3, 1.0]],
+                     dtype=torch.float64)
+    prob = Problem(cp, v, u, Region(cp.domain, 0.0), Condition())
+    g = torch.Generator().manual_seed(0)
+    lo = torch.rand(16, 4, generator=g, dtype=torch.float64) - 0.5
+    hi = lo + 0.2 * torch.rand(16, 4, generator=g, dtype=torch.float64)
+    q = bound_quadratic(prob, lo, hi, P)
+    pts = lo[:, None] + (hi - lo)[:, None] * torch.rand(16, 5000, 4, generator=g, dtype=torch.float64)
+    vals = torch.einsum("bki,ij,bkj->bk", pts, P, pts)
+    assert (vals >= q.lo[:, None]).all() and (vals <= q.hi[:, None]).all()
+    assert ((q.hi - q.lo) <= (vals.max(1).values - vals.min(1).values) * 3 + 1e-12).all()  # and tight
+
+
 def _lqr_pair():
     sys_ = systems.make("paper_eq12")
     u = controllers.make("linear", sys_).double()
