@@ -18,13 +18,14 @@ import numpy as np
 def _rows(name, system, vnet, ctrl, settings, max_boxes):
     from nlc.certify import certify
 
-    for relaxation, branching in settings:
+    for relaxation, branching, coordinates in settings:
         t = time.perf_counter()
-        cert = certify(system, vnet, ctrl, max_boxes=max_boxes, relaxation=relaxation, branching=branching)
+        cert = certify(system, vnet, ctrl, max_boxes=max_boxes, relaxation=relaxation, branching=branching,
+                       coordinates=coordinates)
         wall = time.perf_counter() - t
         level = "-" if cert.level is None else f"{cert.level:.4g}"
         frac = "-" if cert.area_fraction is None else f"{cert.area_fraction:.3f}"
-        yield (f"| {name} | {system.n_states} | {relaxation} | {branching} | {cert.status} | {cert.boxes:,} "
+        yield (f"| {name} | {system.n_states} | {relaxation} | {branching} | {coordinates} | {cert.status} | {cert.boxes:,} "
                f"| {wall:.1f} | {level} | {frac} |")
 
 
@@ -49,24 +50,27 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.verify_scaling", description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="*")
     p.add_argument("--settings", nargs="+", default=["affine/sensitivity", "centred/sensitivity", "centred/widest"],
-                   help="relaxation/branching pairs to compare (relaxation: affine, centred, natural; "
-                        "branching: sensitivity, widest)")
+                   help="RELAXATION/BRANCHING[/COORDINATES] settings to compare (relaxation: affine, "
+                        "affine+centred, centred, natural; branching: sensitivity, widest; coordinates: state "
+                        "(default), whitened)")
     p.add_argument("--max-boxes", type=int, default=1_000_000)
     p.add_argument("--rigid-body", action="store_true")
     p.add_argument("--lqr", nargs="+", default=[], metavar="SYSTEM[:HALF_WIDTH]",
-                   help="add the closed form u = -Kx (LQR on the linearisation) with the quadratic V of "
-                        "the closed loop's Lyapunov equation, on the system's box scaled to HALF_WIDTH")
+                   help="add the closed form u = -Kx (LQR on the linearisation, Q = R = I) with the Riccati "
+                        "solution as quadratic V, on the system's box scaled by HALF_WIDTH")
     a = p.parse_args(argv)
     from falsifiers.verify import RELAXATIONS
-    settings = [tuple(x.split("/")) for x in a.settings]
-    for pair in settings:
-        if len(pair) != 2 or pair[0] not in RELAXATIONS or pair[1] not in ("sensitivity", "widest"):
-            p.error(f"--settings expects RELAXATION/BRANCHING such as affine/sensitivity, got {'/'.join(pair)!r}")
+    settings = [tuple(x.split("/")) + (("state",) if x.count("/") == 1 else ()) for x in a.settings]
+    for triple in settings:
+        if len(triple) != 3 or triple[0] not in RELAXATIONS or triple[1] not in ("sensitivity", "widest") \
+                or triple[2] not in ("state", "whitened"):
+            p.error("--settings expects RELAXATION/BRANCHING[/COORDINATES] such as affine/widest/whitened, "
+                    f"got {'/'.join(triple)!r}")
     from pathlib import Path
     from nlc.rundir import load_run
 
-    print("| run | n | relaxation | branching | status | boxes | seconds | certified level | certified fraction |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| run | n | relaxation | branching | coordinates | status | boxes | seconds | certified level | certified fraction |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for run in a.runs:
         try:
             _, system, vnet, ctrl = load_run(run)
