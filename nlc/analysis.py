@@ -272,12 +272,7 @@ def estimate_roa_level(vnet, system: System, controller, n_samples: int = 200_00
     gen = torch.Generator().manual_seed(seed)
     dtype = next(vnet.parameters()).dtype
     x = system.domain.sample(n_samples, gen, dtype=dtype)
-    lo, hi = system.domain.tensors(dtype)
-    # points on the boundary: one coordinate pinned to a face
-    b = system.domain.sample(n_samples // 4, gen, dtype=dtype)
-    face = torch.randint(0, system.n_states, (len(b),), generator=gen)
-    side = torch.randint(0, 2, (len(b),), generator=gen).bool()
-    b[torch.arange(len(b)), face] = torch.where(side, hi[face], lo[face])
+    b = system.domain.boundary_sample(n_samples // 4, gen, dtype=dtype)
     with torch.no_grad():
         c_boundary = float(vnet(b).min())
     v, vdot, _ = lie_derivative(vnet, system, controller, x)

@@ -67,6 +67,11 @@ class LoopConfig:
     grad_clip: float = 10.0
     pretrain_steps: int = 500
     pretrain_target: str = "lqr"
+    #: where V must decrease: "box" (the domain minus the ball) or "sublevel" (only inside
+    #: ``{V <= level_fraction * min V on the domain boundary}``, re-estimated every iteration: the
+    #: set a certificate can prove, for systems whose box is larger than any region of attraction)
+    region: str = "box"
+    level_fraction: float = 0.9
 
     def validate(self):
         for k in ("iterations", "steps_per_iteration", "batch_size", "n_initial", "final_check_factor", "max_data"):
@@ -80,6 +85,12 @@ class LoopConfig:
         for k in ("lr_v", "lr_u", "grad_clip"):
             _number(f"loop.{k}", getattr(self, k), minimum=0.0, strict=True)
         _number("loop.exclude_radius", self.exclude_radius, minimum=0.0)
+        if self.region not in ("box", "sublevel"):
+            raise ConfigError(f"loop.region must be 'box' or 'sublevel', got {self.region!r}")
+        _number("loop.level_fraction", self.level_fraction, minimum=0.0, strict=True)
+        if self.level_fraction > 1:
+            raise ConfigError(f"loop.level_fraction must be <= 1 (a fraction of V's minimum on the boundary), "
+                              f"got {self.level_fraction!r}")
         _number("loop.jitter_scale", self.jitter_scale, minimum=0.0)
 
 

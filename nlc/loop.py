@@ -245,6 +245,18 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
     if config.trainer.name != "cegis":
         return _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, run_path, bar, started)
 
+    # loop.region = "sublevel": V must decrease only inside {V <= level}, level a fraction of V's
+    # minimum on the boundary samples (drawn from the seed alone, so a resumed run sees the same)
+    boundary = None
+    if config.loop.region == "sublevel":
+        boundary = system.domain.boundary_sample(8192, torch.Generator().manual_seed(config.seed + 7), dtype=dtype)
+
+    def current_level():
+        if boundary is None:
+            return None
+        with torch.no_grad():
+            return config.loop.level_fraction * float(vnet(boundary.to(device)).min())
+
     t_start = time.perf_counter() - t_used
     it = start
     try:
@@ -253,10 +265,11 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
                 break
             t_iter = time.perf_counter()
             losses, gv, gu = [], [], []
+            level = current_level()
             for _ in range(config.loop.steps_per_iteration):
                 idx = torch.randint(0, len(data), (min(config.loop.batch_size, len(data)),), generator=gen)
                 x = data[idx].to(device)
-                loss = lyapunov_risk(system, vnet, ctrl, x, config, canonical)
+                loss = lyapunov_risk(system, vnet, ctrl, x, config, canonical, level)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 gv.append(_grad_norm(vnet.parameters()))
@@ -269,7 +282,9 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
                         f"(iteration {it - 1 if it else 'none'}) is in {run_path}. Lower loop.lr_v / loop.lr_u.")
                 opt.step()
                 losses.append(loss_value)
-            problem = falsifiers.Problem(system, vnet, ctrl, region, condition, seed=config.seed * 100_003 + it)
+            level = current_level()
+            searched = region if level is None or not level > 0 else dataclasses.replace(region, level=level)
+            problem = falsifiers.Problem(system, vnet, ctrl, searched, condition, seed=config.seed * 100_003 + it)
             result = falsifier(problem, warm)
             final_check = False
             if not result.found and result.status != falsifiers.Status.UNAVAILABLE:
@@ -297,7 +312,8 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
                             "cex_grad_v_norm": at[0], "cex_f_norm": at[1],
                             "falsifier_status": str(result.status), "final_check": final_check,
                             "evaluations": result.stats.get("evaluations"),
-                            "data_size": len(data), "wall_time_s": time.perf_counter() - t_iter})
+                            "data_size": len(data), "wall_time_s": time.perf_counter() - t_iter,
+                            **({} if level is None else {"level": level})})
             it += 1
             if not len(pts):
                 status = "falsifier_clean"

@@ -10,16 +10,21 @@ from .config import ConfigError, RunConfig
 __all__ = ["lyapunov_risk", "pretrain_v"]
 
 
-def lyapunov_risk(system, vnet, ctrl, x, config: RunConfig, canonical: bool):
+def lyapunov_risk(system, vnet, ctrl, x, config: RunConfig, canonical: bool, level: float | None = None):
     """The empirical Lyapunov risk on ``x: (N, n)``.
 
     Reduced (eq. 5, with margin and decay rate): ``mean relu(V' + margin + rate ||x||^2 + decay V)``.
     Canonical (eq. 2): adds ``mean relu(-V) + V(0)^2`` for V not positive definite by construction.
+    ``level``: the decrease term counts only the points with ``V <= level`` (``loop.region =
+    "sublevel"``); the other terms count every point.
     """
     fx = system.f(x, ctrl(x))
     v, vdot = vnet.value_and_lie(x, fx)
     c = config.loss
-    risk = torch.relu(vdot + c.margin + c.margin_rate * (x * x).sum(-1) + c.decay_rate * v).mean()
+    decrease = torch.relu(vdot + c.margin + c.margin_rate * (x * x).sum(-1) + c.decay_rate * v)
+    if level is not None:
+        decrease = decrease * (v.detach() <= level).to(decrease.dtype)
+    risk = decrease.mean()
     if c.lower_bound_rate:
         risk = risk + torch.relu(c.lower_bound_rate * (x * x).sum(-1) - v).mean()
     if canonical:

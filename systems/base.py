@@ -71,6 +71,15 @@ class Box:
         r = torch.rand(n, self.dim, generator=generator, dtype=dtype)  # CPU generator: same draws on any device
         return lo + (hi - lo) * r.to(device=lo.device)
 
+    def boundary_sample(self, n: int, generator: torch.Generator | None = None, dtype=torch.float64) -> torch.Tensor:
+        """Uniform samples of the box with one coordinate pinned to a face, shape ``(n, dim)``."""
+        lo, hi = self.tensors(dtype)
+        b = self.sample(n, generator, dtype=dtype)
+        face = torch.randint(0, self.dim, (n,), generator=generator)
+        side = torch.randint(0, 2, (n,), generator=generator).bool()
+        b[torch.arange(n), face] = torch.where(side, hi[face], lo[face])
+        return b
+
     def grid(self, points_per_axis: int, dtype=torch.float64, device=None):
         """A regular grid including the bounds, shape ``(points_per_axis ** dim, dim)``."""
         axes = [torch.linspace(a, b, points_per_axis, dtype=dtype, device=device)

@@ -53,6 +53,37 @@ def test_reduced_risk_matches_hand_computation():
     torch.testing.assert_close(lyapunov_risk(sys_, v, u, x, cfg, canonical=False), expected)
 
 
+def test_sublevel_risk_counts_only_the_points_below_the_level():
+    sys_ = systems.make("paper_eq12")
+    v = vnets.make("quadratic", 2).double()
+    u = controllers.make("none", sys_).double()  # open loop: V' > 0 somewhere
+    x = torch.randn(256, 2, dtype=torch.float64) * 0.5
+    cfg = RunConfig()
+    P = v.matrix().detach()
+    vx = ((x @ P) * x).sum(-1)
+    fx = sys_.f(x, u(x)).detach()
+    per_point = torch.relu(2 * ((x @ P) * fx).sum(-1) + cfg.loss.margin_rate * (x * x).sum(-1))
+    level = float(vx.median())
+    expected = (per_point * (vx <= level)).mean()
+    got = lyapunov_risk(sys_, v, u, x, cfg, canonical=False, level=level)
+    torch.testing.assert_close(got, expected)
+    assert 0 < float(got) < float(lyapunov_risk(sys_, v, u, x, cfg, canonical=False))
+
+
+def test_sublevel_region_searches_and_records_the_level(tmp_path):
+    """loop.region = "sublevel": each iteration's level is level_fraction x V's minimum on the
+    boundary samples (recomputed here at the end); bad settings are one ConfigError each."""
+    res = synthesise(tiny(tmp_path, loop={**TINY["loop"], "region": "sublevel", "level_fraction": 0.5}), progress=False)
+    levels = [h["level"] for h in res.history]
+    assert len(levels) == 4 and all(lv > 0 for lv in levels)
+    b = res.system.domain.boundary_sample(8192, torch.Generator().manual_seed(7), dtype=torch.float32)
+    with torch.no_grad():
+        assert levels[-1] == pytest.approx(0.5 * float(res.vnet(b).min()), rel=1e-6)
+    for key, bad in (("region", "ball"), ("level_fraction", 1.5), ("level_fraction", 0.0)):
+        with pytest.raises(ConfigError, match=f"loop.{key}"):
+            tiny(tmp_path, loop={**TINY["loop"], key: bad})
+
+
 def test_canonical_risk_adds_positivity():
     sys_ = systems.make("paper_eq12")
     v = vnets.make("mlp", 2).double()
