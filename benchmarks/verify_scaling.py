@@ -29,9 +29,11 @@ def _rows(name, system, vnet, ctrl, settings, max_boxes):
                f"| {wall:.1f} | {level} | {frac} |")
 
 
-def _lqr_closed_form(name, scale):
-    """``u = -Kx`` from LQR on the linearisation and ``V = x'Sx``, the Riccati solution (the LQR
-    cost-to-go: ``V' = -x'(Q + K'RK)x`` on the linearisation)."""
+def _lqr_closed_form(name, scale, v_kind="lyapunov"):
+    """``u = -Kx`` from LQR on the linearisation (``Q = R = I``) and ``V = x'Px``: ``P`` solves
+    the closed loop's Lyapunov equation ``A_cl' P + P A_cl = -I`` (``"lyapunov"``), or is the
+    Riccati solution ``S``, the LQR cost-to-go (``"riccati"``)."""
+    import scipy.linalg
     import nlc.controllers as controllers
     import nlc.vnets as vnets
     import systems
@@ -41,6 +43,8 @@ def _lqr_closed_form(name, scale):
     sys_ = systems.make(name, domain=half)
     A, B = sys_.linearize()
     K, S = lqr(A, B)
+    if v_kind == "lyapunov":
+        S = scipy.linalg.solve_continuous_lyapunov((A - B @ np.asarray(K)).T, -np.eye(sys_.n_states))
     u = controllers.make("linear", sys_, K=K.tolist()).double()
     v = vnets.make("quadratic", sys_.n_states, P=np.asarray(S).tolist()).double()
     return sys_, u, v
@@ -56,8 +60,11 @@ def main(argv=None) -> int:
     p.add_argument("--max-boxes", type=int, default=1_000_000)
     p.add_argument("--rigid-body", action="store_true")
     p.add_argument("--lqr", nargs="+", default=[], metavar="SYSTEM[:HALF_WIDTH]",
-                   help="add the closed form u = -Kx (LQR on the linearisation, Q = R = I) with the Riccati "
-                        "solution as quadratic V, on the system's box scaled by HALF_WIDTH")
+                   help="add the closed form u = -Kx (LQR on the linearisation, Q = R = I) with a quadratic V "
+                        "(--lqr-v), on the system's box scaled by HALF_WIDTH")
+    p.add_argument("--lqr-v", choices=["lyapunov", "riccati"], default="lyapunov",
+                   help="the closed form's V: the closed loop's Lyapunov equation with Q = I (default) or "
+                        "the Riccati solution")
     a = p.parse_args(argv)
     from falsifiers.verify import RELAXATIONS
     settings = [tuple(x.split("/")) + (("state",) if x.count("/") == 1 else ()) for x in a.settings]
@@ -92,8 +99,8 @@ def main(argv=None) -> int:
             print(row, flush=True)
     for spec in a.lqr:
         name, _, scale = spec.partition(":")
-        sys_, u, v = _lqr_closed_form(name, float(scale) if scale else 1.0)
-        label = f"{name} (LQR u = -Kx, V = Riccati x'Sx{', box x' + scale if scale else ''})"
+        sys_, u, v = _lqr_closed_form(name, float(scale) if scale else 1.0, a.lqr_v)
+        label = f"{name} (LQR u = -Kx, {a.lqr_v} V{', box x ' + scale if scale else ''})"
         for row in _rows(label, sys_, v, u, settings, a.max_boxes):
             print(row, flush=True)
     return 0
