@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import statistics
 import sys
 import time
@@ -127,6 +128,8 @@ def main(argv=None) -> int:
                     RunConfig.from_dict(cfg)  # a lever out of range fails here, before any cell runs
                     d = Path(a.out) / variant / f"{system}__cegis__{a.vnet}__s{seed}"
                     if not (d / "summary.json").is_file():
+                        if d.exists():
+                            shutil.rmtree(d)  # an unfinished cell starts over
                         todo.append((cfg, str(d)))
     except (KeyError, ConfigError, systems.UnknownNameError, systems.ParameterError) as e:
         print(f"error: {e.args[0] if isinstance(e, KeyError) else e}", file=sys.stderr)
