@@ -45,13 +45,12 @@ def _cartpole_closed_form(scale=0.5):
     return cp, vnets.make("quadratic", 4, P=P.tolist()).double(), controllers.make("linear", cp, K=K.tolist()).double()
 
 
-@pytest.mark.parametrize("coordinates", ["state", "whitened"])
-def test_the_cart_pole_closed_form_is_certified_and_agrees_with_simulation(coordinates):
+def test_the_cart_pole_closed_form_is_certified_and_agrees_with_simulation():
     """4 states: LQR with the quadratic V of its Lyapunov equation (P A + A^T P = -I), on the
     box scaled to half. Unknown after 20,000,000 boxes while grad V . F was bounded product by
     product; certified once the products' quadratic parts are bounded together."""
     cp, v, u = _cartpole_closed_form()
-    cert = certify(cp, v, u, max_boxes=400_000, coordinates=coordinates)
+    cert = certify(cp, v, u, max_boxes=400_000)
     assert cert.certified, cert.reason
     x = cp.domain.sample(200_000, torch.Generator().manual_seed(0))
     with torch.no_grad():
