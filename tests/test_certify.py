@@ -195,3 +195,17 @@ def test_whitened_coordinates_certify_the_same_level():
     assert white.level == pytest.approx(plain.level)
     with pytest.raises(ValueError, match="coordinates"):
         certify(sys_, v, u, coordinates="polar")
+
+
+@pytest.mark.slow
+def test_the_committed_cart_pole_polarnet_is_certified(tmp_path, capsys):
+    """The 4-state example the README names (about 4 minutes): nlc.verify with 4,000,000 boxes
+    in whitened coordinates certifies the saved PolarNet and controller (466,840 boxes)."""
+    import shutil
+    from pathlib import Path
+    src = Path(__file__).resolve().parents[1] / "benchmarks/results/examples/cartpole__cegis__polarnet__s0"
+    run = tmp_path / "run"
+    shutil.copytree(src, run)
+    assert verify_main([str(run), "--max-boxes", "4000000", "--coordinates", "whitened", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["certified"] and out["boxes"] == 466_840 and out["level"] == pytest.approx(0.0023357, rel=1e-4)
