@@ -207,5 +207,5 @@ def test_the_committed_cart_pole_polarnet_is_certified(tmp_path, capsys):
     run = tmp_path / "run"
     shutil.copytree(src, run)
     assert verify_main([str(run), "--max-boxes", "4000000", "--coordinates", "whitened", "--json"]) == 0
-    out = json.loads(capsys.readouterr().out)
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["certified"] and out["boxes"] == 466_840 and out["level"] == pytest.approx(0.0023357, rel=1e-4)
