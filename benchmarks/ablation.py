@@ -27,7 +27,8 @@ SYSTEMS = ["paper_eq12", "paper_appendix", "scalar_fig1", "inverted_pendulum", "
 #: one change each from the cegis defaults (nested config keys)
 VARIANTS = {
     "default": {},
-    "lower_bound_0.1": {"loss": {"lower_bound_rate": 0.1}},
+    "lower_bound_0": {"loss": {"lower_bound_rate": 0.0}},  # the default until this ablation
+    "lower_bound_0.1": {"loss": {"lower_bound_rate": 0.1}},  # the default since
     "decay_0.1": {"loss": {"decay_rate": 0.1}},
     "margin_0.01": {"loss": {"margin": 0.01}},
     "lqr_start": {"controller": {"name": "lqr_mlp", "params": {}}},

@@ -34,13 +34,15 @@ class LossConfig:
     are not positive definite by construction and the reduced risk (eq. 5) otherwise.
     A point counts as violating when ``V' + margin + margin_rate ||x||^2 >= 0``.
     ``lower_bound_rate`` adds ``mean relu(rate ||x||^2 - V)``: it keeps V from flattening into
-    a valley that reaches the domain boundary (then no sublevel set fits in the domain)."""
+    a valley that reaches the domain boundary (then no sublevel set fits in the domain). 0.1 by
+    default: in the ablation of ``benchmarks/README.md`` (6 systems x 5 seeds) it raised the
+    certified runs from 21 to 27 of 30, lost none, and shortened the runs."""
 
     kind: str = "auto"
     margin: float = 0.0
     margin_rate: float = 0.01
     decay_rate: float = 0.0
-    lower_bound_rate: float = 0.0
+    lower_bound_rate: float = 0.1
 
     def validate(self):
         if self.kind not in ("auto", "canonical", "reduced"):

@@ -124,7 +124,7 @@ def test_ablation_variants_are_config_changes_and_combine():
 
 @pytest.mark.parametrize("variants,match", [
     (["loss.decay_rate=-1"], "loss.decay_rate must be >= 0.0, got -1.0"),
-    (["lower_bound"], "unknown variant 'lower_bound'; choose from default, lower_bound_0.1"),
+    (["lower_bound"], "unknown variant 'lower_bound'; choose from default, lower_bound_0, lower_bound_0.1"),
     (["loop.itertions=3"], "unknown config key 'loop.itertions'. Did you mean 'loop.iterations'?"),
 ])
 def test_ablation_rejects_a_lever_out_of_range_before_running(variants, match, tmp_path, capsys):

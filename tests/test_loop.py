@@ -44,7 +44,7 @@ def test_reduced_risk_matches_hand_computation():
     v = vnets.make("quadratic", 2).double()
     u = controllers.make("linear", sys_).double()
     x = torch.randn(64, 2, dtype=torch.float64) * 0.5
-    cfg = RunConfig.from_dict({"loss": {"margin": 0.01, "margin_rate": 0.1, "decay_rate": 0.2}})
+    cfg = RunConfig.from_dict({"loss": {"margin": 0.01, "margin_rate": 0.1, "decay_rate": 0.2, "lower_bound_rate": 0.0}})
     P = v.matrix().detach()
     fx = sys_.f(x, u(x)).detach()
     vdot = 2 * ((x @ P) * fx).sum(-1)
@@ -58,7 +58,7 @@ def test_sublevel_risk_counts_only_the_points_below_the_level():
     v = vnets.make("quadratic", 2).double()
     u = controllers.make("none", sys_).double()  # open loop: V' > 0 somewhere
     x = torch.randn(256, 2, dtype=torch.float64) * 0.5
-    cfg = RunConfig()
+    cfg = RunConfig.from_dict({"loss": {"lower_bound_rate": 0.0}})
     P = v.matrix().detach()
     vx = ((x @ P) * x).sum(-1)
     fx = sys_.f(x, u(x)).detach()
@@ -82,6 +82,20 @@ def test_sublevel_region_searches_and_records_the_level(tmp_path):
     for key, bad in (("region", "ball"), ("level_fraction", 1.5), ("level_fraction", 0.0)):
         with pytest.raises(ConfigError, match=f"loop.{key}"):
             tiny(tmp_path, loop={**TINY["loop"], key: bad})
+
+
+def test_lower_bound_term_is_added_by_default():
+    sys_ = systems.make("paper_eq12")
+    v = vnets.make("quadratic", 2).double()
+    u = controllers.make("linear", sys_).double()
+    x = torch.randn(128, 2, dtype=torch.float64)
+    with torch.no_grad():
+        for p in v.parameters():
+            p.mul_(0.01)  # V far below 0.1 |x|^2
+    off = RunConfig.from_dict({"loss": {"lower_bound_rate": 0.0}})
+    gap = lyapunov_risk(sys_, v, u, x, RunConfig(), canonical=False) - lyapunov_risk(sys_, v, u, x, off, canonical=False)
+    torch.testing.assert_close(gap, torch.relu(0.1 * (x * x).sum(-1) - v(x)).mean())
+    assert RunConfig().loss.lower_bound_rate == 0.1 and float(gap) > 0
 
 
 def test_canonical_risk_adds_positivity():
