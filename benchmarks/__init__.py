@@ -13,22 +13,6 @@ def write_csv(path: Path, rows: list[dict]) -> None:
         w.writerows(rows)
 
 
-def run_cells(todo: list, jobs: int, on_done) -> None:
-    """Run ``benchmarks.synthesis.run_cell(cfg, run_dir)`` for each ``(cfg, run_dir)`` of
-    ``todo``, in ``jobs`` spawned processes (one torch thread each), calling ``on_done(row)``
-    as each cell finishes."""
-    from benchmarks.synthesis import run_cell
-    if jobs > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
-            for fut in as_completed([pool.submit(run_cell, cfg, d) for cfg, d in todo]):
-                on_done(fut.result())
-    else:
-        for cfg, d in todo:
-            on_done(run_cell(cfg, d))
-
-
 def log_command(out: Path, command: str) -> list[str]:
     """Append ``command`` to ``out/commands.txt`` unless it is there; return every command."""
     log = out / "commands.txt"

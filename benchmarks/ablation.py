@@ -20,7 +20,8 @@ import sys
 import time
 from pathlib import Path
 
-from benchmarks import log_command, run_cells
+from benchmarks import log_command
+from benchmarks.synthesis import run_cells
 
 SYSTEMS = ["paper_eq12", "paper_appendix", "scalar_fig1", "inverted_pendulum", "van_der_pol", "path_following"]
 

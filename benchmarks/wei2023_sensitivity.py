@@ -23,7 +23,8 @@ import sys
 import time
 from pathlib import Path
 
-from benchmarks import log_command, run_cells
+from benchmarks import log_command
+from benchmarks.synthesis import run_cells
 
 STATED = [[[0.0, 1.0], [1.5707963267948966, 0.0]], [[0.0, 0.0], [10.0, -0.5]]]
 VARIANTS = {

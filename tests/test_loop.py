@@ -67,7 +67,7 @@ def test_sublevel_risk_counts_only_the_points_below_the_level():
     expected = (per_point * (vx <= level)).mean()
     got = lyapunov_risk(sys_, v, u, x, cfg, canonical=False, level=level)
     torch.testing.assert_close(got, expected)
-    assert 0 < float(got) < float(lyapunov_risk(sys_, v, u, x, cfg, canonical=False))
+    assert 0 < float(got.detach()) < float(lyapunov_risk(sys_, v, u, x, cfg, canonical=False).detach())
 
 
 def test_sublevel_region_searches_and_records_the_level(tmp_path):
