@@ -199,7 +199,7 @@ def test_whitened_coordinates_certify_the_same_level():
 
 @pytest.mark.slow
 def test_the_committed_cart_pole_polarnet_is_certified(tmp_path, capsys):
-    """The 4-state example the README names (about 4 minutes): nlc.verify with 4,000,000 boxes
+    """The 4-state example the README names (150 s idle): nlc.verify with 4,000,000 boxes
     in whitened coordinates certifies the saved PolarNet and controller (466,840 boxes)."""
     import shutil
     from pathlib import Path
