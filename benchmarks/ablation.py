@@ -17,11 +17,10 @@ import json
 import shutil
 import statistics
 import sys
-import time
 from pathlib import Path
 
 from benchmarks import log_command
-from benchmarks.synthesis import run_cells
+from benchmarks.synthesis import run_and_tabulate
 
 SYSTEMS = ["paper_eq12", "paper_appendix", "scalar_fig1", "inverted_pendulum", "van_der_pol", "path_following"]
 
@@ -138,14 +137,10 @@ def main(argv=None) -> int:
         return 2
     out = Path(a.out)
     command = "python -m benchmarks.ablation " + " ".join(argv if argv is not None else sys.argv[1:])
-    t0 = time.perf_counter()
     print(f"{len(todo)} cells to run", flush=True)
-    run_cells(todo, a.jobs, lambda row: print(f"{row['system']} s{row['seed']}: {row['status']} "
-                                              f"({row['cell_wall_time_s']:.0f} s)", flush=True))
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "table.md").write_text(table(out, command))
-    print((out / "table.md").read_text())
-    print(f"{len(todo)} cells in {time.perf_counter() - t0:.0f} s")
+    run_and_tabulate(todo, a.jobs, lambda row: print(f"{row['system']} s{row['seed']}: {row['status']} "
+                                                     f"({row['cell_wall_time_s']:.0f} s)", flush=True),
+                     out, lambda: table(out, command))
     return 0
 
 

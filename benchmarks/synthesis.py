@@ -102,6 +102,16 @@ def run_cells(todo: list, jobs: int, on_done) -> None:
             on_done(run_cell(cfg, d))
 
 
+def run_and_tabulate(todo: list, jobs: int, report, out: Path, table) -> None:
+    """``run_cells``, then ``out/table.md`` written from ``table()`` and printed with the time."""
+    t0 = time.perf_counter()
+    run_cells(todo, jobs, report)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(table())
+    print((out / "table.md").read_text())
+    print(f"{len(todo)} cells in {time.perf_counter() - t0:.0f} s")
+
+
 def _row(s: dict) -> dict:
     stall = s.get("stall_signature") or {}
     return {

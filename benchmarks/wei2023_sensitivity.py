@@ -20,11 +20,10 @@ import argparse
 import json
 import statistics
 import sys
-import time
 from pathlib import Path
 
 from benchmarks import log_command
-from benchmarks.synthesis import run_cells
+from benchmarks.synthesis import run_and_tabulate
 
 STATED = [[[0.0, 1.0], [1.5707963267948966, 0.0]], [[0.0, 0.0], [10.0, -0.5]]]
 VARIANTS = {
@@ -89,12 +88,8 @@ def main(argv=None) -> int:
                 d = out / variant / f"{a.system}__wei2023__{vnet}__s{seed}"
                 if not (d / "summary.json").is_file():
                     todo.append((_config(a.system, vnet, seed, variant), str(d)))
-    t0 = time.perf_counter()
-    run_cells(todo, a.jobs, lambda row: print(f"{row['system']} {row['vnet']} s{row['seed']}: {row['status']}", flush=True))
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "table.md").write_text(_table(out, command))
-    print((out / "table.md").read_text())
-    print(f"{len(todo)} cells in {time.perf_counter() - t0:.0f} s")
+    run_and_tabulate(todo, a.jobs, lambda row: print(f"{row['system']} {row['vnet']} s{row['seed']}: {row['status']}",
+                                                     flush=True), out, lambda: _table(out, command))
     return 0
 
 
