@@ -52,12 +52,31 @@ def test_the_cart_pole_closed_form_is_certified_and_agrees_with_simulation():
     cp, v, u = _cartpole_closed_form()
     cert = certify(cp, v, u, max_boxes=400_000)
     assert cert.certified, cert.reason
-    x = cp.domain.sample(200_000, torch.Generator().manual_seed(0))
+    _certified_set_converges(cp, v, u, cert.level, samples=200_000, keep=200, least=20, t_final=20.0)
+
+
+def _certified_set_converges(sys_, v, u, level, samples, keep, least, t_final):
+    """States sampled in ``{V <= level}`` (at least ``least`` of them) all converge in simulation."""
+    x = sys_.domain.sample(samples, torch.Generator().manual_seed(0))
     with torch.no_grad():
-        inside = x[v(x) <= cert.level][:200]
-    assert len(inside) > 20
-    tr = simulate(cp, u, inside, t_final=20.0, dt=0.01, converge_tol=1e-3)
+        inside = x[v(x) <= level][:keep]
+    assert len(inside) > least
+    tr = simulate(sys_, u, inside, t_final=t_final, dt=0.01, converge_tol=1e-3)
     assert tr.converged.all()
+
+
+def test_a_v_thinner_than_the_local_ellipsoid_passes_the_local_phase():
+    """The acrobot's closed form (P with condition number 6.9e4): {V <= c1} is proved inside the
+    local ellipsoid by boxes that lie in it; before, only boxes with V > c1 counted and the
+    phase stopped at min_width. (Its annulus is not proved within this budget.)"""
+    import scipy.linalg as sl
+    ac = systems.make("acrobot")
+    A, B = ac.linearize()
+    K = B.T @ sl.solve_continuous_are(A, B, np.eye(4), np.eye(1))
+    P = sl.solve_continuous_lyapunov((A - B @ K).T, -np.eye(4))
+    u = controllers.make("linear", ac, K=K.tolist()).double()
+    cert = certify(ac, vnets.make("quadratic", 4, P=P.tolist()).double(), u, max_boxes=60_000)
+    assert "outside the local ellipsoid" not in cert.reason and cert.inner_level > 0, cert.reason
 
 
 def test_bound_quadratic_encloses_the_form_on_dense_samples():
@@ -91,12 +110,7 @@ def test_certified_region_agrees_with_simulation():
     assert cert.certified, cert.reason
     assert 0 < cert.level and 0 < cert.area_fraction < 1
     # every state sampled in the certified sublevel set converges in simulation
-    x = sys_.domain.sample(20000, torch.Generator().manual_seed(0))
-    with torch.no_grad():
-        inside = x[v(x) <= cert.level][:400]
-    assert len(inside) > 100
-    tr = simulate(sys_, u, inside, t_final=30.0, dt=0.01, converge_tol=1e-3)
-    assert tr.converged.all()
+    _certified_set_converges(sys_, v, u, cert.level, samples=20000, keep=400, least=100, t_final=30.0)
 
 
 def _saved_lqr_run(d):
