@@ -6,7 +6,8 @@
 Each variant is one change from the defaults (``default`` is none); ``A+B`` combines variants,
 and a config ``key=value`` (``loss.decay_rate=0.3``) is a variant of its own.
 Every (variant, system, seed) cell is one ``benchmarks.synthesis.run_cell`` run with PolarNet
-(``--vnet``) in ``OUT/<variant>/<cell>``; finished cells are skipped on a re-run. ``table.md``
+(``--vnet``) in ``OUT/<variant>/<cell>``; finished cells (on disk or in ``OUT/cells.jsonl``, see
+``benchmarks.cells``) are skipped on a re-run. ``table.md``
 lists, per variant and system, the certified seeds, the statuses, the median certified area and
 the median wall time, and per variant the total over the systems.
 """
@@ -19,7 +20,7 @@ import statistics
 import sys
 from pathlib import Path
 
-from benchmarks import log_command
+from benchmarks import cells, log_command
 from benchmarks.synthesis import run_and_tabulate
 
 SYSTEMS = ["paper_eq12", "paper_appendix", "scalar_fig1", "inverted_pendulum", "van_der_pol", "path_following"]
@@ -81,9 +82,10 @@ def config(system: str, vnet: str, seed: int, variant: str) -> dict:
 
 def table(out: Path, command: str) -> str:
     rows: dict = {}
-    for f in sorted(out.glob("*/*/summary.json")):
-        variant, cell = f.parent.parent.name, f.parent.name
-        rows.setdefault(variant, {}).setdefault(cell.split("__")[0], []).append(json.loads(f.read_text()))
+    cells.pack(out)
+    for key, summary in cells.finished(out).items():
+        variant, cell = key.split("/")
+        rows.setdefault(variant, {}).setdefault(cell.split("__")[0], []).append(summary)
     lines = ["Commands (one after the other; each runs the cells not yet finished):", "",
              *[f"    {c}" for c in log_command(out, command)], "",
              "| variant | system | seeds | certified | statuses | median certified area | median wall time s |",
@@ -120,6 +122,7 @@ def main(argv=None) -> int:
     import systems
     from nlc.config import ConfigError, RunConfig
     todo = []
+    already = cells.finished(a.out)
     try:
         for variant in a.variants:
             for system in a.systems:
@@ -128,7 +131,7 @@ def main(argv=None) -> int:
                     cfg = config(system, a.vnet, seed, variant)
                     RunConfig.from_dict(cfg)  # a lever out of range fails here, before any cell runs
                     d = Path(a.out) / variant / f"{system}__cegis__{a.vnet}__s{seed}"
-                    if not (d / "summary.json").is_file():
+                    if f"{variant}/{d.name}" not in already:
                         if d.exists():
                             shutil.rmtree(d)  # an unfinished cell starts over
                         todo.append((cfg, str(d)))

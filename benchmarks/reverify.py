@@ -1,9 +1,9 @@
 """Re-verify the certified cells of the committed grids with the current verifier.
 
-``python -m benchmarks.reverify --weights-from COMMIT [--out FILE.jsonl]``: every cell whose
-``summary.json`` says ``certified`` is certified again from its networks, read from ``COMMIT``
-(the tree no longer carries them; ``707819b`` is the last commit that did) or from the cell's
-folder where they are on disk. One JSON line per cell: the old and new status, level and boxes.
+``python -m benchmarks.reverify --weights-from COMMIT [--out FILE.jsonl]``: every finished cell
+(``benchmarks.cells``) whose summary says ``certified`` is certified again from its networks, read
+from the cell's folder where they are on disk, else from ``COMMIT`` (the tree no longer carries
+them; ``707819b`` is the last commit that did). One JSON line per cell: the old and new status, level and boxes.
 A cell that was certified and is not any more is printed as such: the check this script exists
 for is that a fixed verifier does not silently keep a false certificate, and does not lose a
 true one without saying so. Run it with one thread per process (the default here).
@@ -11,7 +11,6 @@ true one without saying so. Run it with one thread per process (the default here
 from __future__ import annotations
 
 import argparse
-import glob
 import json
 import subprocess
 import sys
@@ -20,9 +19,9 @@ import time
 from pathlib import Path
 
 
-def _networks(cell: Path, commit: str | None, into: Path) -> bool:
+def _networks(cell: Path, config: dict, commit: str | None, into: Path) -> bool:
     into.mkdir(parents=True, exist_ok=True)
-    (into / "config.json").write_text((cell / "config.json").read_text())
+    (into / "config.json").write_text(json.dumps(config))
     for name in ("vnet.pt", "controller.pt"):
         if (cell / name).is_file():
             (into / name).write_bytes((cell / name).read_bytes())
@@ -46,29 +45,31 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     from nlc.certify import certify
     from nlc.rundir import load_run
-    cells = sorted({Path(s).parent for s in glob.glob(f"{a.results}/**/cells/*/summary.json", recursive=True)})
+
+    from benchmarks import cells
+    found = [(grid / key, rec) for grid in cells.grids(a.results) for key, rec in cells.records(grid).items()]
     out = open(a.out, "w") if a.out else None
     lost = 0
     with tempfile.TemporaryDirectory() as tmp:
-        for cell in cells:
-            old = json.loads((cell / "summary.json").read_text())
-            if old.get("status") != "certified":
+        for cell, rec in found:
+            old = rec["summary"]
+            if old.get("status") != "certified" or "config" not in rec:
                 continue
             d = Path(tmp) / cell.name
-            if not _networks(cell, a.weights_from, d):
+            if not _networks(cell, rec["config"], a.weights_from, d):
                 print(f"{cell.name}: no networks (pass --weights-from COMMIT)", file=sys.stderr)
                 continue
             _, system, vnet, ctrl = load_run(d)
             t = time.perf_counter()
             cert = certify(system, vnet, ctrl)
-            rec = {"cell": str(cell), "old_status": "certified", "status": cert.status,
+            line = {"cell": str(cell), "old_status": "certified", "status": cert.status,
                    "old_level": old.get("certified_level"), "level": cert.level,
                    "old_boxes": old.get("verifier_boxes"), "boxes": cert.boxes,
                    "seconds": round(time.perf_counter() - t, 2), "reason": cert.reason}
             lost += not cert.certified
-            print(json.dumps(rec), flush=True)
+            print(json.dumps(line), flush=True)
             if out:
-                out.write(json.dumps(rec) + "\n")
+                out.write(json.dumps(line) + "\n")
                 out.flush()
     if lost:
         print(f"{lost} cell(s) no longer certified", file=sys.stderr)

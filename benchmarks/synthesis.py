@@ -5,9 +5,9 @@
     python -m benchmarks.synthesis --stress --out benchmarks/results/stress        # multi-minimum start
     python -m benchmarks.synthesis --scheduler tcp://HOST:8786 ...                # a Dask cluster
 
-Every cell is one ``nlc.loop.synthesise`` run in ``OUT/cells/<cell>``; a cell whose
-``summary.json`` exists is skipped on a re-run, and ``results.csv`` plus one markdown table per
-system are rewritten as each cell finishes. Cells run in a local process pool (``--jobs``) or
+Every cell is one ``nlc.loop.synthesise`` run in ``OUT/cells/<cell>``; a finished cell (on disk
+or in ``OUT/cells.jsonl``, see ``benchmarks.cells``) is skipped on a re-run, and the bundle,
+``results.csv`` and one markdown table per system are rewritten as each cell finishes. Cells run in a local process pool (``--jobs``) or
 on a Dask distributed cluster (``--scheduler``), one torch thread per cell.
 """
 from __future__ import annotations
@@ -21,7 +21,7 @@ import traceback
 from collections import defaultdict
 from pathlib import Path
 
-from benchmarks import write_csv
+from benchmarks import cells, write_csv
 
 SYSTEMS_FULL = ["paper_eq12", "paper_appendix", "scalar_fig1", "inverted_pendulum", "van_der_pol", "path_following"]
 VNETS_FULL = ["polarnet", "mlp", "lyapunov_net", "quadratic_form", "sos_eth"]
@@ -131,15 +131,19 @@ def _row(s: dict) -> dict:
 
 def _load_rows(out: Path) -> list[dict]:
     rows = []
-    for summ in sorted((out / "cells").glob("*/summary.json")):
-        system, trainer, vnet, seed = summ.parent.name.split("__")
+    for cell, summary in cells.finished(out).items():
+        group, name = cell.split("/")
+        if group != "cells":
+            continue
+        system, trainer, vnet, seed = name.split("__")
         row = {"system": system, "vnet": vnet, "trainer": trainer, "seed": int(seed[1:])}
-        row.update(_row(json.loads(summ.read_text())))
+        row.update(_row(summary))
         rows.append(row)
     return rows
 
 
 def write_tables(out: Path, command: str) -> list[Path]:
+    cells.pack(out)
     rows = _load_rows(out)
     if not rows:
         return []
@@ -205,6 +209,7 @@ def reanalyse(out: Path) -> list[str]:
         if (len(eqs), len(crit)) != before:
             changed.append(f"{d.name}: equilibria {before[0]} -> {len(eqs)}, critical points {before[1]} -> {len(crit)}")
         atomic_write_text(json.dumps(s, indent=2), summ)
+    cells.pack(out)
     return changed
 
 
@@ -261,18 +266,19 @@ def main(argv=None) -> int:
     (out / "cells").mkdir(parents=True, exist_ok=True)
     command = "python -m benchmarks.synthesis " + " ".join(argv if argv is not None else sys.argv[1:])
     todo = []
+    already = cells.finished(out)
     # seeds outermost: a grid stopped early has every row at a similar number of seeds
     for seed in seeds:
         for s in systems_:
             for t in trainers_:
                 for v in vnets_:
                     d = out / "cells" / cell_id(s, v, t, seed)
-                    if (d / "summary.json").is_file():
+                    if f"cells/{d.name}" in already:
                         continue
                     if d.exists():
                         shutil.rmtree(d)  # an unfinished cell starts over
                     todo.append((cell_config(s, v, t, seed, a.quick, a.stress, a.verify_time, a.verify_max_boxes), str(d)))
-    print(f"{len(todo)} cells to run ({len(list((out / 'cells').glob('*/summary.json')))} already finished)")
+    print(f"{len(todo)} cells to run ({sum(1 for c in already if c.startswith('cells/'))} already finished)")
     t0 = time.perf_counter()
     done = 0
 

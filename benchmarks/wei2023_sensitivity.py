@@ -17,12 +17,11 @@ certified level. Variants (each one change from ``released``):
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 from pathlib import Path
 
-from benchmarks import log_command
+from benchmarks import cells, log_command
 from benchmarks.synthesis import run_and_tabulate
 
 STATED = [[[0.0, 1.0], [1.5707963267948966, 0.0]], [[0.0, 0.0], [10.0, -0.5]]]
@@ -46,9 +45,9 @@ def _config(system, vnet, seed, variant):
 
 def _table(out: Path, command: str) -> str:
     rows = {}
-    for f in sorted(out.glob("*/*/summary.json")):
-        variant, cell = f.parent.parent.name, f.parent.name
-        s = json.loads(f.read_text())
+    cells.pack(out)
+    for key, s in cells.finished(out).items():
+        variant, cell = key.split("/")
         vnet = cell.split("__")[2]
         rows.setdefault((variant, vnet), []).append(s)
     previous = log_command(out, command)
@@ -82,11 +81,12 @@ def main(argv=None) -> int:
     out = Path(a.out)
     command = "python -m benchmarks.wei2023_sensitivity " + " ".join(argv if argv is not None else sys.argv[1:])
     todo = []
+    already = cells.finished(out)
     for variant in a.variants:
         for vnet in a.vnets:
             for seed in range(a.seeds):
                 d = out / variant / f"{a.system}__wei2023__{vnet}__s{seed}"
-                if not (d / "summary.json").is_file():
+                if f"{variant}/{d.name}" not in already:
                     todo.append((_config(a.system, vnet, seed, variant), str(d)))
     run_and_tabulate(todo, a.jobs, lambda row: print(f"{row['system']} {row['vnet']} s{row['seed']}: {row['status']}",
                                                      flush=True), out, lambda: _table(out, command))
