@@ -112,12 +112,17 @@ def run_and_tabulate(todo: list, jobs: int, report, out: Path, table) -> None:
     print(f"{len(todo)} cells in {time.perf_counter() - t0:.0f} s")
 
 
+def _coord(v: float) -> str:
+    return f"{round(v, 3) + 0.0:.3f}"  # + 0.0: a root at -1e-9 prints as 0.000, not -0.000
+
+
 def _row(s: dict) -> dict:
     stall = s.get("stall_signature") or {}
     return {
         "status": s.get("status"),
         "n_spurious_equilibria": len(s.get("spurious_equilibria") or []),
-        "spurious_equilibria": ";".join(f"({p['x'][0]:.3f},{p['x'][-1]:.3f}){p['kind'][0]}" for p in s.get("spurious_equilibria") or []),
+        "spurious_equilibria": ";".join(f"({_coord(p['x'][0])},{_coord(p['x'][-1])}){p['kind'][0]}"
+                                        for p in s.get("spurious_equilibria") or []),
         "n_critical_points": len(s.get("critical_points") or []),
         "stall_signature": bool(stall.get("stalled")),
         "zero_loss_with_counterexamples": bool(stall.get("zero_loss_with_counterexamples")),

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from benchmarks import ablation, fit_fields, synthesis
+from benchmarks import ablation, cells, fit_fields, synthesis
 from nlc.analysis import critical_points, local_minima
 from nlc.fields import FIELDS
 from nlc.vnets import VNet
@@ -71,6 +71,51 @@ def test_synthesis_quick_grid_writes_tables_and_skips_finished_cells(tmp_path, c
         assert [p["x"] for p in again[key]] == pytest.approx([p["x"] for p in original[key]], abs=1e-9)
     assert again["status"] == original["status"]
     assert synthesis.main(["--reanalyse", "--out", str(tmp_path / "nowhere")]) == 2
+
+    # a fresh clone has the bundle and no cell folders: the same tables, and nothing re-runs
+    tables = {p.name: p.read_text() for p in tmp_path.glob("*.md")}
+    csv_before = (tmp_path / "results.csv").read_text()
+    assert len((tmp_path / cells.BUNDLE).read_text().splitlines()) == 3
+    (tmp_path / "cells").rename(tmp_path.parent / f"{tmp_path.name}-folders")
+    capsys.readouterr()
+    assert synthesis.main(argv) == 0
+    assert "0 cells to run (3 already finished)" in capsys.readouterr().out
+    assert {p.name: p.read_text() for p in tmp_path.glob("*.md")} == tables
+    assert (tmp_path / "results.csv").read_text() == csv_before
+
+
+def _cell(root, name, status, history="iteration,loss\n0,1.0\n"):
+    d = root / name
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps({"system": name.split("/")[-1].split("__")[0]}))
+    (d / "history.csv").write_text(history)
+    (d / "summary.json").write_text(json.dumps({"status": status}))
+    return d
+
+
+def test_cell_bundle_round_trips_and_the_folder_on_disk_wins(tmp_path):
+    assert cells.pack(tmp_path) is None and cells.finished(tmp_path) == {}
+    a = _cell(tmp_path, "cells/a__cegis__polarnet__s0", "certified")
+    _cell(tmp_path, "v1/b__cegis__polarnet__s1", "stalled", history="iteration,loss\n0,2.5\n1,0.5\n")
+    _cell(tmp_path, "cells/unfinished__cegis__polarnet__s0", "x").joinpath("summary.json").unlink()
+    cells.pack(tmp_path)
+    lines = (tmp_path / cells.BUNDLE).read_text().splitlines()
+    assert [json.loads(line)["cell"] for line in lines] == ["cells/a__cegis__polarnet__s0", "v1/b__cegis__polarnet__s1"]
+    finished = [tmp_path / "cells/a__cegis__polarnet__s0", tmp_path / "v1/b__cegis__polarnet__s1"]
+    files = {f: f.read_text() for d in finished for f in d.iterdir()}
+    for f in files:
+        f.unlink()
+    assert cells.unpack(tmp_path) == finished
+    for f, text in files.items():  # the same content (the JSON may be laid out differently)
+        got = f.read_text()
+        assert json.loads(got) == json.loads(text) if f.suffix == ".json" else got == text
+    assert cells.unpack(tmp_path) == []  # a folder that is there is left alone
+    (a / "summary.json").write_text(json.dumps({"status": "unknown"}))  # re-run on disk: the folder wins
+    assert cells.finished(tmp_path)["cells/a__cegis__polarnet__s0"] == {"status": "unknown"}
+    assert cells.grids(tmp_path.parent) == [tmp_path]
+    (tmp_path / cells.BUNDLE).write_text("{not json\n")
+    with pytest.raises(ValueError, match=r"cells.jsonl, line 1: not a cell record .*git checkout"):
+        cells.finished(tmp_path)
 
 
 def test_synthesis_on_a_dask_local_cluster(tmp_path):
