@@ -38,7 +38,10 @@ from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bound_quadrat
 from .lqr import LMIError, lyapunov_lmi
 from .premises import check_premises
 
-__all__ = ["LocalCertificate", "Certificate", "local_certificate", "certify"]
+__all__ = ["LocalCertificate", "Certificate", "COORDINATES", "local_certificate", "certify"]
+
+#: what :func:`certify` splits boxes of: ``auto`` is ``state`` up to 2 states, ``whitened`` above
+COORDINATES = ("auto", "state", "whitened")
 
 _JET = JetOps()
 _SAFETY = 1 - 1e-6
@@ -78,6 +81,8 @@ class Certificate:
     stopped_by: str | None = None
     #: the boxes an ``unknown`` verdict left undecided, ``(K, 2, n)`` lower/upper corners
     unproved: torch.Tensor | None = field(default=None, repr=False)
+    #: the coordinates the boxes were split in (``"state"`` or ``"whitened"``)
+    coordinates: str = "state"
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -234,7 +239,7 @@ def _whitening(v64, loc: LocalCertificate, domain) -> Coordinates:
 
 def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int = DEFAULT_MAX_BOXES,
             level_steps: int = 6, annulus_verifier=None, relaxation: str = "affine",
-            branching: str = "widest", executor=None, coordinates: str = "state") -> Certificate:
+            branching: str = "widest", executor=None, coordinates: str = "auto") -> Certificate:
     """Certify asymptotic stability of the origin with region of attraction ``{V <= c2}``.
 
     The certified level ``c2`` is searched downwards from a sound lower bound of ``V`` on the
@@ -247,7 +252,10 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     processes (``nlc.cluster.DaskExecutor``; the verdict is the serial one). ``coordinates``:
     ``"state"`` splits boxes of the state; ``"whitened"`` boxes of ``z = L^T x`` with the local
     certificate's ``P = L L^T`` (``falsifiers.coords``), where sublevel sets of a V close to
-    ``x^T P x`` are nearly balls however ill-conditioned ``P`` is.
+    ``x^T P x`` are nearly balls however ill-conditioned ``P`` is; ``"auto"`` (the default) takes
+    state coordinates up to 2 states and whitened ones above (measured in ``benchmarks/README.md``:
+    the 4-state cart-pole is certified in whitened coordinates with fewer boxes, a trained one
+    only there).
 
     Budgets: ``max_boxes`` boxes in all (every phase draws on the same count), so the verdict
     is a function of the networks alone; ``time_limit`` seconds, off by default, is an explicit
@@ -257,6 +265,18 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
         raise ValueError(f"certify max_boxes must be a positive int, got {max_boxes!r}")
     if time_limit is not None and not (isinstance(time_limit, (int, float)) and time_limit > 0):
         raise ValueError(f"certify time_limit must be None or a positive number of seconds, got {time_limit!r}")
+    if coordinates not in COORDINATES:
+        raise ValueError(f"certify coordinates must be one of {', '.join(COORDINATES)}, got {coordinates!r}")
+    if coordinates == "auto":
+        coordinates = "state" if system.n_states <= 2 else "whitened"
+    cert = _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_verifier, relaxation, branching,
+                    executor, coordinates)
+    cert.coordinates = coordinates
+    return cert
+
+
+def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_verifier, relaxation, branching,
+             executor, coordinates) -> Certificate:
     t0 = time.perf_counter()
     v64, c64 = copy.deepcopy(vnet).cpu().double(), copy.deepcopy(ctrl).cpu().double()
     failed = check_premises(system, v64, c64)
@@ -281,8 +301,6 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
         return IntervalVerifier(max_boxes=boxes, time_limit=t, relaxation=relaxation,
                                 branching=branching, executor=executor), None
 
-    if coordinates not in ("state", "whitened"):
-        raise ValueError(f"certify coordinates must be 'state' or 'whitened', got {coordinates!r}")
     transform = _whitening(v64, loc, system.domain) if coordinates == "whitened" else None
     base = Problem(system, v64, c64, Region(system.domain, 0.0), Condition())
     n = system.n_states

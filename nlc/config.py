@@ -108,6 +108,9 @@ class RunConfig:
     verifier: str = "interval"
     verify_max_boxes: int = 1_000_000
     verify_time_limit: float | None = None
+    #: the boxes the verifier splits: ``auto`` (state up to 2 states, whitened above), ``state``
+    #: or ``whitened`` (``nlc.certify.certify``)
+    verify_coordinates: str = "auto"
     loss: LossConfig = LossConfig()
     loop: LoopConfig = LoopConfig()
     trainer: ComponentConfig = ComponentConfig("cegis")
@@ -138,6 +141,8 @@ class RunConfig:
         if self.verifier not in ("interval", "dreal", "none"):
             raise ConfigError(f"verifier must be 'interval', 'dreal' or 'none', got {self.verifier!r}")
         _integer("verify_max_boxes", self.verify_max_boxes, minimum=1)
+        if self.verify_coordinates not in ("auto", "state", "whitened"):
+            raise ConfigError(f"verify_coordinates must be 'auto', 'state' or 'whitened', got {self.verify_coordinates!r}")
         if self.verify_time_limit is not None:
             _number("verify_time_limit", self.verify_time_limit, minimum=0.0, strict=True)
         if self.dtype not in ("float32", "float64"):

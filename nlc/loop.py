@@ -405,7 +405,7 @@ def _certify(config, system, vnet, ctrl):
     if config.verifier == "dreal":
         annulus = falsifiers.make("dreal", **({"timeout": config.verify_time_limit} if config.verify_time_limit else {}))
     return certify(system, vnet, ctrl, time_limit=config.verify_time_limit, max_boxes=config.verify_max_boxes,
-                   annulus_verifier=annulus)
+                   annulus_verifier=annulus, coordinates=config.verify_coordinates)
 
 
 def _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, run_path, bar, started) -> RunResult:

@@ -52,6 +52,7 @@ def test_the_cart_pole_closed_form_is_certified_and_agrees_with_simulation():
     cp, v, u = _cartpole_closed_form()
     cert = certify(cp, v, u, max_boxes=400_000)
     assert cert.certified, cert.reason
+    assert cert.coordinates == "whitened"  # the default above 2 states
     _certified_set_converges(cp, v, u, cert.level, samples=200_000, keep=200, least=20, t_final=20.0)
 
 
@@ -206,6 +207,8 @@ def test_whitened_coordinates_certify_the_same_level():
     plain = certify(sys_, v, u)
     white = certify(sys_, v, u, coordinates="whitened")
     assert plain.certified and white.certified
+    assert (plain.coordinates, white.coordinates) == ("state", "whitened")  # auto is the state in 2-D
+    assert plain.boxes == certify(sys_, v, u, coordinates="state").boxes
     assert white.level == pytest.approx(plain.level)
     with pytest.raises(ValueError, match="coordinates"):
         certify(sys_, v, u, coordinates="polar")

@@ -158,8 +158,9 @@ def test_slice_names_two_states_of_the_system(tmp_path, capsys):
     ("cartpole", "system.params.mp=-0.1", "cartpole mp must be a finite number > 0, got -0.1"),
     ("pendulum_small_torque", "system.params.u_limit=0", "pendulum_small_torque u_limit must be a finite number > 0"),
     ("path_tracking", "system.params.u_max=0.05", "u_max must exceed the equilibrium input L / R = 0.1"),
+    ("cartpole", "verify_coordinates=polar", "verify_coordinates must be 'auto', 'state' or 'whitened', got 'polar'"),
 ])
-def test_a_physical_parameter_out_of_range_is_one_error(system, setting, message, tmp_path, capsys):
+def test_a_parameter_or_setting_out_of_range_is_one_error(system, setting, message, tmp_path, capsys):
     assert main(["--system", system, "--set", setting, "--out", str(tmp_path), *TINY]) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
