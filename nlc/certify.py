@@ -40,7 +40,7 @@ from .premises import check_premises
 
 __all__ = ["LocalCertificate", "Certificate", "COORDINATES", "local_certificate", "certify"]
 
-#: what :func:`certify` splits boxes of: ``auto`` is ``state`` up to 2 states, ``whitened`` above
+#: what :func:`certify` splits boxes of: ``auto`` is ``state`` up to 3 states, ``whitened`` above
 COORDINATES = ("auto", "state", "whitened")
 
 _JET = JetOps()
@@ -253,9 +253,9 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     ``"state"`` splits boxes of the state; ``"whitened"`` boxes of ``z = L^T x`` with the local
     certificate's ``P = L L^T`` (``falsifiers.coords``), where sublevel sets of a V close to
     ``x^T P x`` are nearly balls however ill-conditioned ``P`` is; ``"auto"`` (the default) takes
-    state coordinates up to 2 states and whitened ones above (measured in ``benchmarks/README.md``:
-    the 4-state cart-pole is certified in whitened coordinates with fewer boxes, a trained one
-    only there).
+    state coordinates up to 3 states and whitened ones above (measured in ``benchmarks/README.md``:
+    a trained 4-state cart-pole is certified only whitened, the 3-state ``nonpoly2`` takes more
+    boxes whitened).
 
     Budgets: ``max_boxes`` boxes in all (every phase draws on the same count), so the verdict
     is a function of the networks alone; ``time_limit`` seconds, off by default, is an explicit
@@ -268,7 +268,7 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     if coordinates not in COORDINATES:
         raise ValueError(f"certify coordinates must be one of {', '.join(COORDINATES)}, got {coordinates!r}")
     if coordinates == "auto":
-        coordinates = "state" if system.n_states <= 2 else "whitened"
+        coordinates = "state" if system.n_states <= 3 else "whitened"
     cert = _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_verifier, relaxation, branching,
                     executor, coordinates)
     cert.coordinates = coordinates

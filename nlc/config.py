@@ -108,7 +108,7 @@ class RunConfig:
     verifier: str = "interval"
     verify_max_boxes: int = 1_000_000
     verify_time_limit: float | None = None
-    #: the boxes the verifier splits: ``auto`` (state up to 2 states, whitened above), ``state``
+    #: the boxes the verifier splits: ``auto`` (state up to 3 states, whitened above), ``state``
     #: or ``whitened`` (``nlc.certify.certify``)
     verify_coordinates: str = "auto"
     loss: LossConfig = LossConfig()

@@ -52,7 +52,7 @@ def main(argv=None) -> int:
                    help="which side of a box is split (default widest)")
     p.add_argument("--coordinates", choices=("auto", "state", "whitened"), default="auto",
                    help="split boxes of the state or of z = L^T x, with L L^T the local certificate's P "
-                        "(default auto: the state up to 2 states, whitened above)")
+                        "(default auto: the state up to 3 states, whitened above)")
     p.add_argument("--jobs", type=_positive(int), default=1,
                    help="worker processes for the branch and bound (a local Dask cluster; needs dask)")
     p.add_argument("--scheduler", help="address of a Dask scheduler to run the branch and bound on")

@@ -207,7 +207,7 @@ def test_whitened_coordinates_certify_the_same_level():
     plain = certify(sys_, v, u)
     white = certify(sys_, v, u, coordinates="whitened")
     assert plain.certified and white.certified
-    assert (plain.coordinates, white.coordinates) == ("state", "whitened")  # auto is the state in 2-D
+    assert (plain.coordinates, white.coordinates) == ("state", "whitened")  # auto is the state up to 3 states
     assert plain.boxes == certify(sys_, v, u, coordinates="state").boxes
     assert white.level == pytest.approx(plain.level)
     with pytest.raises(ValueError, match="coordinates"):
