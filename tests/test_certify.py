@@ -52,7 +52,7 @@ def test_the_cart_pole_closed_form_is_certified_and_agrees_with_simulation():
     cp, v, u = _cartpole_closed_form()
     cert = certify(cp, v, u, max_boxes=400_000)
     assert cert.certified, cert.reason
-    assert cert.coordinates == "whitened"  # the default above 2 states
+    assert cert.coordinates == "whitened"  # the default above 3 states
     _certified_set_converges(cp, v, u, cert.level, samples=200_000, keep=200, least=20, t_final=20.0)
 
 
