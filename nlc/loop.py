@@ -246,16 +246,23 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
         return _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, run_path, bar, started)
 
     # loop.region = "sublevel": V must decrease only inside {V <= level}, level a fraction of V's
-    # minimum on the boundary samples (drawn from the seed alone, so a resumed run sees the same)
-    boundary = None
+    # minimum on the boundary samples (drawn from the seed alone, so a resumed run sees the same),
+    # but never below V's maximum on the sphere of 3x the excluded radius: a V whose sublevel sets
+    # shrank into the excluded ball would leave the falsifier nothing to search (an unstable
+    # linearisation then passed as falsifier clean)
+    boundary = ring = None
     if config.loop.region == "sublevel":
-        boundary = system.domain.boundary_sample(8192, torch.Generator().manual_seed(config.seed + 7), dtype=dtype)
+        g = torch.Generator().manual_seed(config.seed + 7)
+        boundary = system.domain.boundary_sample(8192, g, dtype=dtype)
+        d = torch.randn(1024, system.n_states, generator=g, dtype=dtype)
+        ring = system.domain.project(3 * config.loop.exclude_radius * d / d.norm(dim=-1, keepdim=True))
 
     def current_level():
         if boundary is None:
             return None
         with torch.no_grad():
-            return config.loop.level_fraction * float(vnet(boundary.to(device)).min())
+            return max(config.loop.level_fraction * float(vnet(boundary.to(device)).min()),
+                       float(vnet(ring.to(device)).max()))
 
     t_start = time.perf_counter() - t_used
     it = start

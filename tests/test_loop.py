@@ -76,12 +76,30 @@ def test_sublevel_region_searches_and_records_the_level(tmp_path):
     res = synthesise(tiny(tmp_path, loop={**TINY["loop"], "region": "sublevel", "level_fraction": 0.5}), progress=False)
     levels = [h["level"] for h in res.history]
     assert len(levels) == 4 and all(lv > 0 for lv in levels)
-    b = res.system.domain.boundary_sample(8192, torch.Generator().manual_seed(7), dtype=torch.float32)
+    b, ring = _boundary_and_ring(res.system, seed=0, radius=TINY["loop"].get("exclude_radius", 0.02))
     with torch.no_grad():
-        assert levels[-1] == pytest.approx(0.5 * float(res.vnet(b).min()), rel=1e-6)
+        assert levels[-1] == pytest.approx(max(0.5 * float(res.vnet(b).min()), float(res.vnet(ring).max())), rel=1e-6)
+        assert levels[-1] == pytest.approx(0.5 * float(res.vnet(b).min()), rel=1e-6)  # the floor is far below here
     for key, bad in (("region", "ball"), ("level_fraction", 1.5), ("level_fraction", 0.0)):
         with pytest.raises(ConfigError, match=f"loop.{key}"):
             tiny(tmp_path, loop={**TINY["loop"], key: bad})
+
+
+def _boundary_and_ring(system, seed, radius):
+    g = torch.Generator().manual_seed(seed + 7)
+    b = system.domain.boundary_sample(8192, g, dtype=torch.float32)
+    d = torch.randn(1024, system.n_states, generator=g, dtype=torch.float32)
+    return b, 3 * radius * d / d.norm(dim=-1, keepdim=True)
+
+
+def test_sublevel_region_keeps_the_ring_outside_the_excluded_ball(tmp_path):
+    """A level far below V on the sphere of 3x the excluded radius would leave the falsifier an
+    empty region (an inverted-pendulum seed with an unstable linearisation passed as falsifier
+    clean that way): the level is floored at V's maximum on that sphere."""
+    res = synthesise(tiny(tmp_path, loop={**TINY["loop"], "region": "sublevel", "level_fraction": 1e-6}), progress=False)
+    _, ring = _boundary_and_ring(res.system, seed=0, radius=TINY["loop"].get("exclude_radius", 0.02))
+    with torch.no_grad():
+        assert res.history[-1]["level"] == pytest.approx(float(res.vnet(ring).max()), rel=1e-6)
 
 
 def test_lower_bound_term_is_added_by_default():
