@@ -341,9 +341,9 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
                         warm, status = new, None
                     elif cert.status == "unknown" and it < config.loop.iterations and \
                             _learnable(system, vnet, ctrl, cert, config, canonical, dtype, device):
-                        # unproved is not refuted: train on the boxes the verifier could not
-                        # decide (their centres) and go on while iterations remain
-                        centres = _unproved_centres(cert).to(dtype)
+                        # unproved is not refuted: train where the verifier could not decide
+                        # and go on while iterations remain
+                        centres = _undecided_points(system, cert, config).to(dtype)
                         history[-1]["verifier_unproved_added"] = len(centres)
                         data = add_verifier_counterexamples(data, centres, region, config.loop.max_data)
                         warm, status = None, None
@@ -390,20 +390,30 @@ def add_verifier_counterexamples(data: torch.Tensor, points: torch.Tensor, regio
     return torch.cat([data, region.domain.project(points)])[-max_data:]
 
 
-def _unproved_centres(cert, most: int = 4096) -> torch.Tensor:
-    """The centres of the first ``most`` boxes an ``unknown`` verdict left undecided."""
-    return cert.unproved.mean(1)[:most]
+def _undecided_points(system, cert, config, most: int = 4096) -> torch.Tensor:
+    """Where an ``unknown`` verdict leaves the learner something to train on: the centres of the
+    first ``most`` boxes it left undecided or, when the local certificate failed (an unstable or
+    too wide linearisation at 0, which no box search reaches), points on spheres of 1 to 3 times
+    the falsifier's excluded radius, just outside the ball the falsifier does not search."""
+    if cert.unproved is not None and len(cert.unproved):
+        return cert.unproved.mean(1)[:most]
+    if cert.local is not None and not cert.local.ok:
+        g = torch.Generator().manual_seed(config.seed + 11)
+        d = torch.randn(most, system.n_states, generator=g, dtype=torch.float64)
+        r = config.loop.exclude_radius * (1 + 2 * torch.rand(most, 1, generator=g, dtype=torch.float64))
+        return system.domain.project(r * d / d.norm(dim=-1, keepdim=True))
+    return torch.zeros(0, system.n_states, dtype=torch.float64)
 
 
 def _learnable(system, vnet, ctrl, cert, config, canonical, dtype, device) -> bool:
-    """Whether the boxes an ``unknown`` verdict left give the learner anything: their centres
-    have a positive risk (at risk 0 the loss has no gradient there, and another round would
-    spend the same verification on the same V)."""
-    if cert.unproved is None or not len(cert.unproved):
+    """Whether an ``unknown`` verdict gives the learner anything: the points of
+    :func:`_undecided_points` have a positive risk (at risk 0 the loss has no gradient there,
+    and another round would spend the same verification on the same V)."""
+    points = _undecided_points(system, cert, config)
+    if not len(points):
         return False
-    centres = _unproved_centres(cert).to(device, dtype)
     with torch.enable_grad():
-        risk = lyapunov_risk(system, vnet, ctrl, centres, config, canonical)
+        risk = lyapunov_risk(system, vnet, ctrl, points.to(device, dtype), config, canonical)
     return float(risk.detach()) > 0
 
 

@@ -212,8 +212,16 @@ def test_unknown_goes_on_only_where_the_risk_is_positive():
     lo = torch.tensor([[[0.5, 0.5], [0.6, 0.6]]], dtype=torch.float64)  # x1 = x2 > 0: V' = 2 x1 x2 + ... > 0
     cert = Certificate(False, "unknown", "budget", LocalCertificate(False, ""), unproved=lo)
     assert _learnable(sys_, v, u, cert, cfg, False, torch.float32, "cpu")
-    assert not _learnable(sys_, v, u, Certificate(False, "unknown", "budget", LocalCertificate(False, "")),
-                          cfg, False, torch.float32, "cpu")
+    local_ok = LocalCertificate(True, "", rho=0.1, inner_radius=0.05)
+    assert not _learnable(sys_, v, u, Certificate(False, "unknown", "budget", local_ok),
+                          cfg, False, torch.float32, "cpu")  # no undecided box: nothing to add
+    # a failed local certificate (here: the open loop is unstable at 0) trains just outside
+    # the falsifier's excluded ball, where V' > 0
+    assert _learnable(sys_, v, u, Certificate(False, "unknown", "not Hurwitz", LocalCertificate(False, "")),
+                      cfg, False, torch.float32, "cpu")
+    from nlc.loop import _undecided_points
+    ring = _undecided_points(sys_, Certificate(False, "unknown", "", LocalCertificate(False, "")), cfg).norm(dim=-1)
+    assert len(ring) == 4096 and ring.min() >= 0.02 - 1e-12 and ring.max() <= 0.06 + 1e-12
     stable = systems.make("nonpoly0")
     cert_s = Certificate(False, "unknown", "budget", LocalCertificate(False, ""),
                          unproved=torch.tensor([[[0.2, 0.2], [0.3, 0.3]]], dtype=torch.float64))
