@@ -33,6 +33,7 @@ VARIANTS = {
     "decay_0.1": {"loss": {"decay_rate": 0.1}},
     "margin_0.01": {"loss": {"margin": 0.01}},
     "lqr_start": {"controller": {"name": "lqr_mlp", "params": {}}},
+    "mlp_start": {"controller": {"name": "mlp", "params": {}}},  # what controller auto was before the ablation
     "data_16k": {"loop": {"n_initial": 16384}},
     "falsifier_4x": {"falsifier": {"name": "pgd", "params": {"n_starts": 16384}}},
 }

@@ -28,7 +28,7 @@ import torch
 import falsifiers
 from nlc_registry import UnknownNameError
 from .certify import certify
-from .components import build
+from .components import build, resolve_controller, saved_controller
 from .config import ConfigError, RunConfig
 from .errors import Interrupted, TrainingDiverged
 from .report import at_counterexamples, detect, initial_states, provenance, stall_signature, summarise
@@ -146,7 +146,7 @@ def _resolve(config, resume, iterations=None):
         ckpt_path = run_path / "checkpoint.pt"
         if not (run_path / "config.json").is_file() or not ckpt_path.is_file():
             raise ConfigError(f"--resume {run_path}: expected a run directory with config.json and checkpoint.pt")
-        config = RunConfig.from_dict(json.loads((run_path / "config.json").read_text()))
+        config = saved_controller(RunConfig.from_dict(json.loads((run_path / "config.json").read_text())))
         state = torch.load(ckpt_path, weights_only=False)
         if state.get("format") != FORMAT_VERSION:
             raise ConfigError(f"{ckpt_path} has checkpoint format {state.get('format')}, expected {FORMAT_VERSION}")
@@ -186,6 +186,7 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
     elif config.trainer.params:
         raise ConfigError(f"trainer 'cegis' takes its settings from loop.*, got trainer.params {config.trainer.params}")
 
+    config = resolve_controller(config)  # the name it resolves to is what config.json keeps
     system, vnet, ctrl, falsifier = build(config)
     if system.n_states >= 2 and max(config.figure_slice) >= system.n_states:
         raise ConfigError(f"--slice {config.figure_slice[0]},{config.figure_slice[1]}: {system.name} has states "

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import torch
 
-from .components import build
+from .components import build, saved_controller
 from .config import RunConfig
 
 __all__ = ["FORMAT_VERSION", "RUN_FILES", "load_run", "atomic_save", "atomic_write_text", "write_history",
@@ -29,7 +29,7 @@ def load_run(run_dir) -> tuple:
     for f in RUN_FILES:
         if not (d / f).is_file():
             raise FileNotFoundError(f"{d} is not a finished run directory (no {f}); run python -m nlc.run first")
-    config = RunConfig.from_dict(json.loads((d / "config.json").read_text())).replace(device="cpu")
+    config = saved_controller(RunConfig.from_dict(json.loads((d / "config.json").read_text()))).replace(device="cpu")
     system, vnet, ctrl, _ = build(config)
     vnet.load_state_dict(torch.load(d / "vnet.pt", map_location="cpu"))
     ctrl.load_state_dict(torch.load(d / "controller.pt", map_location="cpu"))

@@ -188,7 +188,7 @@ def test_autonomous_system_end_to_end(tmp_path, capsys):
     d = _run_dir(out)
     s = json.loads((d / "summary.json").read_text())
     assert s["status"] == "certified" and s["converged_fraction"] == 1.0
-    assert json.loads((d / "config.json").read_text())["controller"]["name"] == "auto"
+    assert json.loads((d / "config.json").read_text())["controller"]["name"] == "none"  # auto, resolved
     from nlc.verify import main as verify_main
     assert verify_main([str(d)]) == 0
     capsys.readouterr()

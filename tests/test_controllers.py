@@ -112,3 +112,29 @@ def test_unknown_controller_and_parameter():
         controllers.make("lqr_mpl", systems.make("paper_eq12"))
     with pytest.raises(TypeError, match="no parameter 'hiden'.*Did you mean 'hidden'"):
         controllers.make("mlp", systems.make("paper_eq12"), hiden=(4,))
+
+
+class _Unstabilisable(systems.System):
+    """x1' = x1 (no input reaches it), x2' = u: LQR does not exist."""
+    name, n_states, n_inputs = "unstabilisable", 2, 1
+    domain = systems.Box((-1.0, -1.0), (1.0, 1.0))
+
+    def f(self, x, u):
+        return torch.stack([x[..., 0], u[..., 0]], -1)
+
+    def f_symbolic(self, x, u, ops):
+        return [x[0], u[0]]
+
+
+@pytest.mark.parametrize("system,expected", [("paper_eq12", "mlp"), ("paper_appendix", "mlp"),
+                                             ("inverted_pendulum", "lqr_mlp"), ("van_der_pol", "lqr_mlp"),
+                                             ("cartpole", "lqr_mlp"), ("nonpoly0", "none")])
+def test_auto_controller_starts_at_lqr_unless_its_closed_loop_has_another_equilibrium(system, expected):
+    from nlc.analysis import closed_loop_equilibria
+    from nlc.components import controller_name
+    from nlc.config import RunConfig
+    sys_ = systems.make(system)
+    assert controller_name(RunConfig(), sys_) == expected
+    if expected == "mlp":  # why: LQR's closed loop has a root away from 0 in the domain
+        assert closed_loop_equilibria(sys_, controllers.make("linear", sys_).double())
+    assert controller_name(RunConfig(), _Unstabilisable()) == "mlp"

@@ -14,7 +14,7 @@ import nlc.controllers as controllers
 import nlc.vnets as vnets
 import systems
 from nlc.config import ConfigError, RunConfig
-from nlc.loop import lyapunov_risk, synthesise
+from nlc.loop import load_run, lyapunov_risk, synthesise
 from nlc.run import main
 
 TINY = {
@@ -100,6 +100,22 @@ def test_sublevel_region_keeps_the_ring_outside_the_excluded_ball(tmp_path):
     _, ring = _boundary_and_ring(res.system, seed=0, radius=TINY["loop"].get("exclude_radius", 0.02))
     with torch.no_grad():
         assert res.history[-1]["level"] == pytest.approx(float(res.vnet(ring).max()), rel=1e-6)
+
+
+def test_a_run_saves_the_controller_auto_resolved_to_and_old_auto_runs_still_load(tmp_path):
+    res = synthesise(tiny(tmp_path / "new", system="inverted_pendulum", loop={**TINY["loop"], "iterations": 1}),
+                     progress=False)
+    cfg = json.loads((res.run_dir / "config.json").read_text())
+    assert cfg["controller"]["name"] == "lqr_mlp"
+    _, _, _, ctrl = load_run(res.run_dir)
+    assert type(ctrl).__name__ == "LQRMLPController"
+    # a run saved while auto meant mlp kept "auto" in config.json: it loads as the mlp it was
+    old = synthesise(tiny(tmp_path / "old", system="inverted_pendulum", controller={"name": "mlp"},
+                          loop={**TINY["loop"], "iterations": 1}), progress=False)
+    cfg = json.loads((old.run_dir / "config.json").read_text())
+    (old.run_dir / "config.json").write_text(json.dumps({**cfg, "controller": {"name": "auto", "params": {}}}))
+    _, _, _, ctrl = load_run(old.run_dir)
+    assert type(ctrl).__name__ == "MLPController"
 
 
 def test_lower_bound_term_is_added_by_default():
