@@ -1,0 +1,66 @@
+"""Simulate states sampled in every certified cell's certified set: do they converge?
+
+    python -m benchmarks.simulate_certified benchmarks/results/torque_limited [--samples 300] [--t-final 60]
+
+For each finished cell (``benchmarks.cells``) under the folders given whose summary says
+``certified`` and whose networks are on disk: ``--samples`` states drawn uniformly from the
+domain and kept where ``V <= level`` (the certified level), simulated with the cell's controller
+(``nlc.analysis.simulate``, RK4, saturated as the system says). One markdown row per cell: how
+many converged to within ``--tol`` of the origin by ``--t-final`` s, and how many left the
+domain (none may: the certified set is forward invariant). A certificate promises convergence,
+not a rate, so a row short of all converged wants a longer ``--t-final`` before it says anything.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.simulate_certified", description=__doc__.split("\n\n")[0])
+    p.add_argument("folders", nargs="+", help="benchmark folders (each grid's OUT)")
+    p.add_argument("--samples", type=int, default=300, help="states simulated per cell (default 300)")
+    p.add_argument("--t-final", type=float, default=60.0)
+    p.add_argument("--dt", type=float, default=0.005)
+    p.add_argument("--tol", type=float, default=1e-3, help="converged: ||x(T)|| <= tol (default 1e-3)")
+    a = p.parse_args(argv)
+    import torch
+    torch.set_num_threads(1)
+    from nlc.analysis import simulate
+    from nlc.rundir import RUN_FILES, load_run
+
+    from benchmarks import cells
+    print(f"| cell | certified level | states | converged by {a.t_final:g} s | left the domain |")
+    print("| --- | --- | --- | --- | --- |")
+    short = 0
+    for folder in a.folders:
+        for grid in cells.grids(folder):
+            for key, summary in cells.finished(grid).items():
+                d = grid / key
+                if not summary.get("certified") or not all((d / f).is_file() for f in RUN_FILES):
+                    continue
+                _, system, vnet, ctrl = load_run(d)
+                vnet, ctrl = vnet.double(), ctrl.double()
+                level = summary["certified_level"]
+                x, gen = [], torch.Generator().manual_seed(0)
+                for _ in range(200):  # until enough states of the certified set are drawn
+                    z = system.domain.sample(100_000, gen).double()
+                    with torch.no_grad():
+                        x.append(z[vnet(z) <= level])
+                    if sum(len(c) for c in x) >= a.samples:
+                        break
+                x = torch.cat(x)[:a.samples]
+                tr = simulate(system, ctrl, x, t_final=a.t_final, dt=a.dt, converge_tol=a.tol)
+                n_conv, n_left = int(tr.converged.sum()), int(tr.left.sum())
+                short += n_conv < len(x)
+                print(f"| `{Path(key).name}` ({grid.name}/{Path(key).parent.name}) | {level:.4g} | {len(x)} | "
+                      f"{n_conv} | {n_left} |", flush=True)
+    if short:
+        print(f"{short} cell(s) with states not converged by {a.t_final:g} s: re-run those with a longer --t-final",
+              file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
