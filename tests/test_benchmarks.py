@@ -185,3 +185,16 @@ def test_fit_fields_on_one_field(tmp_path):
     table = (tmp_path / "fit_table.md").read_text()
     assert "| a_single_pole | polarnet |" in table and "c_nine_minima" not in table
     assert (tmp_path / "fig3.png").is_file()
+
+
+def test_simulate_certified_runs_the_cells_with_networks(capsys):
+    """The committed paper_eq12 grid has one cell with its networks (the README's nlc.verify
+    example): its certified set's sampled states all converge (slowly: none is within 1e-3 of
+    the origin by 30 s, all are within 1e-2 by 120 s)."""
+    from pathlib import Path
+    from benchmarks import simulate_certified
+    grid = Path(__file__).resolve().parents[1] / "benchmarks/results/grid/paper_eq12"
+    argv = [str(grid), "--samples", "20", "--t-final", "120", "--dt", "0.05", "--tol", "1e-2"]
+    assert simulate_certified.main(argv) == 0
+    rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| `")]
+    assert rows == ["| `paper_eq12__cegis__polarnet__s0` (paper_eq12/cells) | 0.1204 | 20 | 20 | 0 |"]
