@@ -18,7 +18,7 @@ def lqr_start_is_clean(system) -> bool:
     equilibrium in the domain other than the origin (``nlc.analysis.closed_loop_equilibria``).
     Where it has one, a controller started at LQR starts at a spurious equilibrium: on
     ``paper_eq12`` and ``paper_appendix`` (roots at x1 = +-0.54 and +-0.6) the cegis loop
-    started from LQR certified 0 of 10 seeds each, against 9 and 10 of 10 from a random MLP."""
+    started from LQR certified 0 of 5 seeds each, against 9 and 10 of 10 from a random MLP."""
     from .analysis import closed_loop_equilibria
     try:
         lqr = controllers.make("linear", system).double()
@@ -31,7 +31,7 @@ def controller_name(config: RunConfig, system) -> str:
     """The controller a config names. ``auto``: ``none`` for an autonomous system; ``lqr_mlp``
     (LQR plus a trained correction) where :func:`lqr_start_is_clean`; ``mlp`` otherwise. The
     choice is the ablation's (``benchmarks/README.md``): from LQR, ``inverted_pendulum`` was
-    certified in 9-10 of 10 seeds instead of 3 (a random MLP often starts with the wrong sign of
+    certified in 9 of 10 seeds instead of 3 (a random MLP often starts with the wrong sign of
     gain and never recovers)."""
     if config.controller.name != "auto":
         return config.controller.name
