@@ -93,7 +93,8 @@ def _cell(root, name, status, history="iteration,loss\n0,1.0\n"):
     return d
 
 
-def test_cell_bundle_round_trips_and_the_folder_on_disk_wins(tmp_path):
+def test_cell_bundle_round_trips_and_the_folder_on_disk_wins(tmp_path_factory):
+    tmp_path = tmp_path_factory.mktemp("root") / "grid"
     assert cells.pack(tmp_path) is None and cells.finished(tmp_path) == {}
     a = _cell(tmp_path, "cells/a__cegis__polarnet__s0", "certified")
     _cell(tmp_path, "v1/b__cegis__polarnet__s1", "stalled", history="iteration,loss\n0,2.5\n1,0.5\n")

@@ -154,7 +154,9 @@ def test_loop_runs_and_writes_run_directory(tmp_path):
         assert key in s
     assert s["status"] in ("falsifier_clean", "budget_exhausted", "stalled")
     assert len(s["counterexamples_per_iteration"]) == s["iterations"] == len(res.history)
-    assert RunConfig.from_dict(json.loads((d / "config.json").read_text())) == tiny(tmp_path)
+    saved = RunConfig.from_dict(json.loads((d / "config.json").read_text()))
+    assert saved.controller.name == "mlp"  # auto, resolved (paper_eq12's LQR loop has other roots)
+    assert saved.replace(controller=tiny(tmp_path).controller) == tiny(tmp_path)
 
 
 def test_loop_ends_clean_when_falsifier_finds_nothing(tmp_path):
