@@ -96,7 +96,8 @@ def test_sublevel_region_keeps_the_ring_outside_the_excluded_ball(tmp_path):
     """A level far below V on the sphere of 3x the excluded radius would leave the falsifier an
     empty region (an inverted-pendulum seed with an unstable linearisation passed as falsifier
     clean that way): the level is floored at V's maximum on that sphere."""
-    res = synthesise(tiny(tmp_path, loop={**TINY["loop"], "region": "sublevel", "level_fraction": 1e-6}), progress=False)
+    res = synthesise(tiny(tmp_path, loop={**TINY["loop"], "region": "sublevel", "level_fraction": 1e-6, "iterations": 1}),
+                     progress=False)
     _, ring = _boundary_and_ring(res.system, seed=0, radius=TINY["loop"].get("exclude_radius", 0.02))
     with torch.no_grad():
         assert res.history[-1]["level"] == pytest.approx(float(res.vnet(ring).max()), rel=1e-6)
@@ -109,13 +110,19 @@ def test_a_run_saves_the_controller_auto_resolved_to_and_old_auto_runs_still_loa
     assert cfg["controller"]["name"] == "lqr_mlp"
     _, _, _, ctrl = load_run(res.run_dir)
     assert type(ctrl).__name__ == "LQRMLPController"
-    # a run saved while auto meant mlp kept "auto" in config.json: it loads as the mlp it was
-    old = synthesise(tiny(tmp_path / "old", system="inverted_pendulum", controller={"name": "mlp"},
-                          loop={**TINY["loop"], "iterations": 1}), progress=False)
-    cfg = json.loads((old.run_dir / "config.json").read_text())
-    (old.run_dir / "config.json").write_text(json.dumps({**cfg, "controller": {"name": "auto", "params": {}}}))
-    _, _, _, ctrl = load_run(old.run_dir)
-    assert type(ctrl).__name__ == "MLPController"
+    # a run saved while auto meant mlp kept "auto" in config.json: load_run and --resume read it
+    # through saved_controller, as the mlp it was
+    from nlc.components import resolve_controller, saved_controller
+    old = RunConfig.from_dict({"system": "inverted_pendulum"})
+    assert (saved_controller(old).controller.name, resolve_controller(old).controller.name) == ("mlp", "lqr_mlp")
+    from nlc.components import build
+    _, v, u, _ = build(saved_controller(old))
+    d = tmp_path / "old"
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps(old.to_dict()))
+    torch.save(v.state_dict(), d / "vnet.pt")
+    torch.save(u.state_dict(), d / "controller.pt")
+    assert type(load_run(d)[3]).__name__ == "MLPController"
 
 
 def test_lower_bound_term_is_added_by_default():
