@@ -175,13 +175,19 @@ def _spectral_bounds(A: np.ndarray, P: np.ndarray) -> tuple[float, float, float]
 
 
 def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float = 0.02,
-                          splits: int = 8, relaxation: str = "affine") -> tuple[float, int]:
+                          splits: int = 8, relaxation: str = "affine",
+                          stages: tuple = (0.9, 0.5, 0.2)) -> tuple[float, int]:
     """A sound lower bound of V on the boundary of the domain box, and the boxes it used.
 
-    Best-first branch and bound on the faces: every face starts as ``splits`` cells per free
-    axis (fewer above 3 states: about 1024 a face); the cells whose lower bound is below ``(1 - rtol)`` times the smallest V sampled at
-    any cell's centre are split along their widest free side, until none is or ``max_boxes``
-    cells have been bounded. The bound is the least lower bound over the final cells."""
+    Branch and bound on the faces: every face starts as ``splits`` cells per free axis (fewer
+    above 3 states: about 1024 a face). The cells are refined in stages, each splitting (along
+    the widest free side) every cell whose lower bound is below ``(1 - tol)`` times the
+    smallest V sampled at any cell's centre, for ``tol`` in ``stages`` and then ``rtol``: first
+    the cells far below, then the nearer ones. The least lower bound over the current cells is
+    a sound bound after every round, and the answer is the best of those bounds, so a budget
+    that ends early still returns the bound of the last round it finished (one stage with the
+    final tolerance spent a 4-state budget on cells that were nearly done and returned the
+    bound of its worst, unrefined cell: 0 where V's boundary minimum is 0.125)."""
     lo_d, hi_d = problem.region.domain.tensors(torch.float64)
     n = len(lo_d)
     cells_lo, cells_hi = [], []
@@ -198,31 +204,40 @@ def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float
             cells_lo.append(a)
             cells_hi.append(b)
     lo, hi = torch.cat(cells_lo), torch.cat(cells_hi)
-    settled, used, best = [], 0, math.inf
+    tolerances = [t for t in stages if t > rtol] + [rtol]
     with torch.no_grad():
-        while len(lo):
-            lb = bound_value(problem, lo, hi, relaxation).lo
-            c = 0.5 * (lo + hi)
-            best = min(best, float(problem.vnet.symbolic(Interval(c, c), INTERVAL).hi.min()))
-            used += len(lo)
-            target = (1 - rtol) * best if best > 0 else best - rtol * abs(best)
-            done = ~(lb < target)
-            settled.append(lb[done])
-            lo, hi = lo[~done], hi[~done]
-            if not len(lo):
-                break
-            if used + 2 * len(lo) > max_boxes:
-                settled.append(lb[~done])
-                break
-            w = (hi - lo) / (hi_d - lo_d)
-            axis = torch.argmax(w, dim=-1)
-            mid = c[~done].gather(1, axis[:, None])[:, 0]
-            rows = torch.arange(len(lo))
-            hl, lr = hi.clone(), lo.clone()
-            hl[rows, axis] = mid
-            lr[rows, axis] = mid
-            lo, hi = torch.cat([lo, lr]), torch.cat([hl, hi])
-    return float(torch.cat(settled).min()), used
+        lb = bound_value(problem, lo, hi, relaxation).lo
+        c = 0.5 * (lo + hi)
+        best = float(problem.vnet.symbolic(Interval(c, c), INTERVAL).hi.min())
+        least = lambda b: float(torch.nan_to_num(b, nan=-math.inf).min())  # NaN bounds nothing
+        used, bound = len(lo), least(lb)
+        for tol in tolerances:
+            while True:
+                target = (1 - tol) * best if best > 0 else best - tol * abs(best)
+                split = ~(lb >= target)  # a NaN bound is never settled
+                if not split.any():
+                    break
+                k = int(split.sum())
+                if used + 2 * k > max_boxes:
+                    return bound, used
+                slo, shi = lo[split], hi[split]
+                w = (shi - slo) / (hi_d - lo_d)
+                axis = torch.argmax(w, dim=-1)
+                mid = (0.5 * (slo + shi)).gather(1, axis[:, None])[:, 0]
+                rows = torch.arange(k)
+                hl, lr = shi.clone(), slo.clone()
+                hl[rows, axis] = mid
+                lr[rows, axis] = mid
+                new_lo, new_hi = torch.cat([slo, lr]), torch.cat([hl, shi])
+                new_lb = bound_value(problem, new_lo, new_hi, relaxation).lo
+                cc = 0.5 * (new_lo + new_hi)
+                best = min(best, float(problem.vnet.symbolic(Interval(cc, cc), INTERVAL).hi.min()))
+                used += len(new_lo)
+                keep = ~split
+                lo, hi = torch.cat([lo[keep], new_lo]), torch.cat([hi[keep], new_hi])
+                lb = torch.cat([lb[keep], new_lb])
+                bound = max(bound, least(lb))  # every round's partition gives a sound bound
+    return bound, used
 
 
 def _whitening(v64, loc: LocalCertificate, domain) -> Coordinates:
@@ -343,7 +358,8 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
                            f"({out_e.stop_reason}); V is too flat near the origin for the local certificate",
                            loc, inner_level=c1, boxes=boxes, wall_time_s=time.perf_counter() - t0,
                            stopped_by=out_e.stop_reason, unproved=out_e.unproved)
-    c_boundary, used = _boundary_lower_bound(base, max_boxes=max(1, min(50_000, max_boxes - boxes)),
+    # a fifth of the budget (at least 50,000 boxes): 50,000 did not resolve a 4-state box's faces
+    c_boundary, used = _boundary_lower_bound(base, max_boxes=max(1, min(max(50_000, max_boxes // 5), max_boxes - boxes)),
                                              relaxation=relaxation)
     boxes += used
     if c_boundary <= c1:

@@ -222,6 +222,24 @@ def test_boundary_lower_bound_is_below_and_close_to_the_sampled_minimum(vnet):
     assert 0 < used <= 50_000
 
 
+def test_boundary_lower_bound_on_a_4_state_box_is_useful_when_the_budget_ends_early():
+    """One stage at the final tolerance split every face cell below 98% of the best centre
+    value, and at 20,000 boxes returned the bound of the worst unrefined cell: 7e-5 for this
+    PolarNet, whose boundary minimum is 0.6 (and 0 for a trained cart-pole V at 50,000). The
+    staged search refines the cells far below first and keeps the best finished round's bound."""
+    from nlc.certify import _boundary_lower_bound
+    torch.manual_seed(1)
+    sys_ = systems.make("cartpole")
+    v = vnets.make("polarnet", 4).double()
+    prob = Problem(sys_, v, controllers.make("linear", sys_).double(), Region(sys_.domain, 0.0), Condition())
+    bound, used = _boundary_lower_bound(prob, max_boxes=20_000)
+    with torch.no_grad():
+        sampled = float(v(sys_.domain.boundary_sample(400_000, torch.Generator().manual_seed(0),
+                                                     dtype=torch.float64)).min())
+    assert used <= 20_000
+    assert 0.1 * sampled <= bound <= sampled
+
+
 def test_parallel_search_on_a_local_cluster_gives_the_serial_verdict_and_boxes():
     pytest.importorskip("dask.distributed", reason="the parallel verifier needs dask: pip install 'dask[distributed]'")
     from nlc.cluster import DaskExecutor
