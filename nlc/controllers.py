@@ -152,19 +152,39 @@ class LQRMLPController(Controller):
         K: LQR gain override; ``linearization``: ``(A, B)`` to compute it from instead of autograd
             (the paper's stated linearisation, for instance).
         train_gain: whether ``K`` is trained too (Wei et al.: no).
+        keep_linearization: use ``h(x) - Dh(0) x`` instead of ``h``, which vanishes to second
+            order at 0, so the closed loop's linearisation stays LQR's whatever training does
+            (a trained ``h`` can otherwise move an eigenvalue across the axis inside the ball
+            the falsifier does not search). ``Dh(0)`` is the product of ``h``'s weight matrices
+            (``tanh'(0) = 1``, no biases), the same matrix in torch and in the symbolic form.
     """
 
     def __init__(self, system: System, hidden=(16, 16, 16), K=None, linearization=None,
-                 train_gain: bool = False, saturate: bool = True):
+                 train_gain: bool = False, keep_linearization: bool = False, saturate: bool = True):
         super().__init__(system, saturate)
         K = _lqr_gain(system, linearization=linearization) if K is None else np.asarray(K, float)
         if K.shape != (self.n_inputs, self.n_states):
             raise ParameterError(f"lqr_mlp K must have shape ({self.n_inputs}, {self.n_states}), got {K.shape}")
+        if not isinstance(keep_linearization, bool):
+            raise ParameterError(f"lqr_mlp keep_linearization must be true or false, got {keep_linearization!r}")
         self.K = nn.Parameter(torch.tensor(K, dtype=torch.float32), requires_grad=train_gain)
         self.h = MLP([self.n_states, *_hidden(hidden), self.n_inputs], bias=False, zero_last=True)
+        self.keep_linearization = keep_linearization
+
+    def _h_gain(self, like: torch.Tensor) -> torch.Tensor:
+        """``Dh(0)``, ``(m, n)``: the product of the weight matrices, last first."""
+        J = self.h.layers[0].weight.to(like.dtype)
+        for layer in self.h.layers[1:]:
+            J = layer.weight.to(like.dtype) @ J
+        return J
 
     def _raw(self, x):
-        return -x @ self.K.T.to(x.dtype) + self.h(x)
+        u = -x @ self.K.T.to(x.dtype) + self.h(x)
+        return u - x @ self._h_gain(x).T if self.keep_linearization else u
 
     def _raw_symbolic(self, x, ops):
-        return ops.linear(x, -self.K.detach().double().cpu().numpy()) + self.h.symbolic(x, ops)
+        gain = -self.K.detach().double().cpu().numpy()
+        if self.keep_linearization:
+            with torch.no_grad():
+                gain = gain - self._h_gain(torch.zeros((), dtype=torch.float64)).cpu().numpy()
+        return ops.linear(x, gain) + self.h.symbolic(x, ops)

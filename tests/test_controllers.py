@@ -66,6 +66,39 @@ def test_lqr_mlp_starts_at_lqr():
     torch.testing.assert_close(c(x), -x @ torch.tensor(K).T, rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.parametrize("system", ["inverted_pendulum", "cartpole", "quadrotor2d"])
+def test_lqr_mlp_keep_linearization_holds_the_lqr_jacobian_whatever_the_weights(system):
+    """A trained correction moved the cart-pole's slowest closed-loop eigenvalue from -0.81 to
+    -0.08 (and in another run across the axis); with keep_linearization the Jacobian of u at 0
+    stays -K (finite differences and autograd), the symbolic form agrees, and far from 0 the
+    correction still acts."""
+    from nlc.premises import check_premises
+    import nlc.vnets as vnets
+    sys_ = systems.make(system)
+    n = sys_.n_states
+    free = controllers.make("lqr_mlp", sys_, saturate=False).double()
+    kept = controllers.make("lqr_mlp", sys_, keep_linearization=True, saturate=False).double()
+    torch.manual_seed(0)
+    for p in free.h.parameters():
+        torch.nn.init.normal_(p, std=0.7)
+    kept.h.load_state_dict(free.h.state_dict())
+    zero = torch.zeros(n, dtype=torch.float64)
+    K = kept.K.detach().double()
+    J_free = torch.autograd.functional.jacobian(free, zero)
+    J_kept = torch.autograd.functional.jacobian(kept, zero)
+    assert (J_free + K).abs().max() > 0.1  # the weights do move an unconstrained correction
+    torch.testing.assert_close(J_kept, -K, rtol=0, atol=1e-12)
+    e = 1e-6 * torch.eye(n, dtype=torch.float64)
+    fd = torch.stack([(kept(e[i]) - kept(-e[i])) / 2e-6 for i in range(n)], -1)
+    torch.testing.assert_close(fd, -K, rtol=0, atol=1e-6)
+    x = sys_.domain.sample(64, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(kept.symbolic(x, TORCH), kept(x))
+    assert (kept(x) + x @ K.T).abs().max() > 1e-3
+    assert check_premises(sys_, vnets.make("quadratic", n).double(), kept) is None
+    with pytest.raises(Exception, match="keep_linearization must be true or false"):
+        controllers.make("lqr_mlp", sys_, keep_linearization="yes")
+
+
 @pytest.mark.parametrize("a,b,q,r", [(1.0, 2.0, 3.0, 0.5), (-2.0, 1.0, 1.0, 1.0), (0.0, 0.5, 2.0, 4.0)])
 def test_scalar_lqr_closed_form(a, b, q, r):
     K, S = lqr([[a]], [[b]], [[q]], [[r]])
