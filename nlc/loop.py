@@ -393,11 +393,18 @@ def add_verifier_counterexamples(data: torch.Tensor, points: torch.Tensor, regio
 
 def _undecided_points(system, cert, config, most: int = 4096) -> torch.Tensor:
     """Where an ``unknown`` verdict leaves the learner something to train on: the centres of the
-    first ``most`` boxes it left undecided or, when the local certificate failed (an unstable or
-    too wide linearisation at 0, which no box search reaches), points on spheres of 1 to 3 times
-    the falsifier's excluded radius, just outside the ball the falsifier does not search."""
+    ``most`` smallest boxes it left undecided or, when the local certificate failed (an unstable
+    or too wide linearisation at 0, which no box search reaches), points on spheres of 1 to 3
+    times the falsifier's excluded radius, just outside the ball the falsifier does not search.
+
+    Smallest first: the search is depth first, so what a spent budget leaves are the boxes it
+    split down to where the bound failed and, below them on its stack, the large boxes it never
+    reached; the first ``most`` in stack order were those large boxes, at random points where V
+    already decreased (a cart-pole run trained on them for 8 rounds without V changing)."""
     if cert.unproved is not None and len(cert.unproved):
-        return cert.unproved.mean(1)[:most]
+        lo, hi = system.domain.tensors(torch.float64)
+        size = ((cert.unproved[:, 1] - cert.unproved[:, 0]) / (hi - lo)).max(-1).values
+        return cert.unproved[torch.argsort(size, stable=True)[:most]].mean(1)
     if cert.local is not None and not cert.local.ok:
         g = torch.Generator().manual_seed(config.seed + 11)
         d = torch.randn(most, system.n_states, generator=g, dtype=torch.float64)

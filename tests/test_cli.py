@@ -222,6 +222,13 @@ def test_unknown_goes_on_only_where_the_risk_is_positive():
     from nlc.loop import _undecided_points
     ring = _undecided_points(sys_, Certificate(False, "unknown", "", LocalCertificate(False, "")), cfg).norm(dim=-1)
     assert len(ring) == 4096 and ring.min() >= 0.02 - 1e-12 and ring.max() <= 0.06 + 1e-12
+    # a spent depth-first search leaves its large unreached boxes first and the small ones where
+    # the bound failed last: the small ones are what the learner gets
+    big = torch.tensor([[[-1.0, -1.0], [0.0, 0.0]]] * 5, dtype=torch.float64)
+    tiny = torch.tensor([[[0.10, 0.20], [0.11, 0.21]], [[0.30, 0.40], [0.32, 0.41]]], dtype=torch.float64)
+    cert_mixed = Certificate(False, "unknown", "budget", LocalCertificate(True, ""), unproved=torch.cat([big, tiny]))
+    first = _undecided_points(sys_, cert_mixed, cfg, most=2)
+    torch.testing.assert_close(first, tiny.mean(1))
     stable = systems.make("nonpoly0")
     cert_s = Certificate(False, "unknown", "budget", LocalCertificate(False, ""),
                          unproved=torch.tensor([[[0.2, 0.2], [0.3, 0.3]]], dtype=torch.float64))
