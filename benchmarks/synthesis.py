@@ -44,7 +44,9 @@ QUICK = {
 
 
 def cell_config(system, vnet, trainer, seed, quick=False, stress=None, verify_time=None,
-                verify_max_boxes=1_000_000) -> dict:
+                verify_max_boxes=1_000_000, settings=()) -> dict:
+    """One cell's config; ``settings``: ``KEY=VALUE`` items (``--set``) applied last, to every cell."""
+    from nlc.config import apply_setting
     cfg = {"system": system, "vnet": vnet, "seed": seed, "trainer": {"name": trainer, "params": {}},
            "verify_time_limit": verify_time, "verify_max_boxes": verify_max_boxes}
     for part in (RECIPE[trainer], QUICK[trainer] if quick else {}):
@@ -53,6 +55,8 @@ def cell_config(system, vnet, trainer, seed, quick=False, stress=None, verify_ti
     if stress:
         cfg.setdefault("loop", {})
         cfg["loop"].update({"pretrain_target": f"field:{stress}", "pretrain_steps": 300 if quick else 2000})
+    for item in settings:
+        apply_setting(cfg, item)
     return cfg
 
 
@@ -235,6 +239,9 @@ def main(argv=None) -> int:
     p.add_argument("--verify-time", type=float, default=None,
                    help="an extra wall-clock limit for the verifier in seconds (default: none, so a cell's "
                         "verdict does not depend on the machine's load)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a setting for every cell, as nlc.run --set (repeatable): "
+                        "--set loop.region=sublevel --set controller.params.keep_linearization=true")
     p.add_argument("--reanalyse", action="store_true",
                    help="re-run the equilibrium and critical-point detectors on the finished cells of --out "
                         "(after a detector fix), then exit; re-run the grid command to rewrite its tables")
@@ -264,6 +271,16 @@ def main(argv=None) -> int:
     except systems.UnknownNameError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    from nlc.config import ConfigError, RunConfig
+    try:  # a bad --set is refused before any cell runs
+        for s in systems_:
+            for v in vnets_:
+                for t in trainers_:
+                    RunConfig.from_dict(cell_config(s, v, t, 0, a.quick, a.stress, a.verify_time,
+                                                    a.verify_max_boxes, a.set))
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if a.stress and any(systems.make(s).n_states != 2 for s in systems_):
         print("error: --stress fits 2-D fields: choose 2-state systems with --systems", file=sys.stderr)
         return 2
@@ -282,7 +299,8 @@ def main(argv=None) -> int:
                         continue
                     if d.exists():
                         shutil.rmtree(d)  # an unfinished cell starts over
-                    todo.append((cell_config(s, v, t, seed, a.quick, a.stress, a.verify_time, a.verify_max_boxes), str(d)))
+                    todo.append((cell_config(s, v, t, seed, a.quick, a.stress, a.verify_time, a.verify_max_boxes, a.set),
+                                 str(d)))
     print(f"{len(todo)} cells to run ({sum(1 for c in already if c.startswith('cells/'))} already finished)")
     t0 = time.perf_counter()
     done = 0

@@ -7,13 +7,14 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
 from nlc_registry import ParameterError
 
-__all__ = ["ComponentConfig", "LossConfig", "LoopConfig", "RunConfig", "ConfigError"]
+__all__ = ["ComponentConfig", "LossConfig", "LoopConfig", "RunConfig", "ConfigError", "apply_setting"]
 
 
 class ConfigError(ParameterError):
@@ -211,3 +212,26 @@ def _build(cls, data: Any, prefix: str):
                 raise ConfigError(f"{prefix}{key} must be of type {type(default).__name__}, got {value!r}")
             kwargs[key] = value
     return cls(**kwargs)
+
+
+def apply_setting(data: dict, item: str) -> dict:
+    """Apply one ``KEY=VALUE`` (``--set loop.lr_v=1e-3``) to a config mapping, in place: the key
+    is dotted, the value JSON where it parses (a string otherwise); a component given by name
+    (``"system": "cartpole"``) becomes ``{"name": ...}`` when a key reaches into it."""
+    if not isinstance(item, str) or "=" not in item:
+        raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
+    dotted, value = item.split("=", 1)
+    try:
+        value = json.loads(value)
+    except json.JSONDecodeError:
+        pass
+    keys = dotted.split(".")
+    d = data
+    for k in keys[:-1]:
+        cur = d.get(k)
+        if isinstance(cur, str):
+            cur = {"name": cur}
+        d[k] = cur if isinstance(cur, dict) else {}
+        d = d[k]
+    d[keys[-1]] = value
+    return data

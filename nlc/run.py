@@ -73,20 +73,8 @@ def _load_file(path: str) -> dict:
     return data
 
 
-def _set(data: dict, dotted: str, value):
-    keys = dotted.split(".")
-    d = data
-    for k in keys[:-1]:
-        cur = d.get(k)
-        if isinstance(cur, str):
-            cur = {"name": cur}
-        d[k] = cur if isinstance(cur, dict) else {}
-        d = d[k]
-    d[keys[-1]] = value
-
-
 def config_from_args(args) -> "RunConfig":
-    from .config import ConfigError, RunConfig
+    from .config import ConfigError, RunConfig, apply_setting
     data = RunConfig().to_dict()
     if args.config:
         for k, v in _load_file(args.config).items():
@@ -113,14 +101,7 @@ def config_from_args(args) -> "RunConfig":
         except ValueError:
             raise ConfigError(f"--slice expects two state indices like 0,1, got {args.slice!r}") from None
     for item in args.set:
-        if "=" not in item:
-            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            v = json.loads(v)
-        except json.JSONDecodeError:
-            pass
-        _set(data, k, v)
+        apply_setting(data, item)
     return RunConfig.from_dict(data)
 
 

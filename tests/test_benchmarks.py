@@ -150,6 +150,8 @@ def test_fit_fields_quick(tmp_path):
 @pytest.mark.parametrize("script,argv,match", [
     (synthesis, ["--systems", "paper_eq13"], "unknown system 'paper_eq13'. Did you mean 'paper_eq12'?"),
     (synthesis, ["--vnets", "polarnett"], "unknown V network 'polarnett'. Did you mean 'polarnet'?"),
+    (synthesis, ["--set", "loop.regio=box"], "unknown config key 'loop.regio'. Did you mean 'loop.region'?"),
+    (synthesis, ["--set", "loopregion"], "--set expects KEY=VALUE, got 'loopregion'"),
     (fit_fields, ["--vnets", "polar"], "unknown V network 'polar'"),
     (fit_fields, ["--fields", "e_none"], "unknown field 'e_none'; available: a_single_pole"),
 ])
@@ -158,6 +160,14 @@ def test_benchmark_scripts_reject_unknown_names_with_one_message(script, argv, m
     err = capsys.readouterr().err
     assert match in err and "Traceback" not in err
     assert not (tmp_path / "out").exists()  # nothing written before the names are checked
+
+
+def test_synthesis_settings_apply_to_every_cell_after_the_recipe():
+    cfg = synthesis.cell_config("cartpole", "sos_eth", "cegis", 2, settings=[
+        "loop.region=sublevel", "controller.params.keep_linearization=true", "system.params.domain=[0.5,0.5,0.5,0.5]"])
+    assert cfg["loop"]["region"] == "sublevel" and cfg["controller"] == {"params": {"keep_linearization": True}}
+    assert cfg["system"] == {"name": "cartpole", "params": {"domain": [0.5, 0.5, 0.5, 0.5]}}
+    assert cfg["vnet"] == "sos_eth" and cfg["seed"] == 2
 
 
 def test_ablation_variants_are_config_changes_and_combine():
