@@ -75,6 +75,9 @@ class LoopConfig:
     #: set a certificate can prove, for systems whose box is larger than any region of attraction)
     region: str = "box"
     level_fraction: float = 0.9
+    #: the most verifier calls a run makes (``None``: no limit); the verdict of the last one
+    #: ends the run, so a budget of hours per verification stays bounded in 4-6 states
+    max_verifications: int | None = None
 
     def validate(self):
         for k in ("iterations", "steps_per_iteration", "batch_size", "n_initial", "final_check_factor", "max_data"):
@@ -95,6 +98,8 @@ class LoopConfig:
             raise ConfigError(f"loop.level_fraction must be <= 1 (a fraction of V's minimum on the boundary), "
                               f"got {self.level_fraction!r}")
         _number("loop.jitter_scale", self.jitter_scale, minimum=0.0)
+        if self.max_verifications is not None:
+            _integer("loop.max_verifications", self.max_verifications, minimum=1)
 
 
 @dataclass(frozen=True)

@@ -333,14 +333,18 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
                     history[-1]["verifier_boxes"] = cert.boxes
                     history[-1]["verifier_time_s"] = cert.wall_time_s
                     certificate = cert.as_dict()
+                    # another round only while iterations and verifications remain
+                    verified = sum(1 for h in history if "verifier_status" in h)
+                    again = it < config.loop.iterations and (config.loop.max_verifications is None or
+                                                             verified < config.loop.max_verifications)
                     if cert.certified:
                         status = "certified"
-                    elif cert.counterexamples is not None and len(cert.counterexamples) and it < config.loop.iterations:
+                    elif cert.counterexamples is not None and len(cert.counterexamples) and again:
                         new = cert.counterexamples.to(dtype)
                         history[-1]["verifier_counterexamples"] = len(new)
                         data = add_verifier_counterexamples(data, new, region, config.loop.max_data)
                         warm, status = new, None
-                    elif cert.status == "unknown" and it < config.loop.iterations and \
+                    elif cert.status == "unknown" and again and \
                             _learnable(system, vnet, ctrl, cert, config, canonical, dtype, device):
                         # unproved is not refuted: train where the verifier could not decide
                         # and go on while iterations remain

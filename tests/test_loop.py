@@ -356,3 +356,32 @@ def test_verifier_counterexamples_inside_the_excluded_ball_stay_there():
     torch.testing.assert_close(out[3], pts[0])  # a violation of V' < 0 near 0 is trained on as it is
     torch.testing.assert_close(out[4], torch.tensor([1.0, 0.5], dtype=torch.float64))  # clipped to the box
     assert len(add_verifier_counterexamples(data, pts, region, max_data=4)) == 4
+
+
+def test_max_verifications_ends_the_run_at_the_last_verdict(tmp_path, monkeypatch):
+    """Each clean round of a 4-6 state run can spend minutes in the verifier: with
+    loop.max_verifications the last verdict it allows ends the run (here every verdict is an
+    unknown with something to learn, so without the cap the run goes on verifying)."""
+    import nlc.loop as loop_mod
+    from nlc.certify import Certificate, LocalCertificate
+    box = torch.tensor([[[0.5, 0.5], [0.6, 0.6]]], dtype=torch.float64)
+    seen = []
+
+    def unknown(*args):
+        seen.append(1)
+        return Certificate(False, "unknown", "budget", LocalCertificate(True, ""), unproved=box, stopped_by="max_boxes")
+
+    monkeypatch.setattr(loop_mod, "_certify", unknown)
+    monkeypatch.setattr(loop_mod, "_learnable", lambda *args: True)
+    for cap in (None, 1):
+        seen.clear()
+        cfg = tiny(tmp_path / str(cap), verifier="interval", loop={**TINY["loop"], "iterations": 6, "max_verifications": cap},
+                   falsifier={"name": "sampling", "params": {"n_samples": 1}})
+        res = synthesise(cfg, progress=False)
+        verified = [i for i, h in enumerate(res.history) if "verifier_status" in h]
+        assert len(seen) == len(verified)
+        if cap is None:
+            assert len(verified) >= 2 and len(res.history) == 6
+        else:
+            assert len(verified) == 1 and len(res.history) == verified[0] + 1
+            assert res.summary["status"] == "unknown"
