@@ -12,6 +12,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 
 from systems import Box
@@ -39,7 +40,9 @@ class Status(str, enum.Enum):
 class Region:
     """The box ``domain`` minus the open ball of ``exclude_radius`` around the origin,
     optionally intersected with the sublevel set ``{V <= level}`` and with ``{V >= inner_level}``
-    (the annulus of a certificate whose inner set ``{V < inner_level}`` is proved otherwise)."""
+    (the annulus of a certificate whose inner set ``{V < inner_level}`` is proved otherwise),
+    and minus the ellipsoid ``{x^T P x <= gamma}`` of ``exclude_ellipsoid = (P, gamma)`` (a set
+    proved otherwise: a certificate's local ellipsoid)."""
 
     domain: Box
     exclude_radius: float = 0.1
@@ -48,6 +51,8 @@ class Region:
     #: ``falsifiers.coords.Coordinates``: the branch and bound splits boxes of ``z`` with
     #: ``x = T z`` instead of boxes of ``x`` (``None``: the state's own coordinates)
     transform: Any = None
+    #: ``(P, gamma)``: ``P`` symmetric positive definite ``(n, n)`` as nested tuples, ``gamma > 0``
+    exclude_ellipsoid: Any = None
 
     def __post_init__(self):
         if not isinstance(self.domain, Box):
@@ -61,6 +66,24 @@ class Region:
             raise ParameterError(f"level must be > 0 or None, got {self.level!r}")
         if self.inner_level is not None and not (self.inner_level > 0 and (self.level is None or self.inner_level < self.level)):
             raise ParameterError(f"inner_level must be > 0 and below level, got {self.inner_level!r}")
+        if self.exclude_ellipsoid is not None:
+            try:
+                P, gamma = self.exclude_ellipsoid
+                P = np.asarray(P, dtype=float)
+            except (TypeError, ValueError):
+                raise ParameterError("exclude_ellipsoid must be (P, gamma) with P an (n, n) matrix, "
+                                     f"got {self.exclude_ellipsoid!r}") from None
+            n = self.domain.dim
+            if P.shape != (n, n) or not np.allclose(P, P.T, rtol=0, atol=0) or not (float(gamma) > 0):
+                raise ParameterError(f"exclude_ellipsoid needs a symmetric ({n}, {n}) P and gamma > 0, "
+                                     f"got P of shape {P.shape} and gamma {gamma!r}")
+
+    def ellipsoid(self):
+        """``(P as a float64 tensor, gamma)`` of ``exclude_ellipsoid``, or ``None``."""
+        if self.exclude_ellipsoid is None:
+            return None
+        P, gamma = self.exclude_ellipsoid
+        return torch.as_tensor(np.asarray(P, dtype=float), dtype=torch.float64), float(gamma)
 
     def project(self, x: torch.Tensor) -> torch.Tensor:
         """Onto the box, then radially out of the ball."""
@@ -85,7 +108,12 @@ class Region:
         return torch.cat(out)[:n]
 
     def contains(self, x: torch.Tensor) -> torch.Tensor:
-        return self.domain.contains(x) & (x.norm(dim=-1) >= self.exclude_radius)
+        inside = self.domain.contains(x) & (x.norm(dim=-1) >= self.exclude_radius)
+        e = self.ellipsoid()
+        if e is not None:
+            P, gamma = e
+            inside = inside & ~(((x.double() @ P) * x.double()).sum(-1) < gamma)
+        return inside
 
 
 @dataclass(frozen=True)

@@ -192,6 +192,10 @@ def _solve(problem, delta, conn):  # runs in the child process
             parts.append(V <= reg.level)
         if reg.inner_level is not None:
             parts.append(V >= reg.inner_level)
+        ellipsoid = reg.ellipsoid()
+        if ellipsoid is not None:  # outside the excluded ellipsoid (its boundary kept: conservative)
+            P, gamma = ellipsoid
+            parts.append(sum(float(P[i, j]) * xs[i] * xs[j] for i in range(n) for j in range(n)) >= gamma)
         bad = viol >= 0
         if problem.condition.check_positivity:
             bad = dreal.Or(bad, V <= 0)

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -487,6 +487,7 @@ class IntervalVerifier(Falsifier):
         check_pos = problem.condition.check_positivity
         by_sensitivity, relaxation = self.branching == "sensitivity", self.relaxation  # no self in the closures:
         # they travel to the workers of a parallel search
+        ellipsoid = region.ellipsoid()
 
         def decide(lo, hi):
             out = bound_violation(problem, lo, hi, relaxation, sensitivity=by_sensitivity)
@@ -500,6 +501,8 @@ class IntervalVerifier(Falsifier):
                 ok = ok | (value.lo > region.level)
             if region.inner_level is not None:
                 ok = ok | (value.hi < region.inner_level)
+            if ellipsoid is not None:  # a box wholly in the excluded ellipsoid needs no proof
+                ok = ok | (bound_quadratic(problem, lo, hi, ellipsoid[0]).hi <= ellipsoid[1])
             return (ok, out[2]) if by_sensitivity else ok
 
         confirm = IntervalVerifier._confirm
@@ -534,6 +537,11 @@ class IntervalVerifier(Falsifier):
             lower = torch.where(value.hi <= problem.region.level, lower, torch.full_like(lower, -math.inf))
         if problem.region.inner_level is not None:
             lower = torch.where(value.lo >= problem.region.inner_level, lower, torch.full_like(lower, -math.inf))
+        ellipsoid = problem.region.ellipsoid()
+        if ellipsoid is not None:  # a counterexample is proved outside the excluded ellipsoid
+            plain = replace(problem, region=replace(problem.region, transform=None))
+            q = bound_quadratic(plain, pts, pts, ellipsoid[0])
+            lower = torch.where(q.lo > ellipsoid[1], lower, torch.full_like(lower, -math.inf))
         keep = lower >= 0
         return pts[keep], lower[keep]
 

@@ -6,12 +6,17 @@
    ``rho = (lambda_min(Q) - 2 |P| delta) / (|P| M)`` (capped at ``R``), ``Q = -(A^T P + P A)``.
    The ellipsoid ``E = {x^T P x <= lambda_min(P) rho^2}`` is then forward invariant and in the
    region of attraction.
-2. Neural: with ``c1`` below ``V`` on the boundary of ``E`` (sampled; the proof follows) and
-   ``r_in`` a radius whose box has ``V < c1`` (bounded), prove that every box of the domain
-   outside ``E``'s inscribed ball lies in ``E`` (``x^T P x <= gamma`` bounded on it) or has
-   ``V > c1`` (so ``{V <= c1}`` lies in ``E``), and ``V' < 0`` on ``{V <= c2}`` minus the ball of ``r_in``, with ``c2`` below a
-   sound lower bound of ``V`` on the domain boundary (so ``{V <= c2}`` stays in the domain).
-   Then every trajectory from ``{V <= c2}`` enters ``{V <= c1}`` and converges to the origin.
+2. Neural: ``c2`` below a sound lower bound of ``V`` on the domain boundary, and ``V' < 0``
+   proved on every box of ``S = {x in D : V(x) <= c2}`` that does not lie wholly in ``E``
+   (``x^T P x <= gamma`` bounded on the box, or the box inside ``E``'s inscribed ball).
+   Then every trajectory from ``S`` converges to the origin: while it is outside ``E``, V
+   decreases, so it stays in ``S`` (it cannot reach the boundary of ``D``, where ``V > c2``);
+   the boxes proved cover ``S`` minus the interior of ``E`` and are compact, so ``V' <= -d < 0``
+   there, and as V is bounded below on ``D`` the trajectory enters ``E`` in finite time, where
+   step 1 takes over. Nothing about V inside ``E`` is needed, and V need not be positive.
+   (Until this round a second phase first proved ``{V <= c1} in E`` for a small ``c1`` by
+   bounding V on every box of the domain, and the annulus started at ``c1``; on a trained
+   4-state cart-pole that phase alone spent 500,000 boxes without finishing.)
 
 Before any of this, :func:`nlc.premises.check_premises` checks what the proof rests on
 (symbolic forms equal to torch, continuity of every ``where``, ``F(0) = 0`` and ``V(0) = 0``
@@ -34,7 +39,7 @@ import torch
 from falsifiers import Condition, Problem, Region, Status
 from falsifiers.interval import INTERVAL, Interval, Jet, JetOps
 from falsifiers.coords import Coordinates
-from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bound_quadratic, bound_value, branch_and_bound
+from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bound_value
 from .lqr import LMIError, lyapunov_lmi
 from .premises import check_premises
 
@@ -301,9 +306,6 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
     loc = local_certificate(system, c64)
     if not loc.ok:
         return Certificate(False, "unknown", loc.reason, loc, wall_time_s=time.perf_counter() - t0)
-    settings = IntervalVerifier(max_boxes=max_boxes, time_limit=time_limit, relaxation=relaxation, branching=branching,
-                                executor=executor)
-
     def left(boxes_used, share=1.0):
         """The verifier for the next phase, with ``share`` of what is left of the box budget and
         all that is left of the time (None: spent)."""
@@ -318,59 +320,25 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
 
     transform = _whitening(v64, loc, system.domain) if coordinates == "whitened" else None
     base = Problem(system, v64, c64, Region(system.domain, 0.0), Condition())
-    n = system.n_states
-    # c1: half the smallest V sampled on a surface inside E, so that {V <= c1} can fit inside E:
-    # in whitened coordinates E's boundary (E is then close to a ball of z, cheap to resolve by
-    # boxes of z), in state coordinates E's inscribed sphere (E may be a thin ellipsoid there,
-    # whose boundary takes many boxes of x; the annulus then reaches further in instead);
-    # r_in: a radius whose box has V below c1 (a sound upper bound), so it lies in {V <= c1}
-    P_loc = torch.tensor(loc.P, dtype=torch.float64)
-    gen = torch.Generator().manual_seed(0)
-    d = torch.randn(4096, n, generator=gen, dtype=torch.float64)
-    if transform is not None:
-        surface = d * (loc.gamma / ((d @ P_loc) * d).sum(-1, keepdim=True)).sqrt()
-    else:
-        surface = loc.inner_radius * d / d.norm(dim=-1, keepdim=True)
-    with torch.no_grad():
-        c1 = 0.5 * float(v64(surface).min())
-    r_in = loc.inner_radius
-    for _ in range(80):
-        box_hi = float(bound_value(base, torch.full((1, n), -r_in, dtype=torch.float64),
-                                   torch.full((1, n), r_in, dtype=torch.float64), relaxation).hi[0])
-        if box_hi < c1:
-            break
-        r_in *= 0.7
-    else:
-        return Certificate(False, "unknown", "no ball around the origin found inside {V <= c1}", loc,
-                           wall_time_s=time.perf_counter() - t0)
-    # {V <= c1} inside E: every box of the domain outside E's inscribed ball either lies in E
-    # (x^T P x <= gamma on it) or has V > c1 on it
-    outer = Region(system.domain, loc.inner_radius, transform=transform)
-    framed = Problem(system, v64, c64, outer, Condition())
-
-    def outside_e(lo, hi):
-        return (bound_value(framed, lo, hi, relaxation).lo > c1) | (bound_quadratic(framed, lo, hi, P_loc).hi <= loc.gamma)
-
-    out_e = branch_and_bound(outer, outside_e, None, settings)
-    boxes = out_e.stats["boxes"]
-    if not out_e.complete:
-        return Certificate(False, "unknown", f"could not prove V > {c1:.3g} outside the local ellipsoid "
-                           f"({out_e.stop_reason}); V is too flat near the origin for the local certificate",
-                           loc, inner_level=c1, boxes=boxes, wall_time_s=time.perf_counter() - t0,
-                           stopped_by=out_e.stop_reason, unproved=out_e.unproved)
+    ellipsoid = (tuple(map(tuple, loc.P)), loc.gamma)
+    # the ball skipped around 0 lies in E: p_norm r^2 < gamma for r just below
+    # inner_radius * sqrt(_SAFETY), as gamma = p_min rho^2 _SAFETY and inner_radius = rho sqrt(p_min / p_norm)
+    r_ball = loc.inner_radius * math.sqrt(_SAFETY) * (1 - 1e-9)
+    boxes = 0
     # a fifth of the budget (at least 50,000 boxes): 50,000 did not resolve a 4-state box's faces
     c_boundary, used = _boundary_lower_bound(base, max_boxes=max(1, min(max(50_000, max_boxes // 5), max_boxes - boxes)),
                                              relaxation=relaxation)
     boxes += used
-    if c_boundary <= c1:
-        return Certificate(False, "unknown", "V's lower bound on the domain boundary is below the inner level",
-                           loc, inner_level=c1, boxes=boxes, wall_time_s=time.perf_counter() - t0)
+    if not c_boundary > 0:
+        return Certificate(False, "unknown", f"V's sound lower bound on the domain boundary is not positive "
+                           f"({c_boundary:.3g}): no sublevel set of V is proved to stay in the domain",
+                           loc, boxes=boxes, wall_time_s=time.perf_counter() - t0)
     level = c_boundary * _SAFETY
     if annulus_verifier is not None and not getattr(annulus_verifier, "sound", False):
         raise ValueError(f"certify needs a sound verifier for the annulus, got {type(annulus_verifier).__name__}")
     last, stopped_by = None, None
     for step in range(level_steps):
-        if level <= c1:
+        if not level > 0:
             break
         # every level but the last gets half of what is left, so that a level too high to prove
         # within the budget leaves the lower ones something to be proved with
@@ -378,9 +346,9 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
         if verifier is None:
             break
         verifier = annulus_verifier or verifier
-        # {V < c1} lies in E (proved above), so the annulus is {c1 <= V <= level} minus the ball
-        prob = Problem(system, v64, c64, Region(system.domain, r_in, level=level, inner_level=c1, transform=transform),
-                       Condition())
+        # E is proved (step 1), so V' < 0 is needed on {V <= level} outside E only
+        prob = Problem(system, v64, c64, Region(system.domain, r_ball, level=level, transform=transform,
+                                                exclude_ellipsoid=ellipsoid), Condition())
         res = verifier(prob)
         boxes += res.stats.get("boxes", 0)
         last = res
@@ -389,12 +357,12 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
             x = system.domain.sample(200_000, gen)
             with torch.no_grad():
                 frac = float((v64(x) <= level).double().mean())
-            return Certificate(True, "certified", "local quadratic certificate + V' < 0 proved on the sublevel annulus",
-                               loc, level, frac, c1, boxes, time.perf_counter() - t0)
+            return Certificate(True, "certified", "local quadratic certificate + V' < 0 proved on the sublevel set "
+                               "outside the local ellipsoid", loc, level, frac, None, boxes, time.perf_counter() - t0)
         if res.status == Status.COUNTEREXAMPLES:
             with torch.no_grad():
                 lower = float(v64(res.points).min())
-            level = min(0.5 * level, lower * _SAFETY) if lower > c1 else 0.5 * level
+            level = min(0.5 * level, lower * _SAFETY) if lower > 0 else 0.5 * level
         else:
             stopped_by = res.stats.get("stop_reason")
             if stopped_by == "time_limit":
@@ -405,6 +373,6 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
         stopped_by = None
     return Certificate(False, status, "V' < 0 could not be proved on any sublevel annulus tried"
                        + (f" ({last.message})" if last else "") + (f"; budget spent: {stopped_by}" if stopped_by else ""),
-                       loc, None, None, c1, boxes, time.perf_counter() - t0,
+                       loc, None, None, None, boxes, time.perf_counter() - t0,
                        None if last is None else last.points, stopped_by,
                        getattr(last, "unproved", None) if status == "unknown" else None)

@@ -53,6 +53,11 @@ def test_the_cart_pole_closed_form_is_certified_and_agrees_with_simulation():
     cert = certify(cp, v, u, max_boxes=400_000)
     assert cert.certified, cert.reason
     assert cert.coordinates == "whitened"  # the default above 3 states
+    # V' < 0 is proved on {V <= c2} outside the local ellipsoid (the verifier's exclude_ellipsoid);
+    # the phase that first proved a small sublevel set of V inside it (75,624 boxes in all
+    # with it) is gone, and with it the inner level
+    assert "outside the local ellipsoid" in cert.reason and cert.inner_level is None
+    assert cert.boxes < 75_624
     _certified_set_converges(cp, v, u, cert.level, samples=200_000, keep=200, least=20, t_final=20.0)
 
 
@@ -64,20 +69,6 @@ def _certified_set_converges(sys_, v, u, level, samples, keep, least, t_final):
     assert len(inside) > least
     tr = simulate(sys_, u, inside, t_final=t_final, dt=0.01, converge_tol=1e-3)
     assert tr.converged.all()
-
-
-def test_a_v_thinner_than_the_local_ellipsoid_passes_the_local_phase():
-    """The acrobot's closed form (P with condition number 6.9e4): {V <= c1} is proved inside the
-    local ellipsoid by boxes that lie in it; before, only boxes with V > c1 counted and the
-    phase stopped at min_width. (Its annulus is not proved within this budget.)"""
-    import scipy.linalg as sl
-    ac = systems.make("acrobot")
-    A, B = ac.linearize()
-    K = B.T @ sl.solve_continuous_are(A, B, np.eye(4), np.eye(1))
-    P = sl.solve_continuous_lyapunov((A - B @ K).T, -np.eye(4))
-    u = controllers.make("linear", ac, K=K.tolist()).double()
-    cert = certify(ac, vnets.make("quadratic", 4, P=P.tolist()).double(), u, max_boxes=60_000)
-    assert "outside the local ellipsoid" not in cert.reason and cert.inner_level > 0, cert.reason
 
 
 def test_bound_quadratic_encloses_the_form_on_dense_samples():

@@ -203,6 +203,24 @@ def test_inner_level_excludes_the_proved_inner_set():
         Region(prob.region.domain, 1e-6, level=0.1, inner_level=0.2)
 
 
+def test_exclude_ellipsoid_skips_the_proved_inner_set_and_reports_no_point_inside_it():
+    """A margin makes V' + m >= 0 near 0 (|x| < 0.01 here): with the ellipsoid |x| <= 0.02
+    excluded the rest is proved; without it the violations found lie inside that ball."""
+    prob = _linear_quadratic(box=0.3, radius=1e-6)
+    cond = Condition(margin=1e-4)
+    plain = Problem(prob.system, prob.vnet, prob.controller, prob.region, cond)
+    found = falsifiers.make("interval", max_boxes=200_000)(plain)
+    assert found.status == Status.COUNTEREXAMPLES and float(found.points.norm(dim=-1).max()) < 0.02
+    E = (((1.0, 0.0), (0.0, 1.0)), 0.02 ** 2)
+    region = Region(prob.region.domain, 1e-6, exclude_ellipsoid=E)
+    res = falsifiers.make("interval", max_boxes=200_000)(Problem(prob.system, prob.vnet, prob.controller, region, cond))
+    assert res.status == Status.VERIFIED, res.message
+    pts = torch.tensor([[0.01, 0.0], [0.0, 0.03]], dtype=torch.float64)
+    assert region.contains(pts).tolist() == [False, True]
+    with pytest.raises(ValueError, match="symmetric"):
+        Region(prob.region.domain, 1e-6, exclude_ellipsoid=(((1.0, 2.0), (0.0, 1.0)), 1.0))
+
+
 @pytest.mark.parametrize("vnet", ["quadratic", "polarnet", "sos_eth"])
 def test_boundary_lower_bound_is_below_and_close_to_the_sampled_minimum(vnet):
     from nlc.certify import _boundary_lower_bound
