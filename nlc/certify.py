@@ -5,10 +5,14 @@
    ``|F(x) - A x| <= (delta + M |x| / 2) |x|`` and ``x^T P x`` decreases on the ball of radius
    ``rho = (lambda_min(Q) - 2 |P| delta) / (|P| M)`` (capped at ``R``), ``Q = -(A^T P + P A)``.
    The ellipsoid ``E = {x^T P x <= lambda_min(P) rho^2}`` is then forward invariant and in the
-   region of attraction.
+   region of attraction. ``E`` is then grown (:func:`_grow_ellipsoid`): branch and bound on the
+   quadratic itself proves ``(x^T P x)' < 0`` on shells ``{x^T P x <= 4^k gamma}`` minus the last
+   ellipsoid proved, inside the domain; each proved ellipsoid is in the region of attraction by
+   the argument of step 2. (On a trained cart-pole the radius grows from 0.0004 to 0.015.)
 2. Neural: ``c2`` below a sound lower bound of ``V`` on the domain boundary, and ``V' < 0``
    proved on every box of ``S = {x in D : V(x) <= c2}`` that does not lie wholly in ``E``
-   (``x^T P x <= gamma`` bounded on the box, or the box inside ``E``'s inscribed ball).
+   (``x^T P x <= gamma`` bounded on the box, or the box inside ``E``'s inscribed ball; ``E``
+   the grown ellipsoid).
    Then every trajectory from ``S`` converges to the origin: while it is outside ``E``, V
    decreases, so it stays in ``S`` (it cannot reach the boundary of ``D``, where ``V > c2``);
    the boxes proved cover ``S`` minus the interior of ``E`` and are compact, so ``V' <= -d < 0``
@@ -52,6 +56,7 @@ _JET = JetOps()
 _SAFETY = 1 - 1e-6
 _UP = 1 + 1e-12  # rounds a norm computed in float64 (a few operations per entry) upwards
 _EPS = float(np.finfo(np.float64).eps)
+_DEBUG_GROW = False
 
 
 @dataclass
@@ -65,6 +70,10 @@ class LocalCertificate:
     #: ``E = {x^T P x <= gamma}``, ``gamma = lambda_min(P) rho^2`` with the sound lower bound
     #: of ``lambda_min(P)``, so that ``E`` lies in the ball of radius ``rho``
     gamma: float = 0.0
+    #: the ellipsoid ``{x^T grown_P x <= grown_gamma}`` that :func:`certify` proved by branch
+    #: and bound on the quadratic itself (``nlc.certify._grow_ellipsoid``); ``E`` if none
+    grown_gamma: float | None = None
+    grown_P: list | None = None
 
 
 @dataclass
@@ -245,6 +254,66 @@ def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float
     return bound, used
 
 
+def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxation: str, branching: str,
+                    executor=None, factor: float = 4.0) -> tuple[np.ndarray, float, float, int]:
+    """The local ellipsoid grown by branch and bound on the quadratic ``W = x^T P x`` itself.
+
+    Shell by shell (``gamma`` times ``factor`` each), ``W' < 0`` is proved on
+    ``{W <= gamma_new}`` minus the last ellipsoid proved, in coordinates where ``W = |z|^2``,
+    while the new ellipsoid provably lies inside the domain and the budget lasts. Each proved
+    ellipsoid is then forward invariant and in the region of attraction, by the argument of
+    step 2 with ``W`` for ``V``. The interval bound of step 1 uses one global bound of the
+    Hessian of ``F`` and gives a radius of 0.01 on a trained cart-pole; the shells follow ``F``.
+
+    Returns ``(P, gamma, inner radius, boxes)``: ``P`` the float64 matrix of ``W`` (``L L^T +
+    eps I`` of ``nlc.vnets.Quadratic``, whose symbolic form the proof used), the ellipsoid to
+    exclude ``{x^T P x <= gamma}`` (shrunk by ``_SAFETY`` for the rounding of ``P``), a radius
+    whose ball lies in it, and the boxes used. With nothing proved: ``loc``'s own ellipsoid."""
+    from .vnets import Quadratic
+
+    P0 = np.asarray(loc.P, dtype=np.float64)
+    base = (P0, loc.gamma, loc.inner_radius * math.sqrt(_SAFETY) * (1 - 1e-9), 0)
+    n = system.n_states
+    try:
+        W = Quadratic(n, P=P0, eps=1e-9).double()
+    except Exception:  # an ill-conditioned P without a float32 Cholesky factor: keep step 1's E
+        return base
+    with torch.no_grad():
+        P = W.matrix().numpy()
+    eig = np.linalg.eigvalsh(P)
+    slack = 16 * n * _EPS * float(np.linalg.norm(P))
+    p_min, p_norm = float(eig.min()) - slack, float(eig.max()) + slack
+    if not p_min > 0:
+        return base
+    # {x^T P x <= g} lies in the box when sqrt(g (P^-1)_ii) < h_i for every axis i
+    h = np.minimum(-np.asarray(system.domain.lower, float), np.asarray(system.domain.upper, float))
+    g_domain = float(np.min(h ** 2 / np.diag(np.linalg.inv(P)))) * _SAFETY ** 2
+    transform = Coordinates.whitening(P, system.domain)
+    # the ellipsoid of step 1 in W's terms: {x^T P0 x <= gamma} contains {x^T P x <= gamma_in}
+    # for gamma_in = gamma * lambda_min(P0^-1/2 P P0^-1/2)-ish; take the safe inscribed-ball route
+    r0 = loc.inner_radius * math.sqrt(_SAFETY) * (1 - 1e-9)  # a ball inside step 1's E
+    excluded = (tuple(map(tuple, P0)), loc.gamma)
+    proved, used = None, 0
+    g = loc.gamma * factor  # W is P0's form up to float32 rounding: {W <= gamma} is about E
+    while g < g_domain and used < max_boxes:
+        r_excl = r0 if proved is None else math.sqrt(proved * _SAFETY / p_norm) * (1 - 1e-9)
+        region = Region(system.domain, r_excl, level=g, transform=transform, exclude_ellipsoid=excluded)
+        res = IntervalVerifier(max_boxes=max_boxes - used, relaxation=relaxation, branching=branching,
+                               executor=executor)(Problem(system, W, c64, region, Condition()))
+        used += res.stats.get("boxes", 0)
+        if _DEBUG_GROW:
+            print("grow", g, res.status, res.stats.get("boxes"), flush=True)
+        if res.status != Status.VERIFIED:
+            break
+        proved = g
+        excluded = (tuple(map(tuple, P)), g * _SAFETY)
+        g *= factor
+    if proved is None:
+        return base[:3] + (used,)
+    gamma = proved * _SAFETY
+    return P, gamma, math.sqrt(gamma / p_norm) * (1 - 1e-9), used
+
+
 def _whitening(v64, loc: LocalCertificate, domain) -> Coordinates:
     """``z = L^T x`` for ``H = L L^T`` the Hessian of V at 0 (where it is positive definite; the
     local certificate's ``P`` otherwise): V's small sublevel sets are then nearly balls. Any
@@ -320,13 +389,15 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
 
     transform = _whitening(v64, loc, system.domain) if coordinates == "whitened" else None
     base = Problem(system, v64, c64, Region(system.domain, 0.0), Condition())
-    ellipsoid = (tuple(map(tuple, loc.P)), loc.gamma)
-    # the ball skipped around 0 lies in E: p_norm r^2 < gamma for r just below
-    # inner_radius * sqrt(_SAFETY), as gamma = p_min rho^2 _SAFETY and inner_radius = rho sqrt(p_min / p_norm)
-    r_ball = loc.inner_radius * math.sqrt(_SAFETY) * (1 - 1e-9)
-    boxes = 0
+    # E grown shell by shell on x^T P x itself (a fifth of the budget); the ball skipped around
+    # 0 lies in it (p_norm r^2 < gamma)
+    P_e, gamma_e, r_ball, boxes = _grow_ellipsoid(system, c64, loc, max(1, max_boxes // 5), relaxation, branching,
+                                                  executor)
+    loc.grown_gamma, loc.grown_P = gamma_e, np.asarray(P_e).tolist()
+    ellipsoid = (tuple(map(tuple, np.asarray(P_e))), gamma_e)
     # a fifth of the budget (at least 50,000 boxes): 50,000 did not resolve a 4-state box's faces
-    c_boundary, used = _boundary_lower_bound(base, max_boxes=max(1, min(max(50_000, max_boxes // 5), max_boxes - boxes)),
+    c_boundary, used = _boundary_lower_bound(base, max_boxes=max(1, min(max(50_000, max_boxes // 5),
+                                                                        max_boxes - boxes)),
                                              relaxation=relaxation)
     boxes += used
     if not c_boundary > 0:

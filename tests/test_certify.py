@@ -53,11 +53,10 @@ def test_the_cart_pole_closed_form_is_certified_and_agrees_with_simulation():
     cert = certify(cp, v, u, max_boxes=400_000)
     assert cert.certified, cert.reason
     assert cert.coordinates == "whitened"  # the default above 3 states
-    # V' < 0 is proved on {V <= c2} outside the local ellipsoid (the verifier's exclude_ellipsoid);
-    # the phase that first proved a small sublevel set of V inside it (75,624 boxes in all
-    # with it) is gone, and with it the inner level
+    # V' < 0 is proved on {V <= c2} outside the local ellipsoid (the verifier's exclude_ellipsoid),
+    # grown first on the quadratic itself; no phase proves a sublevel set of V inside it any more
     assert "outside the local ellipsoid" in cert.reason and cert.inner_level is None
-    assert cert.boxes < 75_624
+    assert cert.local.grown_gamma > 50 * cert.local.gamma
     _certified_set_converges(cp, v, u, cert.level, samples=200_000, keep=200, least=20, t_final=20.0)
 
 
@@ -217,3 +216,28 @@ def test_the_committed_cart_pole_polarnet_is_certified(tmp_path, capsys):
     assert verify_main([str(run), "--max-boxes", "4000000", "--coordinates", "whitened", "--json"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["certified"] and out["boxes"] == 466_840 and out["level"] == pytest.approx(0.0023357, rel=1e-4)
+
+
+def test_the_grown_ellipsoid_stops_short_of_the_closed_loops_other_equilibria():
+    """paper_eq12 under LQR has equilibria besides 0 (x1 = +-0.54): no ellipsoid that holds one
+    can be in the region of attraction, so growing the local ellipsoid on x^T P x must stop
+    before it, however large the budget; states sampled in the grown ellipsoid converge."""
+    from nlc.analysis import closed_loop_equilibria
+    from nlc.certify import _grow_ellipsoid
+    sys_ = systems.make("paper_eq12")
+    u = controllers.make("linear", sys_).double()
+    others = closed_loop_equilibria(sys_, u)
+    assert others, "the test needs a closed loop with another equilibrium"
+    loc = local_certificate(sys_, u)
+    P, gamma, r, used = _grow_ellipsoid(sys_, u, loc, 400_000, "affine", "widest")
+    P = torch.tensor(P, dtype=torch.float64)
+    assert gamma > 10 * loc.gamma  # it did grow
+    for p in others:
+        x = torch.tensor(p.x, dtype=torch.float64)
+        assert float(x @ P @ x) > gamma, p.x
+    assert float(r) ** 2 * float(torch.linalg.eigvalsh(P).max()) < gamma  # its ball lies inside
+    x = sys_.domain.sample(100_000, torch.Generator().manual_seed(0))
+    inside = x[((x @ P) * x).sum(-1) <= gamma][:200]
+    assert len(inside) >= 20
+    tr = simulate(sys_, u, inside, t_final=30.0, dt=0.01, converge_tol=1e-3)
+    assert tr.converged.all()
