@@ -5,7 +5,7 @@
    ``|F(x) - A x| <= (delta + M |x| / 2) |x|`` and ``x^T P x`` decreases on the ball of radius
    ``rho = (lambda_min(Q) - 2 |P| delta) / (|P| M)`` (capped at ``R``), ``Q = -(A^T P + P A)``.
    The ellipsoid ``E = {x^T P x <= lambda_min(P) rho^2}`` is then forward invariant and in the
-   region of attraction. ``E`` is then grown (:func:`_grow_ellipsoid`): branch and bound on the
+   region of attraction. From 4 states on, ``E`` is then grown (:func:`_grow_ellipsoid`): branch and bound on the
    quadratic itself proves ``(x^T P x)' < 0`` on shells ``{x^T P x <= 4^k gamma}`` minus the last
    ellipsoid proved, inside the domain; each proved ellipsoid is in the region of attraction by
    the argument of step 2. (On a trained cart-pole the radius grows from 0.0004 to 0.015.)
@@ -328,7 +328,8 @@ def _whitening(v64, loc: LocalCertificate, domain) -> Coordinates:
 
 def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int = DEFAULT_MAX_BOXES,
             level_steps: int = 6, annulus_verifier=None, relaxation: str = "affine",
-            branching: str = "widest", executor=None, coordinates: str = "auto") -> Certificate:
+            branching: str = "widest", executor=None, coordinates: str = "auto",
+            grow: bool | None = None) -> Certificate:
     """Certify asymptotic stability of the origin with region of attraction ``{V <= c2}``.
 
     The certified level ``c2`` is searched downwards from a sound lower bound of ``V`` on the
@@ -346,6 +347,11 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     a trained 4-state cart-pole is certified only whitened, the 3-state ``nonpoly2`` takes more
     boxes whitened).
 
+    ``grow``: grow the local ellipsoid on its own quadratic first (step 1); ``None`` (the
+    default) grows it from 4 states on, where proving V down to the first ellipsoid's scale
+    took the whole budget; in 2-D the shells cost more boxes than they save (5,058 boxes
+    against 2,574 for the default ``paper_eq12`` run, at the same level).
+
     Budgets: ``max_boxes`` boxes in all (every phase draws on the same count), so the verdict
     is a function of the networks alone; ``time_limit`` seconds, off by default, is an explicit
     extra whose firing is reported as ``stopped_by="time_limit"``.
@@ -358,14 +364,16 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
         raise ValueError(f"certify coordinates must be one of {', '.join(COORDINATES)}, got {coordinates!r}")
     if coordinates == "auto":
         coordinates = "state" if system.n_states <= 3 else "whitened"
+    if grow is None:
+        grow = system.n_states >= 4
     cert = _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_verifier, relaxation, branching,
-                    executor, coordinates)
+                    executor, coordinates, grow)
     cert.coordinates = coordinates
     return cert
 
 
 def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_verifier, relaxation, branching,
-             executor, coordinates) -> Certificate:
+             executor, coordinates, grow) -> Certificate:
     t0 = time.perf_counter()
     v64, c64 = copy.deepcopy(vnet).cpu().double(), copy.deepcopy(ctrl).cpu().double()
     failed = check_premises(system, v64, c64)
@@ -391,8 +399,8 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
     base = Problem(system, v64, c64, Region(system.domain, 0.0), Condition())
     # E grown shell by shell on x^T P x itself (a fifth of the budget); the ball skipped around
     # 0 lies in it (p_norm r^2 < gamma)
-    P_e, gamma_e, r_ball, boxes = _grow_ellipsoid(system, c64, loc, max(1, max_boxes // 5), relaxation, branching,
-                                                  executor)
+    P_e, gamma_e, r_ball, boxes = _grow_ellipsoid(system, c64, loc, max(1, max_boxes // 5) if grow else 0,
+                                                  relaxation, branching, executor)
     loc.grown_gamma, loc.grown_P = gamma_e, np.asarray(P_e).tolist()
     ellipsoid = (tuple(map(tuple, np.asarray(P_e))), gamma_e)
     # a fifth of the budget (at least 50,000 boxes): 50,000 did not resolve a 4-state box's faces
