@@ -283,7 +283,8 @@ def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxati
     eig = np.linalg.eigvalsh(P)
     slack = 16 * n * _EPS * float(np.linalg.norm(P))
     p_min, p_norm = float(eig.min()) - slack, float(eig.max()) + slack
-    if not p_min > 0:
+    if not (p_min > 0 and p_norm / p_min < 1e8):
+        # the _SAFETY margins below cover P's rounding while cond(P) * n * eps << 1e-6
         return base
     # {x^T P x <= g} lies in the box when sqrt(g (P^-1)_ii) < h_i for every axis i
     h = np.minimum(-np.asarray(system.domain.lower, float), np.asarray(system.domain.upper, float))
