@@ -209,3 +209,17 @@ def test_simulate_certified_runs_the_cells_with_networks(capsys):
     assert simulate_certified.main(argv) == 0
     rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| `")]
     assert rows == ["| `paper_eq12__cegis__polarnet__s0` (paper_eq12/cells) | 0.1204 | 20 | 20 | 0 |"]
+
+
+def test_verdicts_reads_a_committed_bundle(capsys):
+    from benchmarks import verdicts
+    from pathlib import Path
+    grid = Path(__file__).resolve().parents[1] / "benchmarks/results/grid/paper_eq12"
+    rows = {r["cell"]: r for r in verdicts.rows(grid)}
+    card = rows["paper_eq12__cegis__polarnet__s0"]
+    assert card["status"] == "certified" and card["verifier"] == "certified" and card["verifier stopped at"] == "-"
+    assert card["first clean"] != "-" and card["first clean"] <= card["iterations"]
+    assert float(card["domain fraction"]) > 0 and card["training + falsifier s"] > 0
+    assert verdicts.main([str(grid)]) == 0
+    assert "| paper_eq12__cegis__polarnet__s0 | certified |" in capsys.readouterr().out
+    assert verdicts.main([str(grid / "nothing")]) == 2
