@@ -40,6 +40,7 @@ def main(argv=None) -> int:
     p.add_argument("--weights-from", metavar="COMMIT", help="read the cells' networks from this commit")
     p.add_argument("--results", default="benchmarks/results", help="folder of the grids (default benchmarks/results)")
     p.add_argument("--out", help="write the JSON lines here too")
+    p.add_argument("--match", metavar="TEXT", help="only the cells whose path contains TEXT (ablation/default/)")
     a = p.parse_args(argv)
     import torch
     torch.set_num_threads(1)
@@ -53,7 +54,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for cell, rec in found:
             old = rec["summary"]
-            if old.get("status") != "certified" or "config" not in rec:
+            if old.get("status") != "certified" or "config" not in rec or (a.match and a.match not in str(cell)):
                 continue
             d = Path(tmp) / cell.name
             if not _networks(cell, rec["config"], a.weights_from, d):
