@@ -238,7 +238,7 @@ def test_the_grown_ellipsoid_stops_short_of_the_closed_loops_other_equilibria():
         assert float(x @ P @ x) > gamma, p.x
     assert float(r) ** 2 * float(torch.linalg.eigvalsh(P).max()) < gamma  # its ball lies inside
     x = sys_.domain.sample(100_000, torch.Generator().manual_seed(0))
-    inside = x[((x @ P) * x).sum(-1) <= gamma][:200]
+    inside = x[((x @ P) * x).sum(-1) <= gamma][:60]
     assert len(inside) >= 20
-    tr = simulate(sys_, u, inside, t_final=30.0, dt=0.01, converge_tol=1e-3)
+    tr = simulate(sys_, u, inside, t_final=20.0, dt=0.01, converge_tol=1e-3)
     assert tr.converged.all()

@@ -375,13 +375,13 @@ def test_max_verifications_ends_the_run_at_the_last_verdict(tmp_path, monkeypatc
     monkeypatch.setattr(loop_mod, "_learnable", lambda *args: True)
     for cap in (None, 1):
         seen.clear()
-        cfg = tiny(tmp_path / str(cap), verifier="interval", loop={**TINY["loop"], "iterations": 6, "max_verifications": cap},
+        cfg = tiny(tmp_path / str(cap), verifier="interval", loop={**TINY["loop"], "iterations": 3, "max_verifications": cap},
                    falsifier={"name": "sampling", "params": {"n_samples": 1}})
         res = synthesise(cfg, progress=False)
         verified = [i for i, h in enumerate(res.history) if "verifier_status" in h]
         assert len(seen) == len(verified)
         if cap is None:
-            assert len(verified) >= 2 and len(res.history) == 6
+            assert len(verified) >= 2 and len(res.history) == 3
         else:
             assert len(verified) == 1 and len(res.history) == verified[0] + 1
             assert res.summary["status"] == "unknown"

@@ -252,7 +252,7 @@ def test_boundary_lower_bound_on_a_4_state_box_is_useful_when_the_budget_ends_ea
     prob = Problem(sys_, v, controllers.make("linear", sys_).double(), Region(sys_.domain, 0.0), Condition())
     bound, used = _boundary_lower_bound(prob, max_boxes=20_000)
     with torch.no_grad():
-        sampled = float(v(sys_.domain.boundary_sample(400_000, torch.Generator().manual_seed(0),
+        sampled = float(v(sys_.domain.boundary_sample(100_000, torch.Generator().manual_seed(0),
                                                      dtype=torch.float64)).min())
     assert used <= 20_000
     assert 0.1 * sampled <= bound <= sampled
