@@ -320,8 +320,10 @@ def test_diverged_training_keeps_last_checkpoint(tmp_path):
         synthesise(cfg, progress=False)
 
 
+@pytest.mark.slow
 def test_card_command_with_defaults_is_certified_and_verify_agrees(tmp_path, capsys):
-    # the README's headline run, with every default: PolarNet on paper_eq12, seed 0 (about a minute)
+    # the README's headline run, with every default: PolarNet on paper_eq12, seed 0 (about a
+    # minute: opt-in since the default test run passed 5 minutes on a slower machine)
     rc = main(["--system", "paper_eq12", "--vnet", "polarnet", "--falsifier", "pgd", "--out", str(tmp_path),
                "--quiet", "--no-figures"])
     assert rc == 0
