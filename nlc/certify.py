@@ -56,7 +56,6 @@ _JET = JetOps()
 _SAFETY = 1 - 1e-6
 _UP = 1 + 1e-12  # rounds a norm computed in float64 (a few operations per entry) upwards
 _EPS = float(np.finfo(np.float64).eps)
-_DEBUG_GROW = False
 
 
 @dataclass
@@ -86,6 +85,8 @@ class Certificate:
     local: LocalCertificate
     level: float | None = None
     area_fraction: float | None = None
+    #: ``None`` since the verifier stopped proving a sublevel set of V inside the local
+    #: ellipsoid (kept so that certificates saved before read the same)
     inner_level: float | None = None
     boxes: int = 0
     wall_time_s: float = 0.0
@@ -263,7 +264,8 @@ def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxati
     while the new ellipsoid provably lies inside the domain and the budget lasts. Each proved
     ellipsoid is then forward invariant and in the region of attraction, by the argument of
     step 2 with ``W`` for ``V``. The interval bound of step 1 uses one global bound of the
-    Hessian of ``F`` and gives a radius of 0.01 on a trained cart-pole; the shells follow ``F``.
+    Hessian of ``F``: on a trained cart-pole a ball of radius 0.01, an ellipsoid whose inscribed
+    radius is 0.0004; the shells follow ``F`` itself.
 
     Returns ``(P, gamma, inner radius, boxes)``: ``P`` the float64 matrix of ``W`` (``L L^T +
     eps I`` of ``nlc.vnets.Quadratic``, whose symbolic form the proof used), the ellipsoid to
@@ -272,7 +274,8 @@ def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxati
     from .vnets import Quadratic
 
     P0 = np.asarray(loc.P, dtype=np.float64)
-    base = (P0, loc.gamma, loc.inner_radius * math.sqrt(_SAFETY) * (1 - 1e-9), 0)
+    r0 = loc.inner_radius * math.sqrt(_SAFETY) * (1 - 1e-9)  # a ball inside step 1's E
+    base = (P0, loc.gamma, r0, 0)
     n = system.n_states
     try:
         W = Quadratic(n, P=P0, eps=1e-9).double()
@@ -290,9 +293,6 @@ def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxati
     h = np.minimum(-np.asarray(system.domain.lower, float), np.asarray(system.domain.upper, float))
     g_domain = float(np.min(h ** 2 / np.diag(np.linalg.inv(P)))) * _SAFETY ** 2
     transform = Coordinates.whitening(P, system.domain)
-    # the ellipsoid of step 1 in W's terms: {x^T P0 x <= gamma} contains {x^T P x <= gamma_in}
-    # for gamma_in = gamma * lambda_min(P0^-1/2 P P0^-1/2)-ish; take the safe inscribed-ball route
-    r0 = loc.inner_radius * math.sqrt(_SAFETY) * (1 - 1e-9)  # a ball inside step 1's E
     excluded = (tuple(map(tuple, P0)), loc.gamma)
     proved, used = None, 0
     g = loc.gamma * factor  # W is P0's form up to float32 rounding: {W <= gamma} is about E
@@ -302,8 +302,6 @@ def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxati
         res = IntervalVerifier(max_boxes=max_boxes - used, relaxation=relaxation, branching=branching,
                                executor=executor)(Problem(system, W, c64, region, Condition()))
         used += res.stats.get("boxes", 0)
-        if _DEBUG_GROW:
-            print("grow", g, res.status, res.stats.get("boxes"), flush=True)
         if res.status != Status.VERIFIED:
             break
         proved = g
