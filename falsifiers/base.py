@@ -74,7 +74,7 @@ class Region:
                 raise ParameterError("exclude_ellipsoid must be (P, gamma) with P an (n, n) matrix, "
                                      f"got {self.exclude_ellipsoid!r}") from None
             n = self.domain.dim
-            if P.shape != (n, n) or not np.allclose(P, P.T, rtol=0, atol=0) or not (float(gamma) > 0):
+            if P.shape != (n, n) or not np.array_equal(P, P.T) or not (float(gamma) > 0):
                 raise ParameterError(f"exclude_ellipsoid needs a symmetric ({n}, {n}) P and gamma > 0, "
                                      f"got P of shape {P.shape} and gamma {gamma!r}")
 

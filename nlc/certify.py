@@ -44,6 +44,7 @@ from falsifiers import Condition, Problem, Region, Status
 from falsifiers.interval import INTERVAL, Interval, Jet, JetOps
 from falsifiers.coords import Coordinates
 from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bound_value
+from nlc_registry import ParameterError
 from .lqr import LMIError, lyapunov_lmi
 from .premises import check_premises
 
@@ -279,7 +280,7 @@ def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxati
     n = system.n_states
     try:
         W = Quadratic(n, P=P0, eps=1e-9).double()
-    except Exception:  # an ill-conditioned P without a float32 Cholesky factor: keep step 1's E
+    except ParameterError:  # an ill-conditioned P without a float32 Cholesky factor: keep step 1's E
         return base
     with torch.no_grad():
         P = W.matrix().numpy()
