@@ -26,6 +26,15 @@ true range shrinks with the square of the box width, and unlike a centred interv
 the correlation of every intermediate value with the state, so deep compositions (coupling
 layers, a controller, the dynamics, ``grad V . F``) do not multiply their overestimates.
 
+Remainders made symbols (``track``, affine arithmetic's noise symbols). A remainder ``e`` is
+added up in absolute value by every later operation: a linear layer multiplies it by ``|W|``,
+not ``W``, so through a deep network it grows far faster than the function does. ``track``
+turns each entry's remainder into a slope on a new axis of half-width 1, numbered in the
+batch's frame, so that later layers carry it with its sign. PolarNet calls it after each
+coupling layer (on values; a jet's derivatives keep their remainders): on the committed 4-state
+certificate the bound of ``V'`` on a whitened box of half-width 0.01 went from 21x the sampled
+range of ``V'`` to 4.8x, and the certificate from 462,020 boxes to 200,194.
+
 Every float operation rounds to nearest; its error is bounded by ``(k + 2) eps`` of the
 magnitudes it was computed from (``k`` terms) and added to ``e``, which is itself rounded up,
 so the relaxation holds for the exact real functions. ``AFFINE`` is the ``systems.expr``
@@ -45,24 +54,89 @@ __all__ = ["Affine", "AffineOps", "AFFINE", "AFFINE_JET", "dot"]
 _INF = math.inf
 
 
+class _Frame:
+    """What the models of one batch of boxes share: how many slope axes are taken. The first
+    ``n`` are the state's (half-widths ``h``), the later ones remainders made symbols of their
+    own by :meth:`Affine.track` (half-width 1). A new symbol takes the next free axis, so an axis
+    means one and the same quantity in every model of the batch, and a model with fewer axes
+    does not depend on the later ones (its slopes there are 0)."""
+
+    def __init__(self, n: int):
+        self.size = n
+        self._ones = {}
+
+    def widths(self, h, m: int):
+        """``h`` with ``m - n`` half-widths 1 appended: the half-widths of ``m`` slope axes."""
+        n = h.shape[-1]
+        if m <= n:
+            return h
+        if m not in self._ones:
+            self._ones[m] = torch.ones(h.shape[0], m - n, dtype=h.dtype)
+        return torch.cat([h, self._ones[m]], -1)
+
+
+def _frame(h) -> _Frame:
+    """The frame of the boxes with half-widths ``h`` (made on first use)."""
+    f = getattr(h, "_affine_frame", None)
+    if f is None:
+        f = _Frame(h.shape[-1])
+        h._affine_frame = f
+    return f
+
+
 def _hb(a, h):
-    """The half-widths ``(B, n)`` shaped to broadcast against the slopes ``a`` (``S + (n,)``)."""
-    return h.reshape(h.shape[0], *([1] * (a.dim() - 2)), h.shape[-1])
+    """The half-widths ``(B, m)`` of the slope axes of ``a`` (``S + (m,)``), shaped to broadcast
+    against it: ``h`` for the state's axes, 1 for the symbols after them."""
+    m = a.shape[-1]
+    w = _frame(h).widths(h, m)
+    return w.reshape(w.shape[0], *([1] * (a.dim() - 2)), m)
 
 
 def _lin(a, h):
     """``|a| . h`` over the slope axis (rounded up), 0 for no slopes."""
     if a is None:
         return 0.0
-    n = h.shape[-1]
-    return (a.abs() * _hb(a, h)).sum(-1) * (1 + (n + 2) * _EPS) + _TINY
+    m = a.shape[-1]
+    return (a.abs() * _hb(a, h)).sum(-1) * (1 + (m + 2) * _EPS) + _TINY
 
 
-def _slopes(a, shape, n):
-    """``a`` broadcast to ``shape + (n,)``; zeros for no slopes."""
+def _symbols_part(a, n: int):
+    """``sum |a_j|`` over the symbols' axes (``j >= n``, half-width 1), rounded up."""
+    k = a.shape[-1] - n
+    return a[..., n:].abs().sum(-1) * (1 + (k + 2) * _EPS) + _TINY
+
+
+def _pad(a, m: int):
+    """The slopes ``a`` with zeros appended up to ``m`` axes (the symbols ``a`` does not depend on)."""
+    if a is None or a.shape[-1] >= m:
+        return a
+    return torch.cat([a, torch.zeros(*a.shape[:-1], m - a.shape[-1], dtype=a.dtype)], -1)
+
+
+def _axes(*models) -> int:
+    """The number of slope axes that covers the slopes of every one of ``models``.
+
+    A symbol's axis means one quantity within the batch whose frame numbered it: models with
+    symbols from two batches (two calls of :meth:`Affine.variables`) cannot be combined."""
+    m, frame = 0, None
+    for z in models:
+        if z is None or z.a is None:
+            continue
+        m = max(m, z.a.shape[-1])
+        if z.a.shape[-1] > z.h.shape[-1]:
+            f = _frame(z.h)
+            if frame is not None and f is not frame:
+                raise ValueError("affine models with symbols from two batches of boxes cannot be combined: "
+                                 "their symbols' axes mean different quantities")
+            frame = f
+    return m
+
+
+def _slopes(a, shape):
+    """``a`` broadcast to ``shape + (m,)``; ``None`` for no slopes."""
     if a is None:
         return None
-    return torch.broadcast_to(a, (*shape, n))
+    return torch.broadcast_to(a, (*shape, a.shape[-1]))
 
 
 def _make(c, a, e, h, err, k: int = 2, iv=None):
@@ -139,10 +213,44 @@ class Affine:
         return torch.maximum(self.lo.abs(), self.hi.abs())
 
     def sensitivity(self):
-        """``|a_j| h_j``: how much of the enclosure's width each state axis carries."""
+        """``|a_j| h_j``: how much of the enclosure's width each state axis carries (the
+        symbols' share is not the state's: splitting a box does not remove it)."""
         if self.a is None:
             return torch.zeros(*self.c.shape, self.n, dtype=torch.float64)
-        return self.a.abs() * _hb(self.a, self.h)
+        a = self.a[..., : self.n]
+        return a.abs() * _hb(a, self.h)
+
+    @staticmethod
+    def track(models):
+        """``models`` (of one batch of boxes) with every entry's remainder ``e`` made a symbol
+        of its own: a new slope axis of half-width 1 and coefficient ``e`` (affine arithmetic's
+        noise symbol). The enclosure is the same; what changes is that later operations carry
+        the remainder with its sign, as they carry the state's slopes, instead of adding it up
+        in absolute value, so that a remainder made in one layer of a network can cancel in
+        the next. Each call takes the next free axes of the batch's frame."""
+        models = [m for m in models]
+        h = next((m.h for m in models if m.h is not None), None)
+        if h is None:
+            return models
+        frame = _frame(h)
+        out = []
+        for mdl in models:
+            shape = mdl.c.shape
+            if mdl.c.dim() == 0 or shape[0] != h.shape[0]:
+                out.append(mdl)  # not one entry per box (a constant): nothing to track
+                continue
+            k = math.prod(shape[1:])
+            start = frame.size
+            frame.size += k
+            B = shape[0]
+            block = torch.zeros(B, k, frame.size, dtype=torch.float64)
+            if mdl.a is not None:
+                a = torch.broadcast_to(mdl.a, (*shape, mdl.a.shape[-1])).reshape(B, k, -1)
+                block[..., : a.shape[-1]] = a
+            e = torch.broadcast_to(mdl.e, shape).reshape(B, k)
+            block[:, torch.arange(k), start + torch.arange(k)] = e
+            out.append(Affine(mdl.c, block.reshape(*shape, frame.size), torch.zeros_like(mdl.c), mdl.h, mdl.iv))
+        return out
 
     def __repr__(self):
         return f"Affine(c={self.c}, e={self.e})"
@@ -228,11 +336,11 @@ class Affine:
         o = self._lift(other)
         h = self.h if self.h is not None else o.h
         c = self.c + o.c
-        n = None if h is None else h.shape[-1]
         if self.a is not None and o.a is not None:
-            a = self.a + o.a
+            m = _axes(self, o)
+            a = _pad(self.a, m) + _pad(o.a, m)
         else:
-            a = _slopes(self.a if self.a is not None else o.a, c.shape, n)
+            a = _slopes(self.a if self.a is not None else o.a, c.shape)
         err = self.c.abs() + o.c.abs() + _lin(self.a, h) + _lin(o.a, h)
         return _make(c, a, self.e + o.e, h, err, 2, self.interval() + o.interval())
 
@@ -269,16 +377,16 @@ class Affine:
         c1, c2 = self.c, o.c
         l1, l2 = _lin(self.a, h), _lin(o.a, h)
         c = c1 * c2
-        n = None if h is None else h.shape[-1]
+        m = _axes(self, o)
         terms = []
         if o.a is not None:
-            terms.append(c1.unsqueeze(-1) * o.a)
+            terms.append(c1.unsqueeze(-1) * _pad(o.a, m))
         if self.a is not None:
-            terms.append(c2.unsqueeze(-1) * self.a)
+            terms.append(c2.unsqueeze(-1) * _pad(self.a, m))
         a = None
         if terms:
             a = terms[0] if len(terms) == 1 else terms[0] + terms[1]
-            a = _slopes(a, c.shape, n)
+            a = _slopes(a, c.shape)
         e = c1.abs() * o.e + c2.abs() * self.e + (l1 + self.e) * (l2 + o.e)
         err = c.abs() + c1.abs() * l2 + c2.abs() * l1
         return _make(c, a, e, h, err, 3, self.interval() * o.interval())
@@ -356,12 +464,15 @@ def dot(xs, ys) -> Affine:
     xs, ys = [lift(x, h) for x in xs], [lift(y, h) for y in ys]
     shape = torch.broadcast_shapes(*[z.c.shape for z in (*xs, *ys)])
     n = h.shape[-1]
+    mm = max(n, _axes(*xs, *ys))
 
     def slopes(z):
-        return torch.zeros(*shape, n, dtype=torch.float64) if z.a is None else torch.broadcast_to(z.a, (*shape, n))
+        if z.a is None:
+            return torch.zeros(*shape, mm, dtype=torch.float64)
+        return torch.broadcast_to(_pad(z.a, mm), (*shape, mm))
 
     c = torch.zeros(shape, dtype=torch.float64)
-    a = torch.zeros(*shape, n, dtype=torch.float64)
+    a = torch.zeros(*shape, mm, dtype=torch.float64)
     m = torch.zeros(*shape, n, n, dtype=torch.float64)
     e = torch.zeros(shape, dtype=torch.float64)
     err = torch.zeros(shape, dtype=torch.float64)
@@ -372,13 +483,19 @@ def dot(xs, ys) -> Affine:
         lx, ly = _lin(x.a, h), _lin(y.a, h)
         c = c + x.c * y.c
         a = a + x.c.unsqueeze(-1) * ay + y.c.unsqueeze(-1) * ax
-        m = m + ax.unsqueeze(-1) * ay.unsqueeze(-2)
+        # the state's part of the product's quadratic term is the form M; the terms with a
+        # symbol in them are bounded by the products of the parts' magnitudes
+        sx, sy = ax[..., :n], ay[..., :n]
+        m = m + sx.unsqueeze(-1) * sy.unsqueeze(-2)
+        if mm > n:
+            nx, ny = _symbols_part(ax, n), _symbols_part(ay, n)
+            e = e + nx * ly + ny * _lin(sx, h)
         e = e + x.e * (y.c.abs() + ly + y.e) + y.e * (x.c.abs() + lx)
         err = err + (x.c * y.c).abs() + x.c.abs() * ly + y.c.abs() * lx
         quad = quad + lx * ly  # bounds every |M_jk| h_j h_k sum below (its rounding's scale)
         p = x.interval() * y.interval()
         iv = p if iv is None else iv + p
-    hb = _hb(a, h)
+    hb = _hb(a[..., :n], h)
     hh = hb.unsqueeze(-1) * hb.unsqueeze(-2)
     diag = torch.diagonal(m, dim1=-2, dim2=-1) * hb * hb
     upper = torch.triu(torch.ones(n, n, dtype=torch.float64), diagonal=1)
@@ -404,11 +521,11 @@ def _select(mask, a: Affine, b: Affine) -> Affine:
     if a.a is None and b.a is None:
         s = None
     else:
-        n = h.shape[-1]
-        za = a.a if a.a is not None else torch.zeros(1, dtype=torch.float64)
-        zb = b.a if b.a is not None else torch.zeros(1, dtype=torch.float64)
+        m = _axes(a, b)
+        za = _pad(a.a, m) if a.a is not None else torch.zeros(1, dtype=torch.float64)
+        zb = _pad(b.a, m) if b.a is not None else torch.zeros(1, dtype=torch.float64)
         s = torch.where(mask.unsqueeze(-1), za, zb)
-        s = torch.broadcast_to(s, (*c.shape, n))
+        s = torch.broadcast_to(s, (*c.shape, m))
     return Affine(c, s, e, h, iv)
 
 
@@ -431,9 +548,9 @@ def _join(items, axis, fn):
         iv = Interval.cat_along(ivs, axis)
     if all(i.a is None for i in items):
         return Affine(c, None, e, ref.h, iv)
-    n = h.shape[-1]
-    slopes = [torch.broadcast_to(i.a, (*ci.shape, n)) if i.a is not None
-              else torch.zeros(*ci.shape, n, dtype=torch.float64) for i, ci in zip(items, cs)]
+    m = _axes(*items)
+    slopes = [torch.broadcast_to(_pad(i.a, m), (*ci.shape, m)) if i.a is not None
+              else torch.zeros(*ci.shape, m, dtype=torch.float64) for i, ci in zip(items, cs)]
     ad = _value_dim(axis) if axis < 0 else axis
     return Affine(c, fn(slopes, ad), e, h, iv)
 
@@ -540,6 +657,10 @@ class AffineOps:
 
     def clamp(self, a, lo, hi):
         return self.where(self.lt(a, lo), lo, self.where(self.lt(hi, a), hi, a))
+
+    def track(self, v):
+        """Each entry's remainder made a symbol of its own (:meth:`Affine.track`)."""
+        return Affine.track([self._in(v)])[0]
 
     def centred(self, fn, v):
         # the constant fn(0) is evaluated on the point 0 by interval arithmetic

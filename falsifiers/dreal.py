@@ -140,6 +140,10 @@ class DualOps:
     def clamp(self, a, lo, hi):
         return self.where(self.lt(a, lo), lo, self.where(self.lt(hi, a), hi, a))
 
+    @staticmethod
+    def track(x):
+        return x
+
     def centred(self, fn, x):
         out = fn(x, self)
         return Dual(out.v - fn(np.array([0 * e for e in x.v], dtype=object), self.b), out.d)

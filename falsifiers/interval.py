@@ -272,6 +272,10 @@ class IntervalOps:
     def clamp(a, lo, hi):
         return Interval(torch.clamp(a.lo, lo, hi), torch.clamp(a.hi, lo, hi))
 
+    @staticmethod
+    def track(v):
+        return v  # no remainder to keep
+
     def centred(self, fn, v):
         n = v.shape[-1]
         return fn(v, self) - fn(Interval.point(torch.zeros(1, n, dtype=torch.float64)), self)
@@ -492,6 +496,12 @@ class JetOps:
 
     def clamp(self, a, lo, hi):
         return self.where(self.lt(a, lo), lo, self.where(self.lt(hi, a), hi, a))
+
+    def track(self, x):
+        """The base namespace's ``track`` on the values; the derivatives keep their remainders
+        as they are. (Tracking them too saved 8% of the boxes of the committed 4-state
+        certificate and took 2.8x the time: every derivative of every entry adds a symbol.)"""
+        return Jet(self.I.track(x.v), x.g, x.h)
 
     def centred(self, fn, x):
         n = x.g.shape[-1]

@@ -308,8 +308,12 @@ class PolarNet(VNet):
         return (z * z).sum(-1), g.T, H.permute(2, 0, 1)
 
     def symbolic(self, x, ops):
+        # each coupling layer's relaxation error becomes a symbol of its own (systems.expr
+        # track): it then cancels through the next layers' linear maps instead of being
+        # multiplied by their absolute weights. On the committed 4-state certificate: 200,194
+        # boxes in 52 s against 462,020 in 130 s (benchmarks/README.md)
         for layer in self.flow:
-            x = layer.symbolic(x, ops)
+            x = ops.track(layer.symbolic(x, ops))
         return ops.sum(x * x)
 
 

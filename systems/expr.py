@@ -8,7 +8,13 @@ other operation goes through ``ops``:
     ``sin cos exp tanh abs sqrt square reciprocal``, ``where(lt(a, b), p, q, c1=False)``,
     ``clamp(a, lo, hi)``, ``stack(list) -> vector``, ``unstack(vector) -> list``,
     ``linear(vector, W, b) -> vector``, ``cat(list of vectors)``, ``take(vector, indices)``,
-    ``sum(vector) -> scalar``, ``centred(fn, vector) = fn(vector, ops) - fn(0, ops)``.
+    ``sum(vector) -> scalar``, ``centred(fn, vector) = fn(vector, ops) - fn(0, ops)``,
+    ``track(vector) -> vector``.
+
+``track(v)`` is the identity. A namespace that encloses values with a remainder
+(``falsifiers.affine``) makes each entry's remainder a variable of its own there, which later
+operations carry with its sign; networks call it between their layers, so that a layer's
+relaxation error can cancel in the next layer instead of being added up in absolute value.
 
 Piecewise functions. ``where`` must define a continuous function: its branches agree where
 the condition switches (``check_where_continuity`` tests this on sampled segments, and
@@ -74,6 +80,10 @@ class TorchOps:
 
     def centred(self, fn, v):
         return fn(v, self) - fn(v.new_zeros(v.shape[-1:]), self)
+
+    @staticmethod
+    def track(v):
+        return v
 
     @staticmethod
     def stack(items: Sequence[Any]):
@@ -151,6 +161,10 @@ class ObjectOps:
 
     def centred(self, fn, v):
         return fn(v, self) - fn(np.array([0 * e for e in v], dtype=object), self)
+
+    @staticmethod
+    def track(v):
+        return v
 
     def clamp(self, a, lo, hi):
         if isinstance(a, np.ndarray):

@@ -42,14 +42,19 @@ def _holds(model: Affine, values: torch.Tensor, lo, hi):
     x0 = 0.5 * (lo + hi)
     d = pts - x0[:, None]  # (B, k, n)
     c = model.c.unsqueeze(1)
+    n = lo.shape[-1]
+    symbols = torch.zeros_like(model.e)
     if model.a is None:
         lin = c
     else:
-        a = model.a.unsqueeze(1)  # (B, 1, *S, n)
+        # the symbols' axes (after the state's) are unknown values in [-1, 1]: their slopes
+        # count as remainder here, and the range check below holds them to the function
+        symbols = model.a[..., n:].abs().sum(-1)
+        a = model.a[..., :n].unsqueeze(1)  # (B, 1, *S, n)
         dd = d.reshape(d.shape[0], d.shape[1], *([1] * (a.dim() - 3)), d.shape[-1])
         lin = c + (a * dd).sum(-1)
     tol = 1e-12 * (1 + values.abs())
-    assert ((values - lin).abs() <= model.e.unsqueeze(1) + tol).all()
+    assert ((values - lin).abs() <= (model.e + symbols).unsqueeze(1) + tol).all()
     assert ((values >= model.lo.unsqueeze(1) - tol) & (values <= model.hi.unsqueeze(1) + tol)).all()
 
 
@@ -209,3 +214,81 @@ def test_unbounded_arguments_give_unbounded_not_wrong_models():
     assert float(y.hi) == math.inf and float(y.lo) <= math.exp(math.exp(-40.0))
     z = AFFINE.abs(y - y)
     assert float(z.lo) <= 0.0
+
+
+def test_a_tracked_remainder_cancels_with_itself_and_not_with_another():
+    """``track`` makes each entry's remainder a symbol: the model minus itself is exactly 0,
+    while two separately tracked copies are independent (their difference keeps both
+    remainders: treating them as one symbol would be unsound)."""
+    lo, hi = _boxes(2, B=5, width=0.4, seed=3)
+    X = Affine.variables(lo, hi)
+    t = AFFINE.tanh(X * 2.0)  # a remainder from the linearisation
+    assert float(t.e.min()) > 0
+    (one,) = Affine.track([t])
+    zero = one - one
+    assert float((zero.hi - zero.lo).max()) < 1e-12
+    (other,) = Affine.track([t])
+    diff = one - other
+    assert (diff.radius() >= 2 * t.e * (1 - 1e-12)).all()
+    # untracked, the model minus itself keeps twice its remainder
+    assert ((t - t).radius() >= 2 * t.e * (1 - 1e-12)).all()
+    pts = _points(lo, hi)
+    _holds(AFFINE.sin(one) * one + 0.5 * other, torch.sin(torch.tanh(2 * pts)) * torch.tanh(2 * pts)
+           + 0.5 * torch.tanh(2 * pts), lo, hi)
+
+
+def test_symbols_of_two_batches_cannot_be_combined():
+    lo, hi = _boxes(2, B=3, seed=4)
+    a = AFFINE.track(AFFINE.tanh(Affine.variables(lo, hi)))
+    b = AFFINE.track(AFFINE.tanh(Affine.variables(lo, hi)))
+    with pytest.raises(ValueError, match="two batches"):
+        a + b
+    with pytest.raises(ValueError, match="two batches"):
+        dot([a[..., 0]], [b[..., 1]])
+
+
+def test_tracking_polarnet_layers_tightens_a_4_state_lyapunov_derivative():
+    """The committed 4-state cart-pole certificate's networks, on whitened boxes of half-width
+    0.01 at |z| = 0.3: with each coupling layer's remainder tracked, the bound of V' is 4.8x
+    the sampled range of V' (median; 20.9x untracked) and proves V' < 0 on 23 of 32 boxes (2
+    untracked); the enclosure holds at the samples."""
+    import copy
+
+    from falsifiers.base import Condition, Problem, Region
+    from falsifiers.verify import _affine_violation
+    from nlc.certify import _whitening, local_certificate
+    from nlc.rundir import load_run
+
+    _, sys_, v, u = load_run("benchmarks/results/examples/cartpole__cegis__polarnet__s0")
+    v, u = copy.deepcopy(v).double(), copy.deepcopy(u).double()
+    T = _whitening(v, local_certificate(sys_, u), sys_.domain)
+    prob = Problem(sys_, v, u, Region(sys_.domain, 0.0, transform=T), Condition())
+    g = _gen(0)
+    d = torch.randn(32, 4, generator=g, dtype=torch.float64)
+    d = 0.3 * d / d.norm(dim=1, keepdim=True)
+    lo, hi = d - 0.01, d + 0.01
+    z = _points(lo, hi, k=2000)
+    x = (z @ torch.as_tensor(T.T).T).reshape(-1, 4).requires_grad_(True)
+    (gv,) = torch.autograd.grad(v(x).sum(), x)
+    with torch.no_grad():
+        true = (gv * sys_.f(x, u(x))).sum(-1).reshape(32, -1)
+    tracked, _ = _affine_violation(prob, lo, hi)
+    assert ((true <= tracked.hi[:, None] + 1e-12) & (true >= tracked.lo[:, None] - 1e-12)).all()
+    ratio = (tracked.hi - tracked.lo) / (true.max(1).values - true.min(1).values)
+    assert float(ratio.median()) < 6.0  # 4.8 measured
+    assert int((tracked.hi < 0).sum()) >= 20  # 23 of 32
+
+    class Untracked:
+        """The same PolarNet with ``track`` skipped: the bound before it existed."""
+
+        def __init__(self, net):
+            self.net = net
+
+        def symbolic(self, x, ops):
+            for layer in self.net.flow:
+                x = layer.symbolic(x, ops)
+            return ops.sum(x * x)
+
+    plain, _ = _affine_violation(Problem(sys_, Untracked(v), u, prob.region, Condition()), lo, hi)
+    assert int((plain.hi < 0).sum()) <= 4  # 2 of 32
+    assert float(((plain.hi - plain.lo) / (true.max(1).values - true.min(1).values)).median()) > 15.0  # 20.9
