@@ -332,8 +332,10 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
             grow: bool | None = None) -> Certificate:
     """Certify asymptotic stability of the origin with region of attraction ``{V <= c2}``.
 
-    The certified level ``c2`` is searched downwards from a sound lower bound of ``V`` on the
-    domain boundary (``level_steps`` halvings) until ``V' < 0`` is proved on the annulus.
+    The certified level ``c2``: first just below a sound lower bound of ``V`` on the domain
+    boundary, with half of the budget; if that is not proved, a ladder of ``level_steps - 1``
+    levels that doubles up from ``2^-(level_steps - 1)`` of it (from below a counterexample's
+    V when one was found), each rung with all that is left, and the highest rung proved.
     ``annulus_verifier``: the sound method for that step (default: interval branch and bound;
     ``falsifiers.make("dreal")`` asks dReal instead). The other steps always use intervals.
 
@@ -416,37 +418,60 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
     if annulus_verifier is not None and not getattr(annulus_verifier, "sound", False):
         raise ValueError(f"certify needs a sound verifier for the annulus, got {type(annulus_verifier).__name__}")
     last, stopped_by = None, None
-    for step in range(level_steps):
-        if not level > 0:
-            break
-        # every level but the last gets half of what is left, so that a level too high to prove
-        # within the budget leaves the lower ones something to be proved with
-        verifier, stopped_by = left(boxes, 1.0 if step == level_steps - 1 else 0.5)
+
+    def attempt(level, share):
+        """``V' < 0`` on ``{V <= level}`` outside ``E`` (step 2), with ``share`` of the budget left."""
+        nonlocal boxes, last, stopped_by
+        verifier, stopped_by = left(boxes, share)
         if verifier is None:
-            break
-        verifier = annulus_verifier or verifier
-        # E is proved (step 1), so V' < 0 is needed on {V <= level} outside E only
+            return None
         prob = Problem(system, v64, c64, Region(system.domain, r_ball, level=level, transform=transform,
                                                 exclude_ellipsoid=ellipsoid), Condition())
-        res = verifier(prob)
+        res = (annulus_verifier or verifier)(prob)
         boxes += res.stats.get("boxes", 0)
         last = res
-        if res.status == Status.VERIFIED:
-            gen = torch.Generator().manual_seed(0)
-            x = system.domain.sample(200_000, gen)
-            with torch.no_grad():
-                frac = float((v64(x) <= level).double().mean())
-            return Certificate(True, "certified", "local quadratic certificate + V' < 0 proved on the sublevel set "
-                               "outside the local ellipsoid", loc, level, frac, None, boxes, time.perf_counter() - t0)
+        if res.status != Status.VERIFIED and res.status != Status.COUNTEREXAMPLES:
+            stopped_by = res.stats.get("stop_reason")
+        return res
+
+    def certified(level):
+        gen = torch.Generator().manual_seed(0)
+        x = system.domain.sample(200_000, gen)
+        with torch.no_grad():
+            frac = float((v64(x) <= level).double().mean())
+        return Certificate(True, "certified", "local quadratic certificate + V' < 0 proved on the sublevel set "
+                           "outside the local ellipsoid", loc, level, frac, None, boxes, time.perf_counter() - t0)
+
+    # the highest level first, with half of the budget: where it is proved (most 2-D runs) that is all
+    res = attempt(level, 0.5 if level_steps > 1 else 1.0) if level > 0 else None
+    if res is not None and res.status == Status.VERIFIED:
+        return certified(level)
+    if res is not None and stopped_by != "time_limit" and level_steps > 1:
+        # then a ladder up from far below it: each rung doubles the level and may take all that
+        # is left, and the highest rung proved is the certificate. A lower sublevel set is
+        # smaller and easier, so this certifies what the budget allows; the descent it replaced
+        # gave each lower level half of the budget the level above had left, and on a 4-state
+        # cart-pole the lowest levels got 5,000 boxes, fewer than their initial boxes.
         if res.status == Status.COUNTEREXAMPLES:
             with torch.no_grad():
                 lower = float(v64(res.points).min())
-            level = min(0.5 * level, lower * _SAFETY) if lower > 0 else 0.5 * level
+            ceiling = min(0.5 * level, lower * _SAFETY) if lower > 0 else 0.5 * level
+            rungs = [ceiling / 2 ** k for k in range(level_steps - 2, -1, -1)]
         else:
-            stopped_by = res.stats.get("stop_reason")
-            if stopped_by == "time_limit":
-                break  # the clock is spent: a lower level would get nothing
-            level *= 0.5
+            rungs = [level / 2 ** k for k in range(level_steps - 1, 0, -1)]
+        proved, failed = None, None
+        for rung in rungs:
+            if not rung > 0:
+                continue
+            res = attempt(rung, 1.0)
+            if res is None or res.status != Status.VERIFIED:
+                failed = res
+                break
+            proved = rung
+        if proved is not None:
+            return certified(proved)
+        if failed is not None:
+            last = failed
     status = "counterexamples" if last is not None and last.status == Status.COUNTEREXAMPLES else "unknown"
     if status == "counterexamples":
         stopped_by = None

@@ -243,3 +243,37 @@ def test_the_grown_ellipsoid_stops_short_of_the_closed_loops_other_equilibria():
     assert len(inside) >= 20
     tr = simulate(sys_, u, inside, t_final=20.0, dt=0.01, converge_tol=1e-3)
     assert tr.converged.all()
+
+
+def test_a_level_that_fails_is_followed_by_a_ladder_up_from_far_below():
+    """When the top level (below V's bound on the boundary) is not proved, the levels tried
+    double up from 1/32 of it, every rung with all of the budget left (the halving descent it
+    replaced gave the lowest levels too few boxes on a 4-state cart-pole), the first failure
+    ends the ladder, and the certificate is the highest rung proved. The verifier here answers
+    ``unknown`` above a fifth of the top level (an answer that is always sound)."""
+    from falsifiers import Status
+    from falsifiers.base import Result
+    from falsifiers.verify import IntervalVerifier
+
+    sys_, v, u, _ = _lqr_pair()
+    calls = []
+
+    class Cautious(IntervalVerifier):
+        def _run(self, problem, warm_starts=None):
+            level = problem.region.level
+            if calls and level > calls[0][0] / 5:
+                res = Result(Status.UNKNOWN, torch.zeros(0, 2), torch.zeros(0), {"boxes": 1, "stop_reason": "max_boxes"})
+            else:
+                res = super()._run(problem, warm_starts)
+                if not calls:
+                    res = Result(Status.UNKNOWN, torch.zeros(0, 2), torch.zeros(0), {"boxes": 1, "stop_reason": "max_boxes"})
+            calls.append((level, res.status))
+            return res
+
+    cert = certify(sys_, v, u, annulus_verifier=Cautious(max_boxes=200_000))
+    levels = [lv for lv, _ in calls]
+    top = levels[0]
+    assert levels[1:] == [pytest.approx(top / 2 ** k, rel=1e-12) for k in (5, 4, 3, 2)]
+    assert [st for _, st in calls[1:]] == [Status.VERIFIED] * 3 + [Status.UNKNOWN]
+    assert cert.certified and cert.level == pytest.approx(top / 8, rel=1e-12)
+    _certified_set_converges(sys_, v, u, cert.level, samples=100_000, keep=100, least=20, t_final=20.0)
