@@ -30,7 +30,8 @@ VARIANTS = {
     "default": {},
     "lower_bound_0": {"loss": {"lower_bound_rate": 0.0}},  # the default until this ablation
     "lower_bound_0.1": {"loss": {"lower_bound_rate": 0.1}},  # the default since
-    "decay_0.1": {"loss": {"decay_rate": 0.1}},
+    "decay_0.1": {"loss": {"decay_rate": 0.1}},  # the default since the third round
+    "decay_0": {"loss": {"decay_rate": 0.0}},  # the default until then
     "margin_0.01": {"loss": {"margin": 0.01}},
     "lqr_start": {"controller": {"name": "lqr_mlp", "params": {}}},
     "mlp_start": {"controller": {"name": "mlp", "params": {}}},  # what controller auto was before the ablation

@@ -37,12 +37,16 @@ class LossConfig:
     ``lower_bound_rate`` adds ``mean relu(rate ||x||^2 - V)``: it keeps V from flattening into
     a valley that reaches the domain boundary (then no sublevel set fits in the domain). 0.1 by
     default: in the ablation of ``benchmarks/README.md`` (6 systems x 5 seeds) it raised the
-    certified runs from 21 to 27 of 30, lost none, and shortened the runs."""
+    certified runs from 21 to 27 of 30, lost none, and shortened the runs.
+    ``decay_rate`` asks the learner for ``V' <= -decay_rate V`` (a term of the risk only; the
+    falsifier and the verifier still ask for ``V' < 0``). 0.1 by default: in the same ablation
+    (6 systems x 10 seeds) it certified 59 of 60 runs against 58, and ``paper_eq12`` in 3-8
+    iterations instead of 10-30 (one of those ten ended with counterexamples)."""
 
     kind: str = "auto"
     margin: float = 0.0
     margin_rate: float = 0.01
-    decay_rate: float = 0.0
+    decay_rate: float = 0.1
     lower_bound_rate: float = 0.1
 
     def validate(self):
