@@ -62,7 +62,9 @@ def test_sublevel_risk_counts_only_the_points_below_the_level():
     P = v.matrix().detach()
     vx = ((x @ P) * x).sum(-1)
     fx = sys_.f(x, u(x)).detach()
-    per_point = torch.relu(2 * ((x @ P) * fx).sum(-1) + cfg.loss.margin_rate * (x * x).sum(-1))
+    per_point = torch.relu(2 * ((x @ P) * fx).sum(-1) + cfg.loss.margin_rate * (x * x).sum(-1)
+                           + cfg.loss.decay_rate * vx)  # V' <= -decay V: 0.1 by default
+    assert cfg.loss.decay_rate == 0.1
     level = float(vx.median())
     expected = (per_point * (vx <= level)).mean()
     got = lyapunov_risk(sys_, v, u, x, cfg, canonical=False, level=level)
