@@ -21,7 +21,7 @@ import traceback
 from collections import defaultdict
 from pathlib import Path
 
-from benchmarks import cells, write_csv
+from benchmarks import cells, log_command, write_csv
 
 SYSTEMS_FULL = ["paper_eq12", "paper_appendix", "scalar_fig1", "inverted_pendulum", "van_der_pol", "path_following"]
 VNETS_FULL = ["polarnet", "mlp", "lyapunov_net", "quadratic_form", "sos_eth"]
@@ -156,6 +156,10 @@ def write_tables(out: Path, command: str) -> list[Path]:
     rows = _load_rows(out)
     if not rows:
         return []
+    commands = log_command(out, command)
+    made_by = (f"Command: `{commands[0]}`" if len(commands) == 1 else
+               "Commands, one after the other (each runs the cells not yet finished): "
+               + ", then ".join(f"`{c}`" for c in commands))
     write_csv(out / "results.csv", rows)
     by_system = defaultdict(list)
     for r in rows:
@@ -165,7 +169,7 @@ def write_tables(out: Path, command: str) -> list[Path]:
         groups = defaultdict(list)
         for r in rs:
             groups[(r["vnet"], r["trainer"])].append(r)
-        lines = [f"# {system}", "", f"Command: `{command}`", "",
+        lines = [f"# {system}", "", made_by, "",
                  "| V back end | trainer | certified | falsifier clean | stalled | counterexamples, not stalled | diverged/error | spurious equilibria | V critical points away from 0 | stall signature | trajectories converging (mean) | certified area (mean) | wall time s (mean) |",
                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for (vnet, trainer), g in sorted(groups.items()):

@@ -82,6 +82,11 @@ def test_synthesis_quick_grid_writes_tables_and_skips_finished_cells(tmp_path, c
     assert "0 cells to run (3 already finished)" in capsys.readouterr().out
     assert {p.name: p.read_text() for p in tmp_path.glob("*.md")} == tables
     assert (tmp_path / "results.csv").read_text() == csv_before
+    # a second command on the same folder (a partial re-run) is named beside the first
+    assert synthesis.main(argv + ["--seeds", "1"]) == 0
+    header = (tmp_path / "table_scalar_fig1.md").read_text().splitlines()[2]
+    first = "python -m benchmarks.synthesis " + " ".join(argv)
+    assert header == f"Commands, one after the other (each runs the cells not yet finished): `{first}`, then `{first} --seeds 1`"
 
 
 def _cell(root, name, status, history="iteration,loss\n0,1.0\n"):
