@@ -91,6 +91,8 @@ class Certificate:
     inner_level: float | None = None
     boxes: int = 0
     wall_time_s: float = 0.0
+    #: points with ``V' >= 0``: those that refuted the levels tried or, on a certificate, those
+    #: found at the top level that held the certified level below it
     counterexamples: torch.Tensor | None = field(default=None, repr=False)
     #: what ended an ``unknown`` verdict: ``max_boxes`` or ``time_limit`` (a budget, not a
     #: property of V), ``min_width``, or ``None``
@@ -434,13 +436,20 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
             stopped_by = res.stats.get("stop_reason")
         return res
 
-    def certified(level):
+    def certified(level, refuted=None):
+        """The certificate of ``{V <= level}``; ``refuted``: the points where ``V' >= 0`` was found
+        at the top level, above this one (the set is true but held below them)."""
         gen = torch.Generator().manual_seed(0)
         x = system.domain.sample(200_000, gen)
         with torch.no_grad():
             frac = float((v64(x) <= level).double().mean())
+        held = "" if refuted is None else (f"; held below {len(refuted)} points with V' >= 0 found at the "
+                                            f"top level {top:.4g}")
         return Certificate(True, "certified", "local quadratic certificate + V' < 0 proved on the sublevel set "
-                           "outside the local ellipsoid", loc, level, frac, None, boxes, time.perf_counter() - t0)
+                           "outside the local ellipsoid" + held, loc, level, frac, None, boxes,
+                           time.perf_counter() - t0, refuted)
+
+    top = level
 
     # the highest level first, with half of the budget: where it is proved (most 2-D runs) that is all
     res = attempt(level, 0.5 if level_steps > 1 else 1.0) if level > 0 else None
@@ -452,6 +461,7 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
         # smaller and easier, so this certifies what the budget allows; the descent it replaced
         # gave each lower level half of the budget the level above had left, and on a 4-state
         # cart-pole the lowest levels got 5,000 boxes, fewer than their initial boxes.
+        refuted = res.points if res.status == Status.COUNTEREXAMPLES and len(res.points) else None
         if res.status == Status.COUNTEREXAMPLES:
             with torch.no_grad():
                 lower = float(v64(res.points).min())
@@ -469,7 +479,7 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
                 break
             proved = rung
         if proved is not None:
-            return certified(proved)
+            return certified(proved, refuted)
         if failed is not None:
             last = failed
     status = "counterexamples" if last is not None and last.status == Status.COUNTEREXAMPLES else "unknown"

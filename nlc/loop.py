@@ -6,7 +6,9 @@ counterexamples plus jittered copies (Fossil-style) to the data. When the falsif
 clean, a final check with ``final_check_factor`` times its budget decides: clean again ends the
 loop as ``falsifier_clean`` — nothing proved yet — and the verifier (``nlc.certify``) runs:
 ``certified`` when it proves the certificate, its counterexamples back into the data when it
-refutes it (and iterations remain); when its box budget ends with boxes undecided, their centres
+refutes it (and iterations remain). A certificate held below a top level where the verifier
+found ``V' >= 0`` is kept, its points go into the data, and the loop goes on while iterations and
+verifications remain; the run ends with the networks of the largest set certified. When its box budget ends with boxes undecided, their centres
 go into the data and the loop goes on while iterations remain and the risk there is positive
 (a zero risk gives no gradient: the run ends ``unknown``).
 A checkpoint is written atomically after every iteration, so ``resume`` continues a killed run.
@@ -223,7 +225,7 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
             pretrain_v(system, vnet, ctrl, config, gen)
         data = region.sample(config.loop.n_initial, gen, dtype=dtype)
         history, start, warm, t_used, status = [], 0, None, 0.0, None
-        certificate = None
+        certificate = best = None
     else:
         run_path = Path(resume)
         vnet.load_state_dict(state["vnet"])
@@ -233,13 +235,13 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
         torch.set_rng_state(state["torch_rng"])
         data, history, start, warm = state["data"], state["history"], state["iteration"], state["warm"]
         t_used, status = state["wall_time_s"], state["status"]
-        certificate = state.get("certificate")
+        certificate, best = state.get("certificate"), state.get("best")
 
     def checkpoint(iteration, status):
         atomic_save({"format": FORMAT_VERSION, "vnet": vnet.state_dict(), "controller": ctrl.state_dict(),
                       "optimizer": opt.state_dict(), "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
                       "data": data, "history": history, "iteration": iteration, "warm": warm,
-                      "wall_time_s": t_used, "status": status, "certificate": certificate},
+                      "wall_time_s": t_used, "status": status, "certificate": certificate, "best": best},
                      run_path / "checkpoint.pt")
         write_history(history, run_path / "history.csv")
 
@@ -338,7 +340,16 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
                     again = it < config.loop.iterations and (config.loop.max_verifications is None or
                                                              verified < config.loop.max_verifications)
                     if cert.certified:
-                        status = "certified"
+                        best = _better(best, cert, vnet, ctrl, it)
+                        if cert.counterexamples is not None and len(cert.counterexamples) and again:
+                            # true but held below points where V' >= 0: keep it, train on the
+                            # points and go on; the largest certified set is the run's
+                            new = cert.counterexamples.to(dtype)
+                            history[-1]["verifier_counterexamples"] = len(new)
+                            data = add_verifier_counterexamples(data, new, region, config.loop.max_data)
+                            warm, status = new, None
+                        else:
+                            status = "certified"
                     elif cert.counterexamples is not None and len(cert.counterexamples) and again:
                         new = cert.counterexamples.to(dtype)
                         history[-1]["verifier_counterexamples"] = len(new)
@@ -363,6 +374,10 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
     bar.close(stopped_at=it)
     if status is None and it < config.loop.iterations:  # stop_after: leave it resumable
         return RunResult(run_path, {"status": "incomplete", "iterations": it}, history, system, vnet, ctrl)
+    if best is not None:  # the networks of the largest certified set, whatever the later rounds did
+        vnet.load_state_dict(best["vnet"])
+        ctrl.load_state_dict(best["controller"])
+        certificate, status = best["certificate"], "certified"
     if status is None:
         status = "stalled" if stall_signature(history)["stalled"] else "budget_exhausted"
     checkpoint(it, status)
@@ -385,6 +400,15 @@ def _finish(config, system, vnet, ctrl, history, status, wall, run_path, certifi
     torch.save(vnet.state_dict(), run_path / "vnet.pt")
     torch.save(ctrl.state_dict(), run_path / "controller.pt")
     return RunResult(run_path, summary, history, system, vnet, ctrl)
+
+
+def _better(best: dict | None, cert, vnet, ctrl, iteration: int) -> dict:
+    """``best`` or, where ``cert`` certifies a larger share of the domain, a copy of the networks
+    that ``cert`` certifies with its dict (which records the ``iteration`` they are from)."""
+    if best is not None and best["certificate"]["area_fraction"] >= cert.area_fraction:
+        return best
+    copy_of = lambda m: {k: v.detach().clone() for k, v in m.state_dict().items()}
+    return {"vnet": copy_of(vnet), "controller": copy_of(ctrl), "certificate": {**cert.as_dict(), "iteration": iteration}}
 
 
 def add_verifier_counterexamples(data: torch.Tensor, points: torch.Tensor, region, max_data: int) -> torch.Tensor:

@@ -137,7 +137,9 @@ def _print_summary(res):
     if s.get("certificate"):
         c = s["certificate"]
         print(f"verifier: {c['status']} — {c['reason']}; {c['boxes']} boxes, {c['wall_time_s']:.1f} s"
-              + (f"; certified level {c['level']:.4g}, area fraction {c['area_fraction']:.3f}" if c["certified"] else ""))
+              + (f"; certified level {c['level']:.4g}, area fraction {c['area_fraction']:.3f}" if c["certified"] else "")
+              + (f" (the networks of iteration {c['iteration']}, the largest set certified)"
+                 if c.get("iteration") is not None and c["iteration"] != s["iterations"] else ""))
     print(f"run directory: {res.run_dir}")
 
 

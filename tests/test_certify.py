@@ -277,3 +277,32 @@ def test_a_level_that_fails_is_followed_by_a_ladder_up_from_far_below():
     assert [st for _, st in calls[1:]] == [Status.VERIFIED] * 3 + [Status.UNKNOWN]
     assert cert.certified and cert.level == pytest.approx(top / 8, rel=1e-12)
     _certified_set_converges(sys_, v, u, cert.level, samples=100_000, keep=100, least=20, t_final=20.0)
+
+
+def test_a_certificate_held_below_counterexamples_carries_them():
+    """When the top level is refuted, the ladder climbs to below the least V of the points found,
+    and the certificate it gives names those points (the loop trains on them and goes on). The
+    verifier here refutes the top level with one point, where V is a tenth of the top."""
+    from falsifiers import Status
+    from falsifiers.base import Result
+    from falsifiers.verify import IntervalVerifier
+
+    sys_, v, u, _ = _lqr_pair()
+    tops = []
+
+    class Refuting(IntervalVerifier):
+        def _run(self, problem, warm_starts=None):
+            if tops:
+                return super()._run(problem, warm_starts)
+            tops.append(problem.region.level)
+            direction = torch.tensor([[1.0, 0.3]], dtype=torch.float64)
+            with torch.no_grad():
+                scale = (0.1 * problem.region.level / float(v(direction))) ** 0.5
+            return Result(Status.COUNTEREXAMPLES, scale * direction, torch.ones(1), {"boxes": 1})
+
+    cert = certify(sys_, v, u, annulus_verifier=Refuting(max_boxes=200_000))
+    assert cert.certified and cert.level <= 0.1 * tops[0]
+    assert cert.counterexamples is not None and len(cert.counterexamples) == 1
+    assert "held below 1 points with V' >= 0" in cert.reason and cert.as_dict()["n_counterexamples"] == 1
+    plain = certify(sys_, v, u, max_boxes=200_000)  # the top level proved: nothing held it
+    assert plain.certified and plain.counterexamples is None and plain.level > cert.level

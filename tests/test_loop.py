@@ -389,3 +389,41 @@ def test_max_verifications_ends_the_run_at_the_last_verdict(tmp_path, monkeypatc
         else:
             assert len(verified) == 1 and len(res.history) == verified[0] + 1
             assert res.summary["status"] == "unknown"
+
+
+@pytest.mark.parametrize("later", ["unknown", "larger"])
+def test_a_held_certificate_goes_on_and_the_largest_set_is_the_runs(tmp_path, monkeypatch, later):
+    """A certificate held below points with V' >= 0 does not end the run: its points go into
+    the data and the loop goes on. The run ends certified with the networks of the largest set
+    certified: the first when a later verdict is unknown, the later one when it is larger."""
+    import nlc.loop as loop_mod
+    from nlc.certify import Certificate, LocalCertificate
+    points = torch.tensor([[0.01, 0.02]], dtype=torch.float64)
+    snapshots = []
+
+    def verdicts(config, system, vnet, ctrl):
+        snapshots.append({k: t.detach().clone() for k, t in vnet.state_dict().items()})
+        if len(snapshots) == 1:
+            return Certificate(True, "certified", "held", LocalCertificate(True, ""), 1e-6, 0.001, counterexamples=points)
+        if later == "larger":
+            return Certificate(True, "certified", "top level", LocalCertificate(True, ""), 0.1, 0.3)
+        return Certificate(False, "unknown", "budget", LocalCertificate(True, ""), stopped_by="max_boxes")
+
+    monkeypatch.setattr(loop_mod, "_certify", verdicts)
+    monkeypatch.setattr(loop_mod, "_learnable", lambda *args: False)
+    cfg = tiny(tmp_path, verifier="interval", loop={**TINY["loop"], "iterations": 6},
+               falsifier={"name": "sampling", "params": {"n_samples": 1}})
+    res = synthesise(cfg, progress=False)
+    verified = [h for h in res.history if "verifier_status" in h]
+    assert len(snapshots) == len(verified) == 2
+    assert verified[0]["verifier_counterexamples"] == 1
+    assert res.summary["status"] == "certified"
+    which = 0 if later == "unknown" else 1
+    assert res.summary["certified_area_fraction"] == [0.001, 0.3][which]
+    assert res.summary["certificate"]["iteration"] == res.history.index(verified[which]) + 1
+    saved = torch.load(res.run_dir / "vnet.pt")
+    for k, t in snapshots[which].items():
+        torch.testing.assert_close(saved[k], t)
+        torch.testing.assert_close(res.vnet.state_dict()[k], t)
+    if later == "unknown":  # the later rounds trained V on: the first networks were put back
+        assert any(not torch.equal(snapshots[0][k], snapshots[1][k]) for k in snapshots[0])
