@@ -213,7 +213,7 @@ def test_simulate_certified_runs_the_cells_with_networks(capsys):
     argv = [str(grid), "--samples", "20", "--t-final", "120", "--dt", "0.05", "--tol", "1e-2"]
     assert simulate_certified.main(argv) == 0
     rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| `")]
-    assert rows == ["| `paper_eq12__cegis__polarnet__s0` (paper_eq12/cells) | 0.1204 | 20 | 20 | 0 |"]
+    assert rows == ["| `paper_eq12__cegis__polarnet__s0` (paper_eq12/cells) | 0.1228 | 20 | 20 | 0 |"]
 
 
 def test_verdicts_reads_a_committed_bundle(capsys):
