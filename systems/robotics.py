@@ -1,4 +1,5 @@
-"""The field's robotics benchmarks (Yang et al. 2024; Li, Zhong, Hu and Zhang 2025).
+"""The field's robotics benchmarks (Yang et al. 2024; Li, Zhong, Hu and Zhang 2025; the ducted fan
+of Chang, Roohi and Gao 2019).
 
 Models as those papers state them (their released ``dynamics`` modules), written for this
 framework: the upright or hovering equilibrium is the origin with ``u = 0`` (gravity is
@@ -14,7 +15,7 @@ from nlc_registry import ParameterError
 from .base import System, register
 from .params import half_width_box, input_limit, positive
 
-__all__ = ["CartPole", "Acrobot", "Quadrotor2D", "PVTOL"]
+__all__ = ["CartPole", "Acrobot", "Quadrotor2D", "PVTOL", "DuctedFan"]
 
 
 class _Robot(System):
@@ -240,3 +241,57 @@ class PVTOL(_Robot):
                 vy * om - s * self.g,
                 (1.0 - c) * self.g - vx * om + (v1 + v2) * (1.0 / self.mass),
                 (v1 - v2) * (self.dist / self.inertia)]
+
+
+@register("ducted_fan")
+class DuctedFan(_Robot):
+    r"""Planar ducted-fan aircraft hovering at the origin (the model of Murray's Caltech ducted
+    fan as Chang et al. 2019 and Li et al. 2025 state it).
+
+    State ``(x, y, theta, x_dot, y_dot, theta_dot)``; inputs ``v = (v1, v2)``: the force
+    perpendicular to the fan's axis ``u1 = v1`` and the thrust along it about hover,
+    ``u2 = m g + v2``::
+
+        m x''     = -d x_dot + u1 cos(theta) - u2 sin(theta)
+        m y''     = -d y_dot + u1 sin(theta) + u2 cos(theta) - m g
+        I theta'' = r u1
+
+    computed in the deviation ``v`` (0 at the origin exactly)::
+
+        x''     = (-d x_dot + v1 cos(theta) - v2 sin(theta)) / m - g sin(theta)
+        y''     = (-d y_dot + v1 sin(theta) + v2 cos(theta)) / m + g (cos(theta) - 1)
+        theta'' = r v1 / I
+
+    Arguments:
+        m 11.2, I 0.0462, r 0.156, d 0.1, g 0.28: the papers' values (``g`` is the scaled
+            gravity of the laboratory model).
+        u_limit: a limit ``|v_i| <= u_limit`` on both deviations (``None``: unbounded).
+        domain: half-widths of the box (default ``(1, 1, 1, 1, 1, 1)``: the per-state scale of Li et
+            al.'s released configuration).
+
+    References:
+        Y.-C. Chang, N. Roohi, S. Gao, Neural Lyapunov Control, NeurIPS 2019; H. Li, X. Zhong,
+        B. Hu, H. Zhang, NeurIPS 2025 (their released ``DuctedFanDynamics``); R. M. Murray et
+        al., the Caltech ducted fan.
+
+    Version history: v1.
+    """
+
+    n_states = 6
+    n_inputs = 2
+    state_names = ("x", "y", "theta", "x_dot", "y_dot", "theta_dot")
+    input_names = ("v1", "v2")
+
+    def __init__(self, m: float = 11.2, I: float = 0.0462, r: float = 0.156, d: float = 0.1, g: float = 0.28,
+                 u_limit=None, domain=(1.0, 1.0, 1.0, 1.0, 1.0, 1.0)):
+        self._configure("ducted_fan", u_limit, domain, m=m, I=I, r=r, d=d, g=g)
+
+    def f_symbolic(self, x, u, ops):
+        _, _, th, xd, yd, thd = x
+        v1, v2 = u
+        s, c = ops.sin(th), ops.cos(th)
+        inv_m = 1.0 / self.m
+        return [xd, yd, thd,
+                (-self.d * xd + v1 * c - v2 * s) * inv_m - self.g * s,
+                (-self.d * yd + v1 * s + v2 * c) * inv_m + (c - 1.0) * self.g,
+                v1 * (self.r / self.I)]

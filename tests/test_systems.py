@@ -194,6 +194,30 @@ def test_pvtol_agrees_with_the_released_model_written_out():
     torch.testing.assert_close(p.f(x, u), ref, rtol=1e-12, atol=1e-12)
 
 
+def test_ducted_fan_agrees_with_the_released_model_written_out():
+    """The deviation form at random states, against the papers' equations in the physical inputs
+    (u1 = v1, u2 = m g + v2), and its linearisation against the closed form."""
+    df = systems.make("ducted_fan")
+    g = torch.Generator().manual_seed(0)
+    x = df.domain.sample(100, g)
+    v = torch.randn(100, 2, generator=g, dtype=torch.float64)
+    th, xd, yd = x[:, 2], x[:, 3], x[:, 4]
+    u1, u2 = v[:, 0], v[:, 1] + df.m * df.g
+    ref = torch.stack([xd, yd, x[:, 5],
+                       (-df.d * xd + u1 * torch.cos(th) - u2 * torch.sin(th)) / df.m,
+                       (-df.d * yd + u1 * torch.sin(th) + u2 * torch.cos(th)) / df.m - df.g,
+                       df.r * u1 / df.I], -1)
+    torch.testing.assert_close(df.f(x, v), ref, rtol=1e-12, atol=1e-12)
+    assert (df.f(torch.zeros(6, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)) == 0).all()
+    A, B = df.linearize()
+    A_ref = np.zeros((6, 6))
+    A_ref[:3, 3:] = np.eye(3)
+    A_ref[3, 2], A_ref[3, 3], A_ref[4, 4] = -df.g, -df.d / df.m, -df.d / df.m
+    B_ref = np.array([[0, 0]] * 3 + [[1 / df.m, 0], [0, 1 / df.m], [df.r / df.I, 0]])
+    np.testing.assert_allclose(A, A_ref, atol=1e-12)
+    np.testing.assert_allclose(B, B_ref, rtol=1e-12, atol=1e-12)
+
+
 def test_acrobot_agrees_with_the_manipulator_equations_solved_numerically():
     """Drake's form H(q) q'' + C(q, q') q' + G(q) = B u with the shoulder angle from hanging
     (q1 = theta1 + pi), solved by numpy at random states, against the closed-form inverse."""
@@ -278,6 +302,8 @@ def test_an_unshifted_equilibrium_input_is_named_in_the_error():
     ("cartpole", {"u_limit": 0}, "u_limit must be a finite number > 0"),
     ("quadrotor2d", {"domain": (1.0, 1.0)}, "needs 6 half-widths"),
     ("pvtol", {"inertia": 0.0}, "pvtol inertia must be a finite number > 0"),
+    ("ducted_fan", {"m": -11.2}, "ducted_fan m must be a finite number > 0"),
+    ("ducted_fan", {"domain": (1.0,) * 5}, "needs 6 half-widths"),
 ])
 def test_robotics_parameters_out_of_range(name, params, match):
     with pytest.raises(systems.ParameterError, match=match):
