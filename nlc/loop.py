@@ -341,20 +341,15 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
                                                              verified < config.loop.max_verifications)
                     if cert.certified:
                         best = _better(best, cert, vnet, ctrl, it)
-                        if cert.counterexamples is not None and len(cert.counterexamples) and again:
-                            # true but held below points where V' >= 0: keep it, train on the
-                            # points and go on; the largest certified set is the run's
-                            new = cert.counterexamples.to(dtype)
-                            history[-1]["verifier_counterexamples"] = len(new)
-                            data = add_verifier_counterexamples(data, new, region, config.loop.max_data)
-                            warm, status = new, None
-                        else:
-                            status = "certified"
-                    elif cert.counterexamples is not None and len(cert.counterexamples) and again:
+                    if cert.counterexamples is not None and len(cert.counterexamples) and again:
+                        # refuted, or certified but held below points where V' >= 0 (kept in
+                        # best: the largest certified set is the run's): train on them, go on
                         new = cert.counterexamples.to(dtype)
                         history[-1]["verifier_counterexamples"] = len(new)
                         data = add_verifier_counterexamples(data, new, region, config.loop.max_data)
                         warm, status = new, None
+                    elif cert.certified:
+                        status = "certified"
                     elif cert.status == "unknown" and again and \
                             _learnable(system, vnet, ctrl, cert, config, canonical, dtype, device):
                         # unproved is not refuted: train where the verifier could not decide
