@@ -228,7 +228,7 @@ class Affine:
         the remainder with its sign, as they carry the state's slopes, instead of adding it up
         in absolute value, so that a remainder made in one layer of a network can cancel in
         the next. Each call takes the next free axes of the batch's frame."""
-        models = [m for m in models]
+        models = list(models)
         h = next((m.h for m in models if m.h is not None), None)
         if h is None:
             return models

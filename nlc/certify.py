@@ -436,20 +436,18 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
             stopped_by = res.stats.get("stop_reason")
         return res
 
-    def certified(level, refuted=None):
-        """The certificate of ``{V <= level}``; ``refuted``: the points where ``V' >= 0`` was found
-        at the top level, above this one (the set is true but held below them)."""
+    def certified(c, refuted=None):
+        """The certificate of ``{V <= c}``; ``refuted``: the points where ``V' >= 0`` was found
+        at the top level, above ``c`` (the set is true but held below them)."""
         gen = torch.Generator().manual_seed(0)
         x = system.domain.sample(200_000, gen)
         with torch.no_grad():
-            frac = float((v64(x) <= level).double().mean())
+            frac = float((v64(x) <= c).double().mean())
         held = "" if refuted is None else (f"; held below {len(refuted)} points with V' >= 0 found at the "
-                                            f"top level {top:.4g}")
+                                            f"top level {level:.4g}")
         return Certificate(True, "certified", "local quadratic certificate + V' < 0 proved on the sublevel set "
-                           "outside the local ellipsoid" + held, loc, level, frac, None, boxes,
+                           "outside the local ellipsoid" + held, loc, c, frac, None, boxes,
                            time.perf_counter() - t0, refuted)
-
-    top = level
 
     # the highest level first, with half of the budget: where it is proved (most 2-D runs) that is all
     res = attempt(level, 0.5 if level_steps > 1 else 1.0) if level > 0 else None
@@ -469,19 +467,16 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
             rungs = [ceiling / 2 ** k for k in range(level_steps - 2, -1, -1)]
         else:
             rungs = [level / 2 ** k for k in range(level_steps - 1, 0, -1)]
-        proved, failed = None, None
-        for rung in rungs:
+        proved = None
+        for rung in rungs:  # attempt() keeps the last verdict in ``last``
             if not rung > 0:
                 continue
             res = attempt(rung, 1.0)
             if res is None or res.status != Status.VERIFIED:
-                failed = res
                 break
             proved = rung
         if proved is not None:
             return certified(proved, refuted)
-        if failed is not None:
-            last = failed
     status = "counterexamples" if last is not None and last.status == Status.COUNTEREXAMPLES else "unknown"
     if status == "counterexamples":
         stopped_by = None
