@@ -165,7 +165,10 @@ class ExactOps(IntervalOps):
         return _lift(IntervalOps.abs(x))
 
     def square(self, x):
-        return x * x
+        # x * x is exact where it can be; as a product of two intervals it would not know that
+        # both factors are one value and reach below 0 across 0
+        p = _lift(x) * _lift(x)
+        return _keep(IntervalOps.square(x), _point(p), p.lo)
 
     def reciprocal(self, x):
         sound = IntervalOps.reciprocal(x)

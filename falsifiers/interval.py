@@ -463,7 +463,12 @@ class JetOps:
         return out
 
     def square(self, x):
-        return x * x
+        # the value as a square (>= 0 across 0, where x.v * x.v would reach below 0), the
+        # derivatives as the product rule's
+        if not isinstance(x, Jet):
+            return self.I.square(x)
+        sq = x * x
+        return Jet(self.I.square(x.v), sq.g, sq.h)
 
     def sqrt(self, x):
         s = self.I.sqrt(x.v)
@@ -495,7 +500,10 @@ class JetOps:
         return Jet(w(a.v, b.v, 0), w(a.g, b.g, 1), h)
 
     def clamp(self, a, lo, hi):
-        return self.where(self.lt(a, lo), lo, self.where(self.lt(hi, a), hi, a))
+        # derivatives as the kinked where; the value by the base's clamp, so that it is the
+        # value every other phase of a certificate reads (and [clamp(lo), clamp(hi)], tighter)
+        out = self.where(self.lt(a, lo), lo, self.where(self.lt(hi, a), hi, a))
+        return Jet(self.I.clamp(a.v, lo, hi), out.g, out.h)
 
     def track(self, x):
         """The base namespace's ``track`` on the values; the derivatives keep their remainders
@@ -504,8 +512,10 @@ class JetOps:
         return Jet(self.I.track(x.v), x.g, x.h)
 
     def centred(self, fn, x):
-        n = x.g.shape[-1]
-        return fn(x, self) - fn(Interval.point(torch.zeros(1, n, dtype=torch.float64)), INTERVAL)
+        # the zero of the vector fn is given (its length, x.v's last axis), not of the state
+        # (x.g's last axis): on a sub-vector they differ, and fn(0) would be another constant
+        k = x.v.shape[-1]
+        return fn(x, self) - fn(Interval.point(torch.zeros(1, k, dtype=torch.float64)), INTERVAL)
 
     def stack(self, items):
         ref = next(i for i in items if isinstance(i, Jet))

@@ -426,3 +426,46 @@ def test_a_bump_added_to_a_certified_v_is_refuted_near_the_bump(relaxation):
     cert = certify(sys_, v, u, relaxation=relaxation)
     if cert.certified:  # a lower level may still hold; the bump's violations are then outside it
         assert _holds_on_samples(sys_, v, u, cert)
+
+
+# -- 5. centred on a sub-vector (a jet built fn(0) on the state's length) -----------------------
+class SecondEquilibrium(systems.System):
+    """x0' = -x0 + 2 x0^2, x1' = -x1 on (-1, 1)^2: a second equilibrium at (0.5, 0)."""
+
+    n_states, n_inputs = 2, 0
+    domain = UNIT
+
+    def f(self, x, u):
+        return torch.stack([-x[..., 0] + 2 * x[..., 0] ** 2, -x[..., 1]], -1)
+
+    def f_symbolic(self, x, u, ops):
+        return [-x[0] + 2 * x[0] * x[0], -x[1]]
+
+
+class CentredOnOne(VNet):
+    """V = |x|^2 + (1 - cos x_i), the cosine through ``centred`` on ``take(x, [i])``."""
+
+    def __init__(self, n_states=2, i=0):
+        super().__init__(n_states)
+        self.i = i
+
+    def _forward(self, x):
+        return (x * x).sum(-1) + 1 - torch.cos(x[..., self.i])
+
+    def symbolic(self, x, ops):
+        return ops.sum(x * x) + ops.centred(lambda v, o: -o.sum(o.cos(v)), ops.take(x, [self.i]))
+
+
+@pytest.mark.parametrize("relaxation", ["affine", "centred"])
+@pytest.mark.parametrize("coordinates", ["state", "whitened"])
+def test_centred_on_a_sub_vector_certifies_no_set_holding_the_second_equilibrium(relaxation, coordinates):
+    sys_ = SecondEquilibrium()
+    v = CentredOnOne().double()
+    u = controllers.make("none", sys_).double()
+    eq = torch.tensor([[0.5, 0.0]], dtype=torch.float64)
+    assert float(sys_.f(eq, u(eq)).abs().max()) == 0.0
+    cert = certify(sys_, v, u, relaxation=relaxation, coordinates=coordinates, max_boxes=200_000)
+    v_eq = float(v(eq))  # 0.3724: the unfixed jets certified level 0.999999 (affine), 0.5657 (centred)
+    # a box budget, no clock: the same verdict on any machine (measured: level 0.25 in all four)
+    assert cert.certified and cert.level < v_eq
+    assert _holds_on_samples(sys_, v, u, cert)
