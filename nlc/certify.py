@@ -336,8 +336,10 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
 
     The certified level ``c2``: first just below a sound lower bound of ``V`` on the domain
     boundary, with half of the budget; if that is not proved, a ladder of ``level_steps - 1``
-    levels that doubles up from ``2^-(level_steps - 1)`` of it (from below a counterexample's
-    V when one was found), each rung with all that is left, and the highest rung proved.
+    levels that doubles up from ``2^-(level_steps - 1)`` of it, each rung with all that is
+    left, then one rung ``sqrt(2)`` above the highest proved, and the highest rung proved. The
+    rungs are fractions of the top level, whatever counterexamples the top level's search found
+    first, so a serial and a split search (``executor``) certify the same level.
     ``annulus_verifier``: the sound method for that step (default: interval branch and bound;
     ``falsifiers.make("dreal")`` asks dReal instead). The other steps always use intervals.
 
@@ -460,21 +462,28 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
         # gave each lower level half of the budget the level above had left, and on a 4-state
         # cart-pole the lowest levels got 5,000 boxes, fewer than their initial boxes.
         refuted = res.points if res.status == Status.COUNTEREXAMPLES and len(res.points) else None
-        if res.status == Status.COUNTEREXAMPLES:
+        # the rungs are fixed fractions of the top level, not placed below the counterexamples
+        # found: which points a search finds first depends on its order (serial or split), and
+        # the level certified must be a function of the claim alone. A rung whose set holds a proved counterexample is false,
+        # so a sound search would refute it: it is not tried (the outcome is the same).
+        cap = math.inf
+        if refuted is not None:
             with torch.no_grad():
-                lower = float(v64(res.points).min())
-            ceiling = min(0.5 * level, lower * _SAFETY) if lower > 0 else 0.5 * level
-            rungs = [ceiling / 2 ** k for k in range(level_steps - 2, -1, -1)]
-        else:
-            rungs = [level / 2 ** k for k in range(level_steps - 1, 0, -1)]
+                cap = float(v64(refuted).min())
+        rungs = [level / 2 ** k for k in range(level_steps - 1, 0, -1)]
         proved = None
         for rung in rungs:  # attempt() keeps the last verdict in ``last``
-            if not rung > 0:
-                continue
+            if not rung < cap:
+                break
             res = attempt(rung, 1.0)
             if res is None or res.status != Status.VERIFIED:
                 break
             proved = rung
+        if proved is not None and proved * math.sqrt(2.0) < cap:
+            # halfway (geometrically) to the rung, or the top level, that failed
+            res = attempt(proved * math.sqrt(2.0), 1.0)
+            if res is not None and res.status == Status.VERIFIED:
+                proved = proved * math.sqrt(2.0)
         if proved is not None:
             return certified(proved, refuted)
     status = "counterexamples" if last is not None and last.status == Status.COUNTEREXAMPLES else "unknown"

@@ -4,6 +4,12 @@
 ``falsifiers.verify.branch_and_bound`` deals its frontier out with: ``local(jobs)`` starts a
 ``LocalCluster`` of single-threaded worker processes on this machine, ``connect(address)``
 joins an existing cluster (the same engine as ``benchmarks.synthesis --scheduler``).
+
+The user modules this process imported (``--import``, ``nlc.plugins.imported``) are imported
+on every worker before it takes work (a worker plugin, so workers that join later get them
+too): the networks and systems a search ships are pickled by reference to their classes, and
+a worker without the module cannot unpickle them. On a remote cluster a file given to
+``--import`` must exist at the same absolute path on the workers' machines.
 """
 from __future__ import annotations
 
@@ -22,11 +28,32 @@ def _distributed():
     return dd
 
 
+def _imports_plugin(names):
+    """A Dask worker plugin that imports the user modules ``names`` on each worker."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class Imports(WorkerPlugin):
+        idempotent = True
+
+        def __init__(self, names):
+            self.names = list(names)
+
+        def setup(self, worker=None):
+            from nlc.plugins import import_modules
+            import_modules(self.names)
+
+    return Imports(names)
+
+
 class DaskExecutor:
     """``map`` over a Dask cluster; a context manager that closes what it started."""
 
     def __init__(self, client, cluster=None):
         self.client, self.cluster = client, cluster
+        from .plugins import imported
+        names = imported()
+        if names:
+            client.register_plugin(_imports_plugin(names), name="nlc-imports")
 
     @property
     def workers(self) -> int:

@@ -12,15 +12,17 @@ Example:
 """
 from __future__ import annotations
 
+import hashlib
 import importlib
 import importlib.util
 import os
 import sys
 from pathlib import Path
 
-__all__ = ["ENV", "from_environment", "import_modules", "normalise"]
+__all__ = ["ENV", "from_environment", "import_modules", "imported", "normalise"]
 
 ENV = "NLC_IMPORT"
+_IMPORTED: list[str] = []  # in the order imported: what a worker process must import too
 
 
 class ImportFailed(ValueError):
@@ -50,7 +52,9 @@ def import_modules(names) -> None:
         if name.endswith(".py"):
             if not path.is_file():
                 raise ImportFailed(f"--import {name}: no such file")
-            key = f"nlc_user_{path.stem}_{abs(hash(str(path)))}"
+            # the same name in every process (str hashes are salted per process), so that an
+            # object of a class defined there unpickles in a worker that imported the file too
+            key = f"nlc_user_{path.stem}_{hashlib.sha1(str(path).encode()).hexdigest()[:12]}"
             if key in sys.modules:
                 continue
             spec = importlib.util.spec_from_file_location(key, path)
@@ -61,8 +65,11 @@ def import_modules(names) -> None:
             except Exception as e:
                 del sys.modules[key]
                 raise ImportFailed(f"--import {name} raised {type(e).__name__}: {e}") from None
+            _IMPORTED.append(name)
             continue
         if name in sys.modules:
+            if name not in _IMPORTED:
+                _IMPORTED.append(name)
             continue
         try:
             importlib.import_module(name)
@@ -73,3 +80,9 @@ def import_modules(names) -> None:
             raise ImportFailed(f"--import {name} raised ModuleNotFoundError: {e}") from None
         except Exception as e:
             raise ImportFailed(f"--import {name} raised {type(e).__name__}: {e}") from None
+        _IMPORTED.append(name)
+
+
+def imported() -> list[str]:
+    """The user modules this process imported (files as absolute paths), in that order."""
+    return list(_IMPORTED)

@@ -249,8 +249,9 @@ def test_a_level_that_fails_is_followed_by_a_ladder_up_from_far_below():
     """When the top level (below V's bound on the boundary) is not proved, the levels tried
     double up from 1/32 of it, every rung with all of the budget left (the halving descent it
     replaced gave the lowest levels too few boxes on a 4-state cart-pole), the first failure
-    ends the ladder, and the certificate is the highest rung proved. The verifier here answers
-    ``unknown`` above a fifth of the top level (an answer that is always sound)."""
+    ends the ladder, one rung sqrt(2) above the highest proved is tried, and the certificate is
+    the highest rung proved. The verifier here answers ``unknown`` above a fifth of the top
+    level (an answer that is always sound)."""
     from falsifiers import Status
     from falsifiers.base import Result
     from falsifiers.verify import IntervalVerifier
@@ -273,15 +274,16 @@ def test_a_level_that_fails_is_followed_by_a_ladder_up_from_far_below():
     cert = certify(sys_, v, u, annulus_verifier=Cautious(max_boxes=200_000))
     levels = [lv for lv, _ in calls]
     top = levels[0]
-    assert levels[1:] == [pytest.approx(top / 2 ** k, rel=1e-12) for k in (5, 4, 3, 2)]
-    assert [st for _, st in calls[1:]] == [Status.VERIFIED] * 3 + [Status.UNKNOWN]
-    assert cert.certified and cert.level == pytest.approx(top / 8, rel=1e-12)
+    assert levels[1:] == [pytest.approx(top / 2 ** k, rel=1e-12) for k in (5, 4, 3, 2)] + \
+        [pytest.approx(top * 2 ** 0.5 / 8, rel=1e-12)]
+    assert [st for _, st in calls[1:]] == [Status.VERIFIED] * 3 + [Status.UNKNOWN, Status.VERIFIED]
+    assert cert.certified and cert.level == pytest.approx(top * 2 ** 0.5 / 8, rel=1e-12)
     _certified_set_converges(sys_, v, u, cert.level, samples=100_000, keep=100, least=20, t_final=20.0)
 
 
 def test_a_certificate_held_below_counterexamples_carries_them():
-    """When the top level is refuted, the ladder climbs to below the least V of the points found,
-    and the certificate it gives names those points (the loop trains on them and goes on). The
+    """When the top level is refuted, the ladder climbs its fixed rungs, but none at or above the
+    least V of the points found (a set that holds one is false), and the certificate it gives names those points (the loop trains on them and goes on). The
     verifier here refutes the top level with one point, where V is a tenth of the top."""
     from falsifiers import Status
     from falsifiers.base import Result
@@ -306,3 +308,21 @@ def test_a_certificate_held_below_counterexamples_carries_them():
     assert "held below 1 points with V' >= 0" in cert.reason and cert.as_dict()["n_counterexamples"] == 1
     plain = certify(sys_, v, u, max_boxes=200_000)  # the top level proved: nothing held it
     assert plain.certified and plain.counterexamples is None and plain.level > cert.level
+
+
+def test_serial_and_split_searches_certify_the_same_level_with_counterexamples():
+    """V = |x|^2 on a system with a second equilibrium at (0.5, 0): the top level is refuted,
+    and the two searches find different counterexamples first (serial 0.22583 and split
+    0.24999976 before the ladder's rungs were fixed fractions of the top level)."""
+    pytest.importorskip("dask.distributed", reason="the parallel verifier needs dask: pip install 'dask[distributed]'")
+    from nlc.cluster import DaskExecutor
+    from tests.test_soundness import SecondEquilibrium
+    sys_ = SecondEquilibrium()
+    v = vnets.make("quadratic", 2, P=[[1.0, 0.0], [0.0, 1.0]]).double()
+    u = controllers.make("none", sys_).double()
+    serial = certify(sys_, v, u, max_boxes=100_000)
+    with DaskExecutor.local(2) as ex:
+        split = certify(sys_, v, u, max_boxes=100_000, executor=ex)
+    assert serial.certified and split.certified
+    assert serial.counterexamples is not None and split.counterexamples is not None
+    assert split.level == serial.level < 0.25  # V(0.5, 0) = 0.25: the equilibrium is outside
