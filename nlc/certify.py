@@ -23,8 +23,10 @@
    4-state cart-pole that phase alone spent 500,000 boxes without finishing.)
 
 Before any of this, :func:`nlc.premises.check_premises` checks what the proof rests on
-(symbolic forms equal to torch, continuity of every ``where``, ``F(0) = 0`` and ``V(0) = 0``
-proved exactly); a failed premise is the status ``refused`` with the premise named.
+(symbolic forms equal to torch on 100,000 quasi-random points, every enclosing namespace
+containing torch's V, grad V and F at sampled points, continuity of every ``where``,
+``F(0) = 0`` and ``V(0) = 0`` proved exactly); a failed premise is the status ``refused`` with
+the premise named. What is certified is a statement about the symbolic forms.
 
 Floating-point note: the interval bounds are rigorous; ``Q`` is formed in interval arithmetic,
 and the eigenvalues of ``P`` and ``Q`` that LAPACK returns are moved by their backward-error
@@ -101,6 +103,10 @@ class Certificate:
     unproved: torch.Tensor | None = field(default=None, repr=False)
     #: the coordinates the boxes were split in (``"state"`` or ``"whitened"``)
     coordinates: str = "state"
+    #: the torch == symbolic premise on its points: ``points`` and ``max_abs_difference`` (the
+    #: largest difference seen for V, the controller and the system); what is proved is a
+    #: statement about the symbolic forms, and this says how closely torch computes them
+    premises: dict | None = None
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -372,17 +378,19 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
         coordinates = "state" if system.n_states <= 3 else "whitened"
     if grow is None:
         grow = system.n_states >= 4
+    report = {}
     cert = _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_verifier, relaxation, branching,
-                    executor, coordinates, grow)
+                    executor, coordinates, grow, report)
     cert.coordinates = coordinates
+    cert.premises = report or None
     return cert
 
 
 def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_verifier, relaxation, branching,
-             executor, coordinates, grow) -> Certificate:
+             executor, coordinates, grow, report) -> Certificate:
     t0 = time.perf_counter()
     v64, c64 = copy.deepcopy(vnet).cpu().double(), copy.deepcopy(ctrl).cpu().double()
-    failed = check_premises(system, v64, c64)
+    failed = check_premises(system, v64, c64, report=report)
     if failed:
         return Certificate(False, "refused", f"a premise of the certificate does not hold: {failed}",
                            LocalCertificate(False, failed), wall_time_s=time.perf_counter() - t0)

@@ -4,8 +4,14 @@
 the symbolic ``V``; the statements mean what they say only when
 
 1. the symbolic forms are the functions that were trained and simulated (``symbolic`` in the
-   torch namespace equals ``forward`` for V, the controller and the system, on sampled points);
+   torch namespace equals ``forward`` for V, the controller and the system, on 100,000
+   quasi-random points of the domain, Sobol, batched; the largest difference seen is reported);
 2. every value there is finite;
+2b. every namespace the verifier reads the symbolic forms in (intervals, affine models, their
+   jets, exact intervals) encloses the torch value of V, of its gradient and of ``F`` at sampled
+   points: a certificate reads V from several of them (the sublevel test from the jets of
+   ``V'``, the boundary bound from the plain models, ``V(0)`` from the exact ones), and one that
+   computed another function would make it a statement about two functions;
 3. every ``where`` defines a continuous function (C^1 where it is declared so), which the
    interval enclosures of gradients and Hessians assume (``systems.expr.check_where_continuity``);
 4. the origin is an equilibrium, ``F(0) = 0``, proved exactly (``falsifiers.exact``): the local
@@ -14,15 +20,28 @@ the symbolic ``V``; the statements mean what they say only when
 5. ``V(0) = 0``, proved the same way.
 
 1-3 are sampled tests, 4-5 proofs. :func:`check_premises` returns the first that fails.
+
+What is proved is a statement about the symbolic forms (``f_symbolic``, ``symbolic``); 1 is
+what ties it to the torch functions, and a torch form that differs from the symbolic one only
+between the sample points (a disc of radius 0.005, say) would pass it. A system that writes
+only ``f_symbolic`` gets its torch ``f`` derived from it (``systems.System.f``), so the two
+cannot differ.
 """
 from __future__ import annotations
 
 import torch
 
+from falsifiers.affine import AFFINE, AFFINE_JET, Affine
 from falsifiers.exact import EXACT, ExactInterval, is_exact_zero
+from falsifiers.interval import INTERVAL, Interval, Jet, JetOps
 from systems.expr import TORCH, check_where_continuity
 
-__all__ = ["check_premises"]
+__all__ = ["check_premises", "sample_points"]
+
+#: points of the torch == symbolic premise, and how many are evaluated at once
+N_POINTS, CHUNK = 100_000, 16_384
+#: points where every enclosing namespace is compared with torch
+N_NAMESPACE_POINTS = 64
 
 
 def _mismatch(name: str, torch_value, symbolic_value, x, rtol: float) -> str | None:
@@ -39,21 +58,92 @@ def _mismatch(name: str, torch_value, symbolic_value, x, rtol: float) -> str | N
     return None
 
 
-def check_premises(system, vnet, ctrl, n_points: int = 512, seed: int = 0, rtol: float = 1e-9) -> str | None:
+def sample_points(domain, n: int, seed: int = 0) -> torch.Tensor:
+    """The origin, the box's corners (up to 6 states) and ``n`` scrambled Sobol points of the
+    box, in that order, ``(1 + 2^dim + n, dim)``."""
+    lo, hi = domain.tensors(torch.float64)
+    d = domain.dim
+    sobol = torch.quasirandom.SobolEngine(d, scramble=True, seed=seed).draw(n, dtype=torch.float64)
+    unit = sobol
+    if d <= 6:
+        corners = torch.cartesian_prod(*[torch.tensor([0.0, 1.0], dtype=torch.float64)] * d).reshape(-1, d)
+        unit = torch.cat([corners, sobol])
+    return torch.cat([torch.zeros(1, d, dtype=torch.float64), lo + (hi - lo) * unit])
+
+
+def _torch_agrees(system, vnet, ctrl, x, rtol, report):
+    worst = {"V": 0.0, "controller": 0.0, "system": 0.0}
+    with torch.no_grad():
+        for part in torch.split(x, CHUNK):
+            u = ctrl(part)
+            pairs = (("V", "V", vnet(part), vnet.symbolic(part, TORCH)),
+                     ("controller", "the controller", u, ctrl.symbolic(part, TORCH)),
+                     ("system", "the system", system.f(part, u), system.f_vector(part, u, TORCH)))
+            for key, name, t, s in pairs:
+                why = _mismatch(name, t, s, part, rtol)
+                if why:
+                    return why
+                if t.numel():
+                    worst[key] = max(worst[key], float((t - s).abs().max()))
+    if report is not None:
+        report.update({"points": len(x), "max_abs_difference": worst})
+    return None
+
+
+def _enclosures(system, vnet, ctrl, x):
+    """``(name, what, enclosure, torch value)`` of V, grad V and F on the point boxes ``x`` in
+    every namespace the verifier reads."""
+    closed = lambda z, ops: system.f_vector(z, ctrl.symbolic(z, ops), ops)
+    ivl = Interval(x, x)
+    aff = lambda: Affine.variables(x, x)
+    jet = vnet.symbolic(Jet.variables(ivl, order=1), JetOps())
+    ajet = vnet.symbolic(Jet.variables(aff(), order=1), AFFINE_JET)
+    fjet = closed(Jet.variables(ivl, order=1), JetOps())
+    v, g = vnet.value_and_grad(x)
+    with torch.no_grad():
+        F = system.f(x, ctrl(x))
+    return [("interval", "V", vnet.symbolic(ivl, INTERVAL), v),
+            ("affine", "V", vnet.symbolic(aff(), AFFINE).interval(), v),
+            ("exact", "V", vnet.symbolic(ExactInterval(x, x), EXACT), v),
+            ("interval-jet", "V", jet.v, v), ("interval-jet", "grad V", jet.g, g),
+            ("affine-jet", "V", ajet.v.interval(), v), ("affine-jet", "grad V", ajet.g.interval(), g),
+            ("interval", "F", closed(ivl, INTERVAL), F), ("affine", "F", closed(aff(), AFFINE).interval(), F),
+            ("exact", "F", closed(ExactInterval(x, x), EXACT), F), ("interval-jet", "F", fjet.v, F)]
+
+
+def _namespaces_agree(system, vnet, ctrl, x, rtol):
+    for ns, what, enc, t in _enclosures(system, vnet, ctrl, x):
+        t = t.detach().reshape(enc.lo.shape)
+        tol = rtol * (1 + t.abs())
+        bad = ~((enc.lo - tol <= t) & (t <= enc.hi + tol))
+        if bad.any():
+            idx = bad.nonzero()[0]
+            i = int(idx[0])
+            return (f"the {ns} namespace's enclosure of {what} at x={x[i].tolist()} is "
+                    f"[{float(enc.lo[tuple(idx)])}, {float(enc.hi[tuple(idx)])}], which misses the torch value "
+                    f"{float(t[tuple(idx)])}: the namespaces compute different functions, and a certificate "
+                    "that reads V or F from several of them would prove nothing (check every op of the "
+                    "symbolic form in that namespace; tests/test_namespaces.py fuzzes them)")
+    return None
+
+
+def check_premises(system, vnet, ctrl, n_points: int = N_POINTS, seed: int = 0, rtol: float = 1e-9,
+                   report: dict | None = None) -> str | None:
     """``None`` when every premise of the module docstring holds, else the failed one, said.
 
     Arguments:
         system, vnet, ctrl: float64 CPU copies of what is certified.
+        n_points: quasi-random points of the torch == symbolic premise.
+        report: a dict that receives ``points`` and ``max_abs_difference`` (the largest
+            ``|torch - symbolic|`` of V, the controller and the system seen on them).
     """
-    gen = torch.Generator().manual_seed(seed)
-    x = torch.cat([system.domain.sample(n_points, gen), torch.zeros(1, system.n_states, dtype=torch.float64)])
-    with torch.no_grad():
-        u = ctrl(x)
-        for why in (_mismatch("V", vnet(x), vnet.symbolic(x, TORCH), x, rtol),
-                    _mismatch("the controller", u, ctrl.symbolic(x, TORCH), x, rtol),
-                    _mismatch("the system", system.f(x, u), system.f_vector(x, u, TORCH), x, rtol)):
-            if why:
-                return why
+    x = sample_points(system.domain, n_points, seed)
+    why = _torch_agrees(system, vnet, ctrl, x, rtol, report)
+    if why:
+        return why
+    why = _namespaces_agree(system, vnet, ctrl, x[: N_NAMESPACE_POINTS + 1], rtol)
+    if why:
+        return why
     lo, hi = system.domain.lower, system.domain.upper
     closed_loop = lambda z, ops: system.f_vector(z, ctrl.symbolic(z, ops), ops)
     for fn, what in ((closed_loop, "the closed loop f(x, u(x))"), (vnet.symbolic, "V")):

@@ -107,12 +107,14 @@ class System(abc.ABC):
     Subclasses set ``n_states``, ``n_inputs`` and ``domain`` (a :class:`Box`), optionally
     ``input_bounds`` (a :class:`Box` or ``None`` for unbounded inputs), and implement
 
-    - ``f(x, u)``: torch, batched over leading dimensions, ``(*, n), (*, m) -> (*, n)``, any
-      float dtype and device;
-    - ``f_symbolic(x, u, ops)``: the same equations written once against the namespace of
-      ``systems.expr`` (``x`` and ``u`` are lists of scalars; return a list of ``n`` scalars).
+    - ``f_symbolic(x, u, ops)``: the equations written once against the namespace of
+      ``systems.expr`` (``x`` and ``u`` are lists of scalars; return a list of ``n`` scalars);
+    - optionally ``f(x, u)``: torch, batched over leading dimensions, ``(*, n), (*, m) -> (*, n)``,
+      any float dtype and device. Without it, ``f`` is ``f_symbolic`` in the torch namespace,
+      so the function simulated and trained on is the one the verifier proves things about.
 
-    ``systems.check_system`` asserts the two agree. Register a subclass with
+    A certificate is a statement about ``f_symbolic``; ``systems.check_system`` and the
+    certificate's premises test that a hand-written ``f`` agrees with it on sampled points. Register a subclass with
     ``@systems.register("name")`` to make it available by name and to the shared tests.
     """
 
@@ -123,9 +125,10 @@ class System(abc.ABC):
     state_names: tuple[str, ...] = ()
     input_names: tuple[str, ...] = ()
 
-    @abc.abstractmethod
     def f(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Dynamics, ``(*, n), (*, m) -> (*, n)``."""
+        """Dynamics, ``(*, n), (*, m) -> (*, n)``: ``f_symbolic`` in the torch namespace unless
+        a subclass writes its own (faster) torch form."""
+        return self.f_vector(x, u, TORCH)
 
     @abc.abstractmethod
     def f_symbolic(self, x: list, u: list, ops) -> list:

@@ -469,3 +469,76 @@ def test_centred_on_a_sub_vector_certifies_no_set_holding_the_second_equilibrium
     # a box budget, no clock: the same verdict on any machine (measured: level 0.25 in all four)
     assert cert.certified and cert.level < v_eq
     assert _holds_on_samples(sys_, v, u, cert)
+
+
+# -- 6. the premises: torch against symbolic densely, every namespace against torch ------------
+class OffInJets(VNet):
+    """|x|^2 everywhere except in the jet namespaces, where it is shifted by 0.1."""
+
+    def _forward(self, x):
+        return (x * x).sum(-1)
+
+    def symbolic(self, x, ops):
+        shift = 0.1 if isinstance(ops, JetOps) else 0.0
+        return ops.sum(x * x) + shift
+
+
+def test_a_namespace_that_computes_another_function_is_refused():
+    sys_ = SecondEquilibrium()
+    u = controllers.make("none", sys_).double()
+    why = check_premises(sys_, OffInJets(2).double(), u)
+    assert why is not None and "jet namespace's enclosure of V" in why
+    cert = certify(sys_, OffInJets(2).double(), u, max_boxes=10_000)
+    assert cert.status == "refused" and "namespace" in cert.reason
+
+
+class Dimpled(systems.System):
+    """x' = -x, except that the torch form adds a bump of radius 0.005 at (0.3, -0.2)."""
+
+    n_states, n_inputs = 2, 0
+    domain = UNIT
+
+    def f(self, x, u):
+        d2 = ((x - torch.tensor([0.3, -0.2], dtype=x.dtype)) ** 2).sum(-1, keepdim=True)
+        return -x + torch.where(d2 < 0.005 ** 2, 0.5 * torch.ones_like(x), torch.zeros_like(x))
+
+    def f_symbolic(self, x, u, ops):
+        return [-x[0], -x[1]]
+
+
+def test_a_torch_form_that_differs_on_a_small_disc_is_refused():
+    # 512 random points (the premise before) and check_system's 256 both missed the disc
+    sys_ = Dimpled()
+    u = controllers.make("none", sys_).double()
+    why = check_premises(sys_, vnets.make("quadratic", 2).double(), u)
+    assert why is not None and "the system's symbolic form disagrees" in why
+
+
+def test_the_premise_report_gives_the_largest_difference_seen():
+    sys_ = systems.make("paper_eq12")
+    v = vnets.make("polarnet", 2).double()
+    u = controllers.make("lqr_mlp", sys_).double()
+    report = {}
+    assert check_premises(sys_, v, u, report=report) is None
+    assert report["points"] >= 100_000
+    assert set(report["max_abs_difference"]) == {"V", "controller", "system"}
+    assert all(0.0 <= d < 1e-9 for d in report["max_abs_difference"].values())
+
+
+class OnlySymbolic(systems.System):
+    """A system that writes its equations once: its torch f is derived."""
+
+    n_states, n_inputs = 2, 1
+    domain = UNIT
+
+    def f_symbolic(self, x, u, ops):
+        return [x[1], -ops.sin(x[0]) - 0.5 * x[1] + u[0]]
+
+
+def test_a_system_with_only_f_symbolic_gets_its_torch_f_from_it():
+    sys_ = OnlySymbolic()
+    systems.check_system(sys_)
+    x = UNIT.sample(100, GEN(1))
+    u = torch.rand(100, 1, generator=GEN(2), dtype=torch.float64)
+    want = torch.stack([x[:, 1], -torch.sin(x[:, 0]) - 0.5 * x[:, 1] + u[:, 0]], -1)
+    torch.testing.assert_close(sys_.f(x, u), want, rtol=0, atol=0)
