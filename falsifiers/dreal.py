@@ -6,8 +6,10 @@ forward-mode dual numbers over expressions (no symbolic differentiation needed),
 builder makes sympy expressions (tested here) and dReal expressions (where dReal imports).
 
 dReal answers ``unsat`` (no violation: sound, ``verified``) or a delta-sat box; as in Chang et
-al. 2019, ``points_per_box`` points sampled in the box join the data. The solver runs in a
-child process that is killed at ``timeout`` seconds, so a query cannot hang a run.
+al. 2019, ``points_per_box`` points sampled in the box (and its centre) join the data, those of
+them where the project's own evaluation sees the violation (a delta-sat box may hold none: it
+solves the delta-weakened formula). The formula is built in this process; the solver runs in a
+forked child process that is killed at ``timeout`` seconds, so a query cannot hang a run.
 """
 from __future__ import annotations
 
@@ -22,13 +24,14 @@ from systems.expr import ObjectOps, sympy_ops
 from nlc_registry import ParameterError
 from .base import Falsifier, Problem, Result, Status, register
 
-__all__ = ["SolverUnavailable", "import_dreal", "dreal_ops", "Dual", "DualOps", "build_formula", "DRealFalsifier"]
+__all__ = ["SolverUnavailable", "import_dreal", "DRealOps", "dreal_ops", "Dual", "DualOps", "build_formula",
+           "region_formula", "DRealFalsifier"]
 
 INSTALL_HINT = (
     "dReal is not usable here: `import dreal` failed ({err}). The PyPI wheel needs dReal's own "
     "ibex 2.7.4 shared library (libibex.so), which pip does not provide. Install dReal with its "
-    "ibex (see https://github.com/dreal/dreal4: the dReal PPA on Ubuntu, Homebrew on macOS, or "
-    "the docker image), then `pip install dreal`; or use the default sound verifier "
+    "ibex (see https://github.com/dreal/dreal4: its setup script on Ubuntu, Homebrew on macOS, or "
+    "IBEX 2.7.4 built from dReal's fork), then `pip install dreal`; or use the default sound verifier "
     "(--verifier interval) or another falsifier (--falsifier pgd)."
 )
 
@@ -45,10 +48,35 @@ def import_dreal():
     return dreal
 
 
+class DRealOps(ObjectOps):
+    """The ``systems.expr`` namespace over dReal expressions.
+
+    dReal has no ``abs`` function (Python's ``abs`` builds its ``abs`` term), its
+    ``if_then_else`` takes a formula, not the Python bool that comparing two constants gives
+    (inside ``centred``'s ``fn(0)``, for instance), and it has ``Min``/``Max``, which keep a clamp
+    one term instead of two nested conditionals."""
+
+    def __init__(self, dreal):
+        self._dreal = dreal
+        super().__init__("dreal", {"sin": dreal.sin, "cos": dreal.cos, "exp": dreal.exp, "tanh": dreal.tanh,
+                                   "abs": abs, "sqrt": dreal.sqrt, "ite": self._ite})
+
+    def _ite(self, cond, a, b):
+        if isinstance(cond, (bool, np.bool_)):
+            return a if cond else b
+        return self._dreal.if_then_else(cond, a, b)
+
+    def clamp(self, a, lo, hi):
+        if isinstance(a, np.ndarray):
+            return np.array([self.clamp(e, lo, hi) for e in a], dtype=object)
+        if isinstance(a, (int, float)):
+            return min(max(float(a), lo), hi)
+        return self._dreal.Min(self._dreal.Max(a, float(lo)), float(hi))
+
+
 def dreal_ops() -> ObjectOps:
-    dreal = import_dreal()
-    return ObjectOps("dreal", {"sin": dreal.sin, "cos": dreal.cos, "exp": dreal.exp, "tanh": dreal.tanh,
-                               "abs": dreal.abs, "sqrt": dreal.sqrt, "ite": dreal.if_then_else})
+    """The dReal namespace (raises :class:`SolverUnavailable` when dReal does not import)."""
+    return DRealOps(import_dreal())
 
 
 class Dual:
@@ -182,35 +210,40 @@ def build_formula(problem: Problem, ops: ObjectOps, xs: list):
     return V, Vdot, violation
 
 
-def _solve(problem, delta, conn):  # runs in the child process
+def region_formula(problem: Problem, dreal):
+    """``(formula, state variables)``: some ``x`` in the region breaks the condition. Built
+    in the calling process, so that the forked solver process never touches torch: built in
+    the child, a query that dReal answers in 0.05 s was not answered within 30 s (a fork of a
+    process whose torch has started threads is not safe to use torch in)."""
+    ops = dreal_ops()
+    n = problem.system.n_states
+    xs = [dreal.Variable(f"x{i}") for i in range(n)]
+    V, _, viol = build_formula(problem, ops, xs)
+    reg = problem.region
+    parts = [x >= lo for x, lo in zip(xs, reg.domain.lower)] + [x <= hi for x, hi in zip(xs, reg.domain.upper)]
+    parts.append(sum(x * x for x in xs) >= reg.exclude_radius ** 2)
+    if reg.level is not None:
+        parts.append(V <= reg.level)
+    if reg.inner_level is not None:
+        parts.append(V >= reg.inner_level)
+    ellipsoid = reg.ellipsoid()
+    if ellipsoid is not None:  # outside the excluded ellipsoid (its boundary kept: conservative)
+        P, gamma = ellipsoid
+        parts.append(sum(float(P[i, j]) * xs[i] * xs[j] for i in range(n) for j in range(n)) >= gamma)
+    bad = viol >= 0
+    if problem.condition.check_positivity:
+        bad = dreal.Or(bad, V <= 0)
+    return dreal.And(*parts, bad), xs
+
+
+def _solve(formula, xs, delta, conn):  # runs in the child process: dReal only
     try:
-        dreal = import_dreal()
-        ops = dreal_ops()
-        n = problem.system.n_states
-        xs = [dreal.Variable(f"x{i}") for i in range(n)]
-        V, _, viol = build_formula(problem, ops, xs)
-        reg = problem.region
-        parts = [x >= lo for x, lo in zip(xs, reg.domain.lower)] + [x <= hi for x, hi in zip(xs, reg.domain.upper)]
-        parts.append(sum(x * x for x in xs) >= reg.exclude_radius ** 2)
-        if reg.level is not None:
-            parts.append(V <= reg.level)
-        if reg.inner_level is not None:
-            parts.append(V >= reg.inner_level)
-        ellipsoid = reg.ellipsoid()
-        if ellipsoid is not None:  # outside the excluded ellipsoid (its boundary kept: conservative)
-            P, gamma = ellipsoid
-            parts.append(sum(float(P[i, j]) * xs[i] * xs[j] for i in range(n) for j in range(n)) >= gamma)
-        bad = viol >= 0
-        if problem.condition.check_positivity:
-            bad = dreal.Or(bad, V <= 0)
-        formula = dreal.And(*parts, bad)
+        import dreal
         box = dreal.CheckSatisfiability(formula, delta)
         if box is None:
             conn.send(("unsat", None))
         else:
             conn.send(("sat", [(box[x].lb(), box[x].ub()) for x in xs]))
-    except SolverUnavailable as e:
-        conn.send(("unavailable", str(e)))
     except Exception as e:  # report, never hang the parent
         conn.send(("error", f"{type(e).__name__}: {e}"))
     finally:
@@ -222,14 +255,17 @@ class DRealFalsifier(Falsifier):
     """dReal delta-complete SMT check of the decrease condition on the region.
 
     Arguments:
-        delta: dReal's precision (Chang et al.: 1e-2).
+        delta: dReal's precision. Chang et al. used 1e-2; at 1e-2 dReal answers delta-sat on
+            claims that hold wherever ``V'`` is within 1e-2 of 0 (near the excluded ball, where
+            ``V' ~ -|x|^2``), with boxes where nothing breaks the condition; 1e-3 proved them
+            (``tests/test_falsifiers.py``).
         timeout: seconds before the solver process is killed (``budget_exhausted``).
         points_per_box: points sampled in a delta-sat box (Chang et al.: 10).
     """
 
     sound = True
 
-    def __init__(self, delta: float = 1e-2, timeout: float = 30.0, points_per_box: int = 10):
+    def __init__(self, delta: float = 1e-3, timeout: float = 30.0, points_per_box: int = 10):
         for name, v in (("delta", delta), ("timeout", timeout), ("points_per_box", points_per_box)):
             if not isinstance(v, (int, float)) or isinstance(v, bool) or v <= 0:
                 raise ParameterError(f"dreal {name} must be a positive number, got {v!r}")
@@ -246,13 +282,14 @@ class DRealFalsifier(Falsifier):
         n = problem.system.n_states
         empty = (torch.zeros(0, n, dtype=torch.float64), torch.zeros(0, dtype=torch.float64))
         try:
-            import_dreal()
+            dreal = import_dreal()
         except SolverUnavailable as e:
             return Result(Status.UNAVAILABLE, *empty, {}, str(e))
+        t0 = time.perf_counter()
+        formula, xs = region_formula(problem, dreal)
         ctx = mp.get_context("fork")
         parent, child = ctx.Pipe(duplex=False)
-        proc = ctx.Process(target=_solve, args=(problem, self.delta, child), daemon=True)
-        t0 = time.perf_counter()
+        proc = ctx.Process(target=_solve, args=(formula, xs, self.delta, child), daemon=True)
         proc.start()
         child.close()
         if not parent.poll(self.timeout):
@@ -265,12 +302,30 @@ class DRealFalsifier(Falsifier):
         stats = {"wall_time_s": time.perf_counter() - t0, "evaluations": 1}
         if kind == "unsat":
             return Result(Status.VERIFIED, *empty, stats, "dReal: unsat (no violation in the region)")
-        if kind in ("unavailable", "error"):
+        if kind == "error":
             return Result(Status.UNAVAILABLE, *empty, stats, f"dReal failed: {payload}")
         lo = torch.tensor([b[0] for b in payload], dtype=torch.float64)
         hi = torch.tensor([b[1] for b in payload], dtype=torch.float64)
         gen = torch.Generator().manual_seed(problem.seed)
         pts = lo + (hi - lo) * torch.rand(self.points_per_box, n, generator=gen, dtype=torch.float64)
+        pts = torch.cat([0.5 * (lo + hi)[None], pts])
         pts = problem.region.project(pts.to(problem.dtype))
+        keep = problem.region.contains(pts)
         vals = problem.violation(pts).detach()
-        return Result(Status.COUNTEREXAMPLES, pts, vals, stats, "dReal: delta-sat box; points sampled in it")
+        # a delta-sat box holds a point of the delta-weakened formula, not necessarily of the
+        # formula: only the points where the project's own evaluation sees the violation count
+        keep = keep & (vals >= 0)
+        if problem.region.level is not None or problem.region.inner_level is not None:
+            with torch.no_grad():
+                v = problem.vnet(pts)
+            if problem.region.level is not None:
+                keep = keep & (v <= problem.region.level)
+            if problem.region.inner_level is not None:
+                keep = keep & (v >= problem.region.inner_level)
+        stats["delta_sat_box"] = [lo.tolist(), hi.tolist()]
+        if not bool(keep.any()):
+            return Result(Status.NONE_FOUND, *empty, stats,
+                          f"dReal: a delta-sat box (delta {self.delta}), but none of its {len(pts)} points "
+                          "breaks the condition here (an artefact of the delta-weakening); nothing is proved")
+        return Result(Status.COUNTEREXAMPLES, pts[keep], vals[keep], stats,
+                      "dReal: delta-sat box; the points sampled in it that break the condition")

@@ -299,7 +299,8 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
             final_check = False
             if not result.found and result.status != falsifiers.Status.UNAVAILABLE:
                 final_check = True
-                bar.phase(f"iteration {it + 1}: falsifier clean, final check with {config.loop.final_check_factor}x the budget")
+                bar.phase(f"iteration {it + 1}: falsifier clean ({result.status}), final check with "
+                          f"{config.loop.final_check_factor}x the budget")
                 problem.seed += 7919
                 result = _stronger(config, falsifier)(problem, warm)
             if result.status == falsifiers.Status.UNAVAILABLE:
@@ -328,7 +329,7 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
             if not len(pts):
                 status = "falsifier_clean"
                 if config.verifier != "none":
-                    bar.phase(f"iteration {it}: falsifier clean twice, verifying")
+                    bar.phase(f"iteration {it}: falsifier clean twice ({result.status}), verifying")
                     cert = _certify(config, system, vnet, ctrl)
                     bar.phase(f"verifier: {cert.status} after {cert.boxes:,} boxes")
                     history[-1]["verifier_status"] = cert.status
