@@ -19,7 +19,7 @@ import os
 import sys
 from pathlib import Path
 
-__all__ = ["ENV", "from_environment", "import_modules", "imported", "normalise"]
+__all__ = ["ENV", "from_environment", "import_modules", "imported", "module", "normalise"]
 
 ENV = "NLC_IMPORT"
 _IMPORTED: list[str] = []  # in the order imported: what a worker process must import too
@@ -45,6 +45,10 @@ def from_environment() -> list[str]:
     return [normalise(p) for p in raw.replace(os.pathsep, ",").split(",") if p.strip()]
 
 
+def _file_key(path: Path) -> str:
+    return f"nlc_user_{path.stem}_{hashlib.sha1(str(path).encode()).hexdigest()[:12]}"
+
+
 def import_modules(names) -> None:
     """Import each module once; raise :class:`ImportFailed` saying which and why."""
     for name in names:
@@ -54,7 +58,7 @@ def import_modules(names) -> None:
                 raise ImportFailed(f"--import {name}: no such file")
             # the same name in every process (str hashes are salted per process), so that an
             # object of a class defined there unpickles in a worker that imported the file too
-            key = f"nlc_user_{path.stem}_{hashlib.sha1(str(path).encode()).hexdigest()[:12]}"
+            key = _file_key(path)
             if key in sys.modules:
                 continue
             spec = importlib.util.spec_from_file_location(key, path)
@@ -81,6 +85,15 @@ def import_modules(names) -> None:
         except Exception as e:
             raise ImportFailed(f"--import {name} raised {type(e).__name__}: {e}") from None
         _IMPORTED.append(name)
+
+
+def module(name: str):
+    """The module ``name`` (a dotted name, or a ``.py`` file's path), imported once."""
+    name = normalise(name)
+    import_modules([name])
+    if name.endswith(".py"):
+        return sys.modules[_file_key(Path(name))]
+    return sys.modules[name]
 
 
 def imported() -> list[str]:

@@ -128,7 +128,7 @@ def _namespaces_agree(system, vnet, ctrl, x, rtol):
 
 
 def check_premises(system, vnet, ctrl, n_points: int = N_POINTS, seed: int = 0, rtol: float = 1e-9,
-                   report: dict | None = None) -> str | None:
+                   report: dict | None = None, origin: bool = True, domain=None) -> str | None:
     """``None`` when every premise of the module docstring holds, else the failed one, said.
 
     Arguments:
@@ -136,20 +136,26 @@ def check_premises(system, vnet, ctrl, n_points: int = N_POINTS, seed: int = 0, 
         n_points: quasi-random points of the torch == symbolic premise.
         report: a dict that receives ``points`` and ``max_abs_difference`` (the largest
             ``|torch - symbolic|`` of V, the controller and the system seen on them).
+        origin: check 4-5 (``F(0) = 0``, ``V(0) = 0``); a band claim
+            (:func:`nlc.band.certify_band`) does not rest on them.
+        domain: the box the claim is about (default the system's domain).
     """
-    x = sample_points(system.domain, n_points, seed)
+    domain = system.domain if domain is None else domain
+    x = sample_points(domain, n_points, seed)
     why = _torch_agrees(system, vnet, ctrl, x, rtol, report)
     if why:
         return why
     why = _namespaces_agree(system, vnet, ctrl, x[: N_NAMESPACE_POINTS + 1], rtol)
     if why:
         return why
-    lo, hi = system.domain.lower, system.domain.upper
+    lo, hi = domain.lower, domain.upper
     closed_loop = lambda z, ops: system.f_vector(z, ctrl.symbolic(z, ops), ops)
     for fn, what in ((closed_loop, "the closed loop f(x, u(x))"), (vnet.symbolic, "V")):
         why = check_where_continuity(fn, lo, hi, seed=seed, what=what)
         if why:
             return why
+    if not origin:
+        return None
     zero = ExactInterval.point(torch.zeros(1, system.n_states, dtype=torch.float64))
     F0 = closed_loop(zero, EXACT)
     if not is_exact_zero(F0):

@@ -8,6 +8,12 @@ branch and bound on N local worker processes (a Dask ``LocalCluster``), ``--sche
 on an existing Dask cluster; a search that completes processes the same boxes as the serial one.
 Exit codes: 0 certified, 1 not certified (unknown, counterexamples or a refused premise), 2 usage
 error, 3 a runtime failure (a cluster lost mid-run).
+
+A model trained elsewhere, and a claim of the field's form (``nlc.band.certify_band``):
+``python -m nlc.verify --system NAME --vnet-from V.pt --controller-from U.pt --band C1 C2
+[--box H1,...,Hn] [--controller-scale S] [--import my_models.py] [--json]``, where ``V.pt`` is an
+``nn.Sequential`` saved with ``torch.save(model, path)`` (or ``MODULE:OBJECT``, ``FILE.py:OBJECT``)
+and ``--box`` gives the half-widths of the box (default the system's domain).
 """
 from __future__ import annotations
 
@@ -40,7 +46,17 @@ def _positive(kind):
 
 def main(argv=None) -> int:
     p = _Parser(prog="python -m nlc.verify", description=__doc__.split("\n\n")[0])
-    p.add_argument("run_dir")
+    p.add_argument("run_dir", nargs="?", help="a run directory of nlc.run (or give --band and the models)")
+    p.add_argument("--system", help="with --band: the system (a registered name)")
+    p.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
+                   help="import a module or .py file that registers systems (repeatable)")
+    p.add_argument("--vnet-from", metavar="FILE.pt|MODULE:OBJ", help="with --band: V, a torch nn.Sequential")
+    p.add_argument("--controller-from", metavar="FILE.pt|MODULE:OBJ", help="with --band: the controller network")
+    p.add_argument("--controller-scale", type=float, default=None,
+                   help="u = scale * tanh(h(x) - h(0)) (default: u = h(x) - h(0))")
+    p.add_argument("--band", nargs=2, type=float, metavar=("C1", "C2"),
+                   help="prove V' < 0 on {x in the box : C1 <= V(x) <= C2}")
+    p.add_argument("--box", help="with --band: half-widths H1,...,Hn of the box (default the system's domain)")
     p.add_argument("--max-boxes", type=_positive(int), default=DEFAULT_MAX_BOXES,
                    help=f"boxes the verifier may process in all (default {DEFAULT_MAX_BOXES:,})")
     p.add_argument("--time-limit", type=_positive(float), default=None,
@@ -74,6 +90,11 @@ def main(argv=None) -> int:
         print(f"error: --threads expects 0 (one per core) or a positive count, got {args.threads}", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads or os.cpu_count() or 1)
+    if args.band is not None:
+        return _band(args)
+    if args.run_dir is None:
+        print("error: give a run directory, or --band C1 C2 with --system and --vnet-from", file=sys.stderr)
+        return 2
     d = Path(args.run_dir)
     try:
         _, system, vnet, ctrl = load_run(d)
@@ -121,6 +142,65 @@ def main(argv=None) -> int:
         print(f"{cert.status}: {cert.reason}")
         print(f"boxes {cert.boxes}, {cert.wall_time_s:.1f} s; local certificate radius {cert.local.rho:.3g}"
               + (f"; certified level {cert.level:.4g}, area fraction {cert.area_fraction:.3f}" if cert.certified else ""))
+    return 0 if cert.certified else 1
+
+
+def _load_model(spec: str):
+    """An ``nn.Module`` from ``FILE.pt`` (``torch.save(model)``) or ``MODULE:OBJ`` / ``FILE.py:OBJ``."""
+    import torch
+    from nlc_registry import ParameterError
+    from .plugins import module
+    if spec.endswith((".pt", ".pth")):
+        try:
+            return torch.load(spec, map_location="cpu", weights_only=False)
+        except (OSError, RuntimeError, EOFError) as e:
+            raise ParameterError(f"cannot load {spec}: {e}") from None
+    where, sep, name = spec.rpartition(":")
+    if not sep or not where:
+        raise ParameterError(f"expected FILE.pt or MODULE:OBJECT, got {spec!r}")
+    obj = getattr(module(where), name, None)
+    if obj is None:
+        raise ParameterError(f"{spec}: the module has no object {name!r}")
+    return obj
+
+
+def _band(args) -> int:
+    import systems
+    from nlc_registry import ParameterError
+    from .band import certify_band
+    from .external import controller_from_torch, vnet_from_torch
+    from .plugins import import_modules, normalise
+    try:
+        if not args.system or not args.vnet_from:
+            raise ParameterError("--band needs --system NAME and --vnet-from FILE.pt|MODULE:OBJ")
+        import_modules([normalise(m) for m in args.imports])
+        system = systems.make(args.system)
+        vnet = vnet_from_torch(_load_model(args.vnet_from))
+        if args.controller_from:
+            ctrl = controller_from_torch(_load_model(args.controller_from), system, scale=args.controller_scale)
+        else:
+            import nlc.controllers as controllers
+            ctrl = controllers.make("none", system).double()
+        box = system.domain
+        if args.box:
+            try:
+                half = [float(h) for h in args.box.split(",")]
+            except ValueError:
+                raise ParameterError(f"--box expects half-widths H1,...,Hn, got {args.box!r}") from None
+            if len(half) != system.n_states:
+                raise ParameterError(f"--box has {len(half)} half-widths; {system.name} has {system.n_states} states")
+            box = systems.Box.symmetric(half)
+        cert = certify_band(system, vnet, ctrl, args.band[0], args.band[1], box=box, max_boxes=args.max_boxes,
+                            relaxation=args.relaxation, time_limit=args.time_limit)
+    except (ParameterError, ValueError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = cert.as_dict()
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"{cert.status}: {cert.reason}")
+        print(f"boxes {cert.boxes}, {cert.wall_time_s:.1f} s; not claimed: {cert.not_proved}")
     return 0 if cert.certified else 1
 
 

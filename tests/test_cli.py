@@ -64,10 +64,15 @@ def test_user_system_from_a_file_reaches_run_verify_and_resume(tmp_path, user_fi
 def test_parallel_verify_of_a_run_with_a_user_module_gives_the_serial_verdict(tmp_path, user_file):
     pytest.importorskip("dask.distributed", reason="the parallel verifier needs dask: pip install 'dask[distributed]'")
     out = tmp_path / "runs"
-    assert main(["--import", str(user_file), "--system", "my_chain3", "--vnet", "quadratic", "--out", str(out), *TINY]) == 0
+    # fresh interpreters throughout: this one may have registered my_chain3 from another file,
+    # and the workers must import the user's file by its path alone
+    p = subprocess.run([sys.executable, "-m", "nlc.run", "--import", str(user_file), "--system", "my_chain3",
+                        "--vnet", "quadratic", "--out", str(out), *TINY], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
     d = _run_dir(out)
     verdicts = []
-    for jobs in ("1", "2"):  # fresh interpreters: the workers import the user's file by its path alone
+    for jobs in ("1", "2"):
         p = subprocess.run([sys.executable, "-m", "nlc.verify", str(d), "--json", "--max-boxes", "20000",
                             "--jobs", jobs], cwd=ROOT, capture_output=True, text=True, timeout=300)
         assert p.returncode in (0, 1) and "Traceback" not in p.stderr, p.stderr[-2000:]

@@ -1,0 +1,123 @@
+"""Models trained elsewhere (``nlc.external``) and claims of the field's form (``nlc.band``)."""
+import json
+
+import pytest
+import torch
+from torch import nn
+
+import nlc.controllers as controllers
+import systems
+from nlc.band import certify_band
+from nlc.external import controller_from_torch, sequential_symbolic, vnet_from_torch
+from nlc.lqr import lyapunov_lmi
+from nlc.premises import check_premises
+from nlc_registry import ParameterError
+from systems.expr import TORCH
+
+LAYERS = {"tanh": nn.Tanh, "sigmoid": nn.Sigmoid, "relu": nn.ReLU, "leaky_relu": lambda: nn.LeakyReLU(0.1),
+          "identity": nn.Identity}
+
+
+def _net(act, n=2, out=1, seed=0):
+    torch.manual_seed(seed)
+    return nn.Sequential(nn.Linear(n, 6), act(), nn.Sequential(nn.Linear(6, 5), act()), nn.Linear(5, out)).double()
+
+
+@pytest.mark.parametrize("layer", sorted(LAYERS))
+def test_each_layer_translates_to_the_same_function(layer):
+    net = _net(LAYERS[layer])
+    x = 2 * torch.rand(10_000, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64) - 1
+    with torch.no_grad():
+        torch.testing.assert_close(sequential_symbolic(net)(x, TORCH), net(x), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("layer", sorted(LAYERS))
+@pytest.mark.parametrize("scale", [None, 2.5])
+def test_wrapped_models_pass_the_premises(layer, scale):
+    # torch == symbolic on 100,000 points and every namespace's enclosure holding torch's value
+    sys_ = systems.make("pendulum_small_torque")  # saturated input: the clamp after the output map
+    v = vnet_from_torch(_net(LAYERS[layer], seed=2), centre=True)
+    u = controller_from_torch(_net(LAYERS[layer], seed=3), sys_, scale=scale)
+    assert check_premises(sys_, v, u) is None
+    assert float(v(torch.zeros(1, 2, dtype=torch.float64))) == 0.0
+    assert float(u(torch.zeros(1, 2, dtype=torch.float64)).abs().max()) == 0.0
+
+
+def test_an_unsupported_layer_is_one_error_naming_it():
+    net = nn.Sequential(nn.Linear(2, 4), nn.Softplus(), nn.Linear(4, 1))
+    with pytest.raises(ParameterError, match="layer Softplus"):
+        vnet_from_torch(net)
+    with pytest.raises(ParameterError, match="one output"):
+        vnet_from_torch(nn.Sequential(nn.Linear(2, 3)))
+    with pytest.raises(ParameterError, match="maps 2 -> 2"):
+        controller_from_torch(nn.Sequential(nn.Linear(2, 2)), systems.make("van_der_pol"))
+
+
+def _trained_van_der_pol(steps=600):
+    """V = Sigmoid(MLP(x)) (V(0) != 0) and u = 3 tanh(h(x) - h(0)), fitted on (-0.3, 0.3)^2 to the
+    LQR closed loop's quadratic with a Lyapunov risk: the architecture of the field's released models."""
+    torch.manual_seed(0)
+    s = systems.make("van_der_pol")
+    K = controllers.make("linear", s).double().K.detach()
+    A, B = s.linearize()
+    P = torch.as_tensor(lyapunov_lmi(A - B @ K.numpy()))
+    x = 0.6 * torch.rand(4096, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64) - 0.3
+    q = ((x @ P) * x).sum(-1)
+    target = torch.sigmoid(6 * q / q.max() - 4)
+    V = nn.Sequential(nn.Linear(2, 16), nn.Tanh(), nn.Linear(16, 16), nn.Tanh(), nn.Linear(16, 1), nn.Sigmoid()).double()
+    h = nn.Sequential(nn.Linear(2, 8), nn.Tanh(), nn.Linear(8, 1)).double()
+    opt = torch.optim.Adam(list(V.parameters()) + list(h.parameters()), lr=1e-2)
+    zero = torch.zeros(1, 2, dtype=torch.float64)
+    for _ in range(steps):
+        opt.zero_grad()
+        xg = x.clone().requires_grad_(True)
+        v = V(xg)[:, 0]
+        u = 3 * torch.tanh(h(xg) - h(zero))
+        (g,) = torch.autograd.grad(v.sum(), xg, create_graph=True)
+        vdot = (g * s.f(xg, u)).sum(-1)
+        loss = ((v - target) ** 2).mean() + torch.relu(vdot + 0.02 * (v - 0.03)).mean() \
+            + ((u[:, 0] + (x @ K.T)[:, 0]) ** 2).mean()
+        loss.backward()
+        opt.step()
+    return s, V, h
+
+
+@pytest.fixture(scope="module")
+def saved_models(tmp_path_factory):
+    d = tmp_path_factory.mktemp("models")
+    s, V, h = _trained_van_der_pol()
+    torch.save(V, d / "V.pt")
+    torch.save(h, d / "u.pt")
+    return s, V, h, d
+
+
+def test_a_band_claim_is_certified_and_a_wrong_one_refuted(saved_models):
+    s, V, h, _ = saved_models
+    v, u = vnet_from_torch(V), controller_from_torch(h, s, scale=3.0)
+    box = systems.Box.symmetric([0.3, 0.3])
+    cert = certify_band(s, v, u, 0.06, 0.2, box=box, max_boxes=200_000)
+    assert cert.certified and "0.06 <= V(x) <= 0.2" in cert.proved and "{V < c1}" in cert.not_proved
+    x = box.grid(300)
+    vv, g = v.value_and_grad(x)
+    inside = (vv >= 0.06) & (vv <= 0.2)
+    assert ((g * s.f(x, u(x))).sum(-1)[inside] < 0).all()
+    wrong = certify_band(s, v, u, 0.06, 0.9, box=systems.Box.symmetric([1.0, 1.0]), max_boxes=200_000)
+    assert wrong.status == "counterexamples" and len(wrong.counterexamples)
+    vw, gw = v.value_and_grad(wrong.counterexamples)
+    assert ((gw * s.f(wrong.counterexamples, u(wrong.counterexamples))).sum(-1) >= 0).all()
+    assert ((vw >= 0.06) & (vw <= 0.9)).all()
+
+
+def test_the_cli_proves_a_band_claim_on_saved_models(saved_models, capsys):
+    from nlc.verify import main
+    _, _, _, d = saved_models
+    base = ["--system", "van_der_pol", "--vnet-from", str(d / "V.pt"), "--controller-from", str(d / "u.pt"),
+            "--controller-scale", "3", "--json", "--max-boxes", "200000"]
+    assert main(base + ["--band", "0.06", "0.2", "--box", "0.3,0.3"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["certified"] and out["status"] == "certified" and out["box"] == [[-0.3, -0.3], [0.3, 0.3]]
+    assert main(base + ["--band", "0.06", "0.9", "--box", "1,1"]) == 1
+    out = json.loads(capsys.readouterr().out)
+    assert out["status"] == "counterexamples" and out["n_counterexamples"] > 0
+    assert main(base + ["--band", "0.06", "0.2", "--box", "0.3"]) == 2
+    assert "--box has 1 half-widths" in capsys.readouterr().err
