@@ -56,29 +56,18 @@ def test_user_system_from_a_file_reaches_run_verify_and_resume(tmp_path, user_fi
     from nlc.verify import main as verify_main
     capsys.readouterr()
     assert verify_main([str(d), "--json", "--max-boxes", "20000"]) in (0, 1)
-    assert json.loads(capsys.readouterr().out)["status"] in ("certified", "unknown", "counterexamples")
+    serial = json.loads(capsys.readouterr().out)
+    assert serial["status"] in ("certified", "unknown", "counterexamples")
+    # split over two worker processes, from a fresh interpreter: the workers import the user's
+    # file by its path alone (they could not unpickle its classes, and the search hung)
+    # (dask is a dev extra: pip install -e ".[dev]")
+    p = subprocess.run([sys.executable, "-m", "nlc.verify", str(d), "--json", "--max-boxes", "20000",
+                        "--jobs", "2"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode in (0, 1) and "Traceback" not in p.stderr, p.stderr[-2000:]
+    split = json.loads(p.stdout.strip().splitlines()[-1])
+    assert split["status"] == serial["status"] and split["level"] == serial["level"]
     assert main(["--resume", str(d), "--iterations", "3", "--quiet"]) == 0
     assert json.loads((d / "config.json").read_text())["loop"]["iterations"] == 3
-
-
-def test_parallel_verify_of_a_run_with_a_user_module_gives_the_serial_verdict(tmp_path, user_file):
-    pytest.importorskip("dask.distributed", reason="the parallel verifier needs dask: pip install 'dask[distributed]'")
-    out = tmp_path / "runs"
-    # fresh interpreters throughout: this one may have registered my_chain3 from another file,
-    # and the workers must import the user's file by its path alone
-    p = subprocess.run([sys.executable, "-m", "nlc.run", "--import", str(user_file), "--system", "my_chain3",
-                        "--vnet", "quadratic", "--out", str(out), *TINY], cwd=ROOT, capture_output=True, text=True,
-                       timeout=300)
-    assert p.returncode == 0, p.stderr[-2000:]
-    d = _run_dir(out)
-    verdicts = []
-    for jobs in ("1", "2"):
-        p = subprocess.run([sys.executable, "-m", "nlc.verify", str(d), "--json", "--max-boxes", "20000",
-                            "--jobs", jobs], cwd=ROOT, capture_output=True, text=True, timeout=300)
-        assert p.returncode in (0, 1) and "Traceback" not in p.stderr, p.stderr[-2000:]
-        verdicts.append(json.loads(p.stdout.strip().splitlines()[-1]))
-    serial, split = verdicts
-    assert split["status"] == serial["status"] and split["level"] == serial["level"]
 
 
 def test_nlc_import_environment_variable(tmp_path, user_file):
