@@ -49,6 +49,11 @@ def _file_key(path: Path) -> str:
     return f"nlc_user_{path.stem}_{hashlib.sha1(str(path).encode()).hexdigest()[:12]}"
 
 
+def _record(name: str) -> None:
+    if name not in _IMPORTED:
+        _IMPORTED.append(name)
+
+
 def import_modules(names) -> None:
     """Import each module once; raise :class:`ImportFailed` saying which and why."""
     for name in names:
@@ -69,11 +74,10 @@ def import_modules(names) -> None:
             except Exception as e:
                 del sys.modules[key]
                 raise ImportFailed(f"--import {name} raised {type(e).__name__}: {e}") from None
-            _IMPORTED.append(name)
+            _record(name)
             continue
         if name in sys.modules:
-            if name not in _IMPORTED:
-                _IMPORTED.append(name)
+            _record(name)
             continue
         try:
             importlib.import_module(name)
@@ -84,7 +88,7 @@ def import_modules(names) -> None:
             raise ImportFailed(f"--import {name} raised ModuleNotFoundError: {e}") from None
         except Exception as e:
             raise ImportFailed(f"--import {name} raised {type(e).__name__}: {e}") from None
-        _IMPORTED.append(name)
+        _record(name)
 
 
 def module(name: str):

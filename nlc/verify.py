@@ -49,7 +49,8 @@ def main(argv=None) -> int:
     p.add_argument("run_dir", nargs="?", help="a run directory of nlc.run (or give --band and the models)")
     p.add_argument("--system", help="with --band: the system (a registered name)")
     p.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
-                   help="import a module or .py file that registers systems (repeatable)")
+                   help="with --band: import a module or .py file that registers systems (repeatable; a run "
+                        "directory imports the modules its config.json names)")
     p.add_argument("--vnet-from", metavar="FILE.pt|MODULE:OBJ", help="with --band: V, a torch nn.Sequential")
     p.add_argument("--controller-from", metavar="FILE.pt|MODULE:OBJ", help="with --band: the controller network")
     p.add_argument("--controller-scale", type=float, default=None,
@@ -173,6 +174,8 @@ def _band(args) -> int:
     try:
         if not args.system or not args.vnet_from:
             raise ParameterError("--band needs --system NAME and --vnet-from FILE.pt|MODULE:OBJ")
+        if not args.band[0] < args.band[1]:
+            raise ParameterError(f"--band needs C1 < C2, got {args.band[0]} {args.band[1]}")
         import_modules([normalise(m) for m in args.imports])
         system = systems.make(args.system)
         vnet = vnet_from_torch(_load_model(args.vnet_from))
@@ -190,11 +193,11 @@ def _band(args) -> int:
             if len(half) != system.n_states:
                 raise ParameterError(f"--box has {len(half)} half-widths; {system.name} has {system.n_states} states")
             box = systems.Box.symmetric(half)
-        cert = certify_band(system, vnet, ctrl, args.band[0], args.band[1], box=box, max_boxes=args.max_boxes,
-                            relaxation=args.relaxation, time_limit=args.time_limit)
-    except (ParameterError, ValueError, KeyError) as e:
+    except (ParameterError, ValueError, KeyError) as e:  # bad input; the proof below is not caught
         print(f"error: {e}", file=sys.stderr)
         return 2
+    cert = certify_band(system, vnet, ctrl, args.band[0], args.band[1], box=box, max_boxes=args.max_boxes,
+                        relaxation=args.relaxation, time_limit=args.time_limit)
     out = cert.as_dict()
     if args.json:
         print(json.dumps(out))

@@ -254,9 +254,6 @@ class PathTracking(System):
         self._params = {"speed": self.speed, "length": self.length, "radius": self.radius, "u_max": u_max,
                         "domain": [float(h) for h in domain]}
 
-    def f(self, x, u):
-        return self.f_symbolic_torch(x, u)
-
     def f_symbolic(self, x, u, ops):
         _, th = x
         (w,) = u

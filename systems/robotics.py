@@ -30,9 +30,6 @@ class _Robot(System):
         self._params = {**{k: getattr(self, k) for k in physical}, "u_limit": u_limit,
                         "domain": [float(h) for h in domain]}
 
-    def f(self, x, u):
-        return self.f_symbolic_torch(x, u)
-
 
 @register("cartpole")
 class CartPole(_Robot):
