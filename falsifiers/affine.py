@@ -582,6 +582,13 @@ class AffineOps:
         ez = INTERVAL.exp(z)
         return x.unary(e_c, e_c.mid(), ez, ez)
 
+    def softplus(self, x):
+        x = self._in(x)
+        z = x.interval()
+        sig = lambda iv: INTERVAL.tanh(iv * 0.5) * 0.5 + 0.5  # softplus' = sigmoid, increasing
+        s_c = sig(Interval(x.c, x.c))
+        return x.unary(INTERVAL.softplus(Interval(x.c, x.c)), s_c.mid(), sig(z), INTERVAL.softplus(z))
+
     def sin(self, x):
         x = self._in(x)
         z = x.interval()

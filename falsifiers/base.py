@@ -205,6 +205,9 @@ class Result:
     violations: torch.Tensor
     stats: dict = field(default_factory=dict)
     message: str = ""
+    #: a sound verifier's ``unknown``: the boxes it left undecided, ``(K, 2, n)`` lower/upper
+    #: corners of the state (``None`` for other outcomes and other methods)
+    unproved: torch.Tensor | None = None
 
     @property
     def found(self) -> bool:

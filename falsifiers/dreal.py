@@ -59,7 +59,7 @@ class DRealOps(ObjectOps):
     def __init__(self, dreal):
         self._dreal = dreal
         super().__init__("dreal", {"sin": dreal.sin, "cos": dreal.cos, "exp": dreal.exp, "tanh": dreal.tanh,
-                                   "abs": abs, "sqrt": dreal.sqrt, "ite": self._ite})
+                                   "softplus": lambda z: dreal.log(1 + dreal.exp(z)), "abs": abs, "sqrt": dreal.sqrt, "ite": self._ite})
 
     def _ite(self, cond, a, b):
         if isinstance(cond, (bool, np.bool_)):
@@ -138,6 +138,9 @@ class DualOps:
 
     def exp(self, x):
         return self._unary(x, self.b.exp, self.b.exp)
+
+    def softplus(self, x):
+        return self._unary(x, self.b.softplus, lambda v: 0.5 + 0.5 * self.b.tanh(v * 0.5))
 
     def sin(self, x):
         return self._unary(x, self.b.sin, self.b.cos)

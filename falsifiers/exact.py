@@ -164,6 +164,9 @@ class ExactOps(IntervalOps):
     def abs(self, x):
         return _lift(IntervalOps.abs(x))
 
+    def softplus(self, x):
+        return _lift(IntervalOps.softplus(x))  # log 2 at 0 is no float: never exact
+
     def square(self, x):
         # x * x is exact where it can be; as a product of two intervals it would not know that
         # both factors are one value and reach below 0 across 0

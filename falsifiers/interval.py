@@ -211,6 +211,12 @@ class IntervalOps:
         return Interval(torch.clamp(out.lo, min=-1.0), torch.clamp(out.hi, max=1.0))
 
     @staticmethod
+    def softplus(x):
+        # log(1 + e^z) is increasing; torch.logaddexp is faithful to a few ulp
+        out = _monotone(lambda t: torch.logaddexp(t, torch.zeros_like(t)), x)
+        return Interval(torch.clamp(out.lo, min=0.0), out.hi)
+
+    @staticmethod
     def sqrt(x):
         if (x.lo < 0).any():
             raise ValueError("interval sqrt of an interval reaching below 0")
@@ -442,6 +448,11 @@ class JetOps:
     def exp(self, x):
         e = self.I.exp(x.v)
         return x.unary(e, e, e)
+
+    def softplus(self, x):
+        # softplus' = sigmoid(z) = (1 + tanh(z / 2)) / 2, softplus'' = sigmoid (1 - sigmoid)
+        s = self.I.tanh(x.v * 0.5) * 0.5 + 0.5
+        return x.unary(self.I.softplus(x.v), s, s * (1.0 - s) if x.h is not None else None)
 
     def sin(self, x):
         s, c = self.I.sin(x.v), self.I.cos(x.v)

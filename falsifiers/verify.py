@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
+from typing import Callable, NamedTuple
 
 import torch
 
@@ -41,13 +42,11 @@ from .base import Falsifier, Problem, Result, Status, register
 from .affine import AFFINE, AFFINE_JET, Affine, dot
 from .interval import INTERVAL, Interval, Jet, JetOps, nan_to
 
-__all__ = ["DEFAULT_MAX_BOXES", "RELAXATIONS", "IntervalVerifier", "bound_violation", "bound_value", "bound_quadratic",
-           "branch_and_bound", "BranchAndBound"]
+__all__ = ["DEFAULT_MAX_BOXES", "RELAXATIONS", "Relaxation", "register_relaxation", "relaxation_named",
+           "IntervalVerifier", "bound_violation", "bound_value", "bound_quadratic", "branch_and_bound", "BranchAndBound"]
 
 _JET = JetOps()
-#: the bounds of V' a box can be given: linear relaxation, centred interval form, natural interval form
-RELAXATIONS = ("affine", "affine+centred", "centred", "natural")
-#: the verifier's default budget: about 10x the 102,466 boxes of the default paper_eq12 certificate
+#: the verifier's default budget of boxes (a run that needs more says so: ``unknown``, ``max_boxes``)
 DEFAULT_MAX_BOXES = 1_000_000
 
 
@@ -82,24 +81,93 @@ def _margin(cond, x, ops=INTERVAL):
     return float(cond.margin)
 
 
+@dataclass(frozen=True)
+class Relaxation:
+    """One way to bound a box: an entry of :data:`RELAXATIONS`.
+
+    ``violation(problem, lo, hi) -> (upper, value, sens)``: ``(B,)`` upper bounds of ``V' +
+    margin + margin_rate ||x||^2`` on the boxes ``[lo, hi]`` (``(B, n)``, float64; ``inf``, never
+    ``nan``, where nothing is known), an :class:`Interval` enclosing ``V`` there, and ``(B, n)``
+    per-axis shares of the bound's excess (``nan`` where unknown), which ``branching=
+    "sensitivity"`` splits along. ``value(problem, lo, hi) -> Interval``: an enclosure of ``V``
+    alone. Both must be sound for every box: ``tests/test_verifier.py`` checks every registered
+    relaxation against sampled values."""
+
+    name: str
+    violation: Callable
+    value: Callable
+    summary: str
+
+
+#: the registered relaxations by name (the CLIs' ``--relaxation`` choices are its keys)
+RELAXATIONS: dict[str, Relaxation] = {}
+
+
+def register_relaxation(name: str, value: Callable, summary: str):
+    """Register the decorated ``violation`` function (see :class:`Relaxation`) as ``name``."""
+    def deco(fn):
+        if name in RELAXATIONS:
+            raise ParameterError(f"a relaxation named {name!r} is already registered")
+        RELAXATIONS[name] = Relaxation(name, fn, value, summary)
+        return fn
+    return deco
+
+
+def relaxation_named(name: str) -> Relaxation:
+    """The registered relaxation ``name``; a ``ParameterError`` listing the choices otherwise."""
+    try:
+        return RELAXATIONS[name]
+    except (KeyError, TypeError):
+        raise ParameterError(f"relaxation must be one of {', '.join(RELAXATIONS)}, got {name!r}") from None
+
+
 def bound_value(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxation: str = "affine") -> Interval:
-    """An enclosure of ``V`` on the boxes ``[lo, hi]``, shape ``(B,)``: the linear relaxation's
-    (``"affine"``), or the natural enclosure intersected with the centred form
-    ``V(c) + [grad V](X) . (X - c)`` (V is Lipschitz)."""
-    if relaxation == "affine":
-        return problem.vnet.symbolic(_state(problem, lo, hi), AFFINE).interval()
+    """An enclosure of ``V`` on the boxes ``[lo, hi]``, shape ``(B,)``, by the relaxation named."""
+    return relaxation_named(relaxation).value(problem, lo, hi)
+
+
+def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxation: str = "affine",
+                    sensitivity: bool = False):
+    """Upper bound of the violation on each box, and an enclosure of ``V`` there.
+
+    Arguments:
+        lo, hi: ``(B, n)`` float64 box corners.
+        relaxation: a name in :data:`RELAXATIONS` (module docstring).
+        sensitivity: also return, per box and axis, how much of the bound's excess that axis
+            carries (the linear relaxation's ``|a_j| h_j``; for ``"centred"``
+            ``|[dV'/dx_j]| width_j``, ``nan`` where the centred form is not used), which is
+            what splitting that axis can remove.
+
+    Returns:
+        ``(upper, V)``: ``(B,)`` upper bounds of ``V' + margin + margin_rate ||x||^2`` and the
+        ``Interval`` of ``V`` on each box; ``(upper, V, sens)`` with ``sensitivity``.
+    """
+    upper, value, sens = relaxation_named(relaxation).violation(problem, lo, hi)
+    return (upper, value, sens) if sensitivity else (upper, value)
+
+
+def _tighter(a: Interval, b: Interval) -> Interval:
+    return Interval(torch.maximum(a.lo, b.lo), torch.minimum(a.hi, b.hi))
+
+
+def _affine_value(problem: Problem, lo, hi) -> Interval:
+    return problem.vnet.symbolic(_state(problem, lo, hi), AFFINE).interval()
+
+
+def _centred_value(problem: Problem, lo, hi) -> Interval:
+    """The natural enclosure of V intersected with the centred form ``V(c) + [grad V](X) . (X - c)``."""
     lo, hi = _x_box(problem, lo, hi)
-    if relaxation == "affine+centred":
-        a, c = bound_value(problem, lo, hi, "affine"), bound_value(problem, lo, hi, "centred")
-        return Interval(torch.maximum(a.lo, c.lo), torch.minimum(a.hi, c.hi))
     X = Jet.variables(Interval(lo, hi), order=1)
     J = problem.vnet.symbolic(X, _JET)
     c = 0.5 * (lo + hi)
     Vc = problem.vnet.symbolic(Interval(c, c), INTERVAL)
     centred = Vc + _sum([J.g[..., j] * _offsets(lo, hi, c, j) for j in range(lo.shape[-1])])
-    lo_b = torch.maximum(J.v.lo, nan_to(centred.lo, -math.inf))
-    hi_b = torch.minimum(J.v.hi, nan_to(centred.hi, math.inf))
-    return Interval(lo_b, hi_b)
+    return Interval(torch.maximum(J.v.lo, nan_to(centred.lo, -math.inf)),
+                    torch.minimum(J.v.hi, nan_to(centred.hi, math.inf)))
+
+
+def _both_values(problem: Problem, lo, hi) -> Interval:
+    return _tighter(_affine_value(problem, lo, hi), _centred_value(problem, lo, hi))
 
 
 def bound_quadratic(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, P) -> Interval:
@@ -127,88 +195,74 @@ def _x_box(problem: Problem, lo, hi):
     return box.lo, box.hi
 
 
+@register_relaxation("affine", _affine_value, "linear relaxation: V, grad V and F as first-order Taylor models")
 def _affine_violation(problem: Problem, lo, hi):
-    """The linear relaxation of ``V' + margin + margin_rate ||x||^2`` and of ``V`` on the boxes."""
     X = _state(problem, lo, hi)
     V = problem.vnet.symbolic(Jet.variables(X, order=1), AFFINE_JET)
     F = _closed_loop(problem, X)
     # grad V . F with the products' quadratic parts bounded together: they cancel near 0
-    vdot = dot([V.g[..., i] for i in range(lo.shape[-1])], [F[..., i] for i in range(lo.shape[-1])])
-    return vdot + _margin(problem.condition, X, AFFINE), V.v
+    n = lo.shape[-1]
+    vdot = dot([V.g[..., i] for i in range(n)], [F[..., i] for i in range(n)]) + _margin(problem.condition, X, AFFINE)
+    upper = nan_to(vdot.hi, math.inf)
+    value = V.v.interval()
+    sens = vdot.sensitivity()
+    wide = ~torch.isfinite(upper)
+    if bool(wide.any()):
+        # a relaxation that overflowed (a steep function on a wide box): the interval forms
+        up2, v2, _ = _centred_violation(problem, lo[wide], hi[wide])
+        upper = upper.clone()
+        upper[wide] = torch.minimum(upper[wide], up2)
+        lo_v, hi_v = value.lo.clone(), value.hi.clone()
+        lo_v[wide] = torch.maximum(lo_v[wide], v2.lo)
+        hi_v[wide] = torch.minimum(hi_v[wide], v2.hi)
+        value = Interval(lo_v, hi_v)
+        sens = torch.where(wide[:, None], math.nan, sens)
+    return upper, value, sens
 
 
-def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxation: str = "affine",
-                    sensitivity: bool = False):
-    """Upper bound of the violation on each box, and an enclosure of ``V`` there.
+@register_relaxation("affine+centred", _both_values, "the tighter of affine and centred on each box")
+def _both_violation(problem: Problem, lo, hi):
+    # the linear relaxation bounds each product of grad V and F on its own, the centred form
+    # integrates the Hessian of V' (small where V' is a quadratic form whose terms cancel, as
+    # for an LQR closed loop with an ill-conditioned P)
+    up_a, v_a, s_a = _affine_violation(problem, lo, hi)
+    up_c, v_c, _ = _centred_violation(problem, lo, hi)
+    return torch.minimum(up_a, up_c), _tighter(v_a, v_c), s_a
 
-    Arguments:
-        lo, hi: ``(B, n)`` float64 box corners.
-        relaxation: one of :data:`RELAXATIONS` (module docstring).
-        sensitivity: also return, per box and axis, how much of the bound's excess that axis
-            carries (the linear relaxation's ``|a_j| h_j``; for ``"centred"``
-            ``|[dV'/dx_j]| width_j``, ``nan`` where the centred form is not used), which is
-            what splitting that axis can remove.
 
-    Returns:
-        ``(upper, V)``: ``(B,)`` upper bounds of ``V' + margin + margin_rate ||x||^2`` and the
-        ``Interval`` of ``V`` on each box; ``(upper, V, sens)`` with ``sensitivity``.
-    """
-    if relaxation not in RELAXATIONS:
-        raise ParameterError(f"relaxation must be one of {', '.join(RELAXATIONS)}, got {relaxation!r}")
-    if relaxation == "affine+centred":
-        # the tighter of the two: the linear relaxation bounds each product of grad V and F on
-        # its own, the centred form integrates the Hessian of V' (small where V' is a quadratic
-        # form whose terms cancel, as for an LQR closed loop with an ill-conditioned P)
-        up_a, v_a, s_a = bound_violation(problem, lo, hi, "affine", sensitivity=True)
-        up_c, v_c = bound_violation(problem, lo, hi, "centred")
-        upper = torch.minimum(up_a, up_c)
-        value = Interval(torch.maximum(v_a.lo, v_c.lo), torch.minimum(v_a.hi, v_c.hi))
-        return (upper, value, s_a) if sensitivity else (upper, value)
-    if relaxation == "affine":
-        vdot, V = _affine_violation(problem, lo, hi)
-        upper = nan_to(vdot.hi, math.inf)
-        value = V.interval()
-        sens = vdot.sensitivity()
-        wide = ~torch.isfinite(upper)
-        if bool(wide.any()):
-            # a relaxation that overflowed (a steep function on a wide box): the interval forms
-            up2, v2 = bound_violation(problem, lo[wide], hi[wide], "centred")
-            upper = upper.clone()
-            upper[wide] = torch.minimum(upper[wide], up2)
-            lo_v, hi_v = value.lo.clone(), value.hi.clone()
-            lo_v[wide] = torch.maximum(lo_v[wide], v2.lo)
-            hi_v[wide] = torch.minimum(hi_v[wide], v2.hi)
-            value = Interval(lo_v, hi_v)
-            sens = torch.where(wide[:, None], math.nan, sens)
-        return (upper, value, sens) if sensitivity else (upper, value)
+def _with_margin(problem: Problem, upper, box: Interval):
+    return nan_to((Interval(upper, upper) + _margin(problem.condition, box)).hi, math.inf)
+
+
+@register_relaxation("centred", _centred_value, "interval forms: the tighter of mean-value (centred) and natural")
+def _centred_violation(problem: Problem, lo, hi):
     lo, hi = _x_box(problem, lo, hi)
     box = Interval(lo, hi)
     n = lo.shape[-1]
-    cond = problem.condition
-    if relaxation == "centred":
-        V = problem.vnet.symbolic(Jet.variables(box, order=2), _JET)
-        F = _closed_loop(problem, Jet.variables(box, order=1))
-        vdot = _sum([Jet(V.g[..., i], V.h[..., i, :]) * F[..., i] for i in range(n)])  # a jet: V' and grad V'
-        natural = vdot.v.hi
-        c = 0.5 * (lo + hi)
-        cbox = Interval(c, c)
-        Vc = problem.vnet.symbolic(Jet.variables(cbox, order=1), _JET)
-        Fc = _closed_loop(problem, cbox)
-        vdot_c = _sum([Vc.g[..., i] * Fc[..., i] for i in range(n)])
-        spread = _sum([vdot.g[..., j] * _offsets(lo, hi, c, j) for j in range(n)])
-        centred = nan_to((vdot_c + spread).hi, math.inf)  # inf * 0 from unbounded Hessians
-        upper = torch.minimum(natural, centred)
-        value = V.v
-        sens = vdot.g.mag() * (hi - lo)
-        sens = torch.where(torch.isfinite(centred)[:, None] & (centred < natural)[:, None], sens, math.nan)
-    else:
-        V = problem.vnet.symbolic(Jet.variables(box, order=1), _JET)
-        F = _closed_loop(problem, box)
-        upper = _sum([V.g[..., i] * F[..., i] for i in range(n)]).hi
-        value = V.v
-        sens = torch.full_like(lo, math.nan)
-    upper = nan_to((Interval(upper, upper) + _margin(cond, box)).hi, math.inf)
-    return (upper, value, sens) if sensitivity else (upper, value)
+    V = problem.vnet.symbolic(Jet.variables(box, order=2), _JET)
+    F = _closed_loop(problem, Jet.variables(box, order=1))
+    vdot = _sum([Jet(V.g[..., i], V.h[..., i, :]) * F[..., i] for i in range(n)])  # a jet: V' and grad V'
+    natural = vdot.v.hi
+    c = 0.5 * (lo + hi)
+    cbox = Interval(c, c)
+    Vc = problem.vnet.symbolic(Jet.variables(cbox, order=1), _JET)
+    Fc = _closed_loop(problem, cbox)
+    vdot_c = _sum([Vc.g[..., i] * Fc[..., i] for i in range(n)])
+    spread = _sum([vdot.g[..., j] * _offsets(lo, hi, c, j) for j in range(n)])
+    centred = nan_to((vdot_c + spread).hi, math.inf)  # inf * 0 from unbounded Hessians
+    sens = vdot.g.mag() * (hi - lo)
+    sens = torch.where(torch.isfinite(centred)[:, None] & (centred < natural)[:, None], sens, math.nan)
+    return _with_margin(problem, torch.minimum(natural, centred), box), V.v, sens
+
+
+@register_relaxation("natural", _centred_value, "natural interval form: sum_i [dV/dx_i](X) [F_i](X)")
+def _natural_violation(problem: Problem, lo, hi):
+    lo, hi = _x_box(problem, lo, hi)
+    box = Interval(lo, hi)
+    V = problem.vnet.symbolic(Jet.variables(box, order=1), _JET)
+    F = _closed_loop(problem, box)
+    upper = _sum([V.g[..., i] * F[..., i] for i in range(lo.shape[-1])]).hi
+    return _with_margin(problem, upper, box), V.v, torch.full_like(lo, math.nan)
 
 
 def _positive(name, value, kind=int):
@@ -216,6 +270,17 @@ def _positive(name, value, kind=int):
     if not ok:
         raise ParameterError(f"{name} must be a positive number, got {value!r}")
     return kind(value)
+
+
+class Decision(NamedTuple):
+    """What ``decide(lo, hi)`` of :func:`branch_and_bound` says of ``B`` boxes: ``ok`` ``(B,)``
+    proved; ``score`` ``(B, n)`` where to split (``None``: the widest side); ``bound`` ``(B,)``
+    the proved upper bound of the condition's left side on the boxes that needed it (``-inf`` on
+    the others), whose largest value the search reports as ``stats["max_proved_bound"]``."""
+
+    ok: torch.Tensor
+    score: torch.Tensor | None = None
+    bound: torch.Tensor | None = None
 
 
 @dataclass
@@ -277,6 +342,7 @@ def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
     found, found_val, unknown = [], [], []
     r = region.exclude_radius
     stop_reason = None
+    worst = -math.inf
     with torch.no_grad():
         while stack:
             if processed >= b.max_boxes:
@@ -303,8 +369,10 @@ def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
             lo, hi = lo[outside], hi[outside]
             if not len(lo):
                 continue
-            ok = decide(lo, hi)
-            ok, score = ok if isinstance(ok, tuple) else (ok, None)
+            d = decide(lo, hi)
+            ok, score = (d.ok, d.score) if isinstance(d, Decision) else (d, None)
+            if isinstance(d, Decision) and d.bound is not None and len(d.bound):
+                worst = max(worst, float(d.bound.max()))
             proved += int(ok.sum())
             lo, hi = lo[~ok], hi[~ok]
             score = None if score is None else score[~ok]
@@ -348,7 +416,7 @@ def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
     unknown = torch.cat(unknown) if unknown else empty
     unproved = torch.cat([frontier, unknown])
     stats = {"boxes": processed, "evaluations": processed, "proved_boxes": proved, "unproved_boxes": int(len(unproved)),
-             "wall_time_s": time.perf_counter() - t0}
+             "max_proved_bound": worst, "wall_time_s": time.perf_counter() - t0}
     if found:
         pts, vals = torch.cat(found), torch.cat(found_val)
         order = torch.argsort(vals, descending=True)[: b.max_points]
@@ -395,6 +463,7 @@ def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBo
     frontier = torch.stack([lo, hi], 1)
     n = lo.shape[-1]
     used = proved = 0
+    worst = -math.inf
     unknown, points, values = [], [], []
     stop_reason = None
     while len(frontier):
@@ -414,6 +483,7 @@ def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBo
         for o in outs:
             used += o.stats["boxes"]
             proved += o.stats["proved_boxes"]
+            worst = max(worst, o.stats["max_proved_bound"])
             unknown.append(o.unproved[len(o.frontier):])
             if o.points is not None:
                 points.append(o.points)
@@ -427,7 +497,7 @@ def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBo
     unknown = torch.cat(unknown) if unknown else torch.zeros(0, 2, n, dtype=torch.float64)
     unproved = torch.cat([frontier, unknown])
     stats = {"boxes": used, "evaluations": used, "proved_boxes": proved, "unproved_boxes": int(len(unproved)),
-             "wall_time_s": time.perf_counter() - t0, "workers": workers}
+             "max_proved_bound": worst, "wall_time_s": time.perf_counter() - t0, "workers": workers}
     if points:
         pts, vals = torch.cat(points), torch.cat(values)
         order = torch.argsort(vals, descending=True)[: s.max_points]
@@ -471,9 +541,7 @@ class IntervalVerifier(Falsifier):
         self.batch = _positive("interval batch", batch)
         self.min_width = _positive("interval min_width", min_width, float)
         self.initial_splits = _positive("interval initial_splits", initial_splits)
-        if relaxation not in RELAXATIONS:
-            raise ParameterError(f"interval relaxation must be one of {', '.join(RELAXATIONS)}, got {relaxation!r}")
-        self.relaxation = relaxation
+        self.relaxation = relaxation_named(relaxation).name
         self.max_points = _positive("interval max_points", max_points)
         if branching not in ("sensitivity", "widest"):
             raise ParameterError(f"interval branching must be 'sensitivity' or 'widest', got {branching!r}")
@@ -490,20 +558,21 @@ class IntervalVerifier(Falsifier):
         ellipsoid = region.ellipsoid()
 
         def decide(lo, hi):
-            out = bound_violation(problem, lo, hi, relaxation, sensitivity=by_sensitivity)
-            upper, value = out[:2]
+            upper, value, sens = bound_violation(problem, lo, hi, relaxation, sensitivity=True)
             ok = upper < 0
             if check_pos:
                 xlo, xhi = _x_box(problem, lo, hi)
                 near = torch.clamp(torch.maximum(xlo, -xhi), min=0).norm(dim=-1)  # distance to the origin
                 ok = ok & (value.lo > 0) & (near > 0)
+            excluded = torch.zeros_like(ok)
             if region.level is not None:
-                ok = ok | (value.lo > region.level)
+                excluded = excluded | (value.lo > region.level)
             if region.inner_level is not None:
-                ok = ok | (value.hi < region.inner_level)
+                excluded = excluded | (value.hi < region.inner_level)
             if ellipsoid is not None:  # a box wholly in the excluded ellipsoid needs no proof
-                ok = ok | (bound_quadratic(problem, lo, hi, ellipsoid[0]).hi <= ellipsoid[1])
-            return (ok, out[2]) if by_sensitivity else ok
+                excluded = excluded | (bound_quadratic(problem, lo, hi, ellipsoid[0]).hi <= ellipsoid[1])
+            bound = torch.where(ok & ~excluded, upper, -math.inf)
+            return Decision(ok | excluded, sens if by_sensitivity else None, bound)
 
         confirm = IntervalVerifier._confirm
         to_x = (lambda z: z) if region.transform is None else region.transform.points

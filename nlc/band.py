@@ -4,7 +4,8 @@ Tools that train a Lyapunov function elsewhere publish this claim (with V not ne
 the origin, often a sigmoid output in (0, 1)). :func:`certify_band` proves it with the same
 branch and bound as :func:`nlc.certify.certify`, on the band alone, and says exactly what was
 proved and what was not. It proves the claim with no tolerance: ``V'`` strictly below 0 on
-every point of the band (a GPU verifier of the field accepts ``V' <= 1e-6``).
+every point of the band (a GPU verifier of the field accepts ``V' <= 1e-6``), and a certified
+band reports its proved margin: ``-V' >= margin`` on the whole band.
 
 What a certified band does not say by itself: nothing about ``{V < c1}`` (whether the
 trajectories that enter it converge: a local argument the claim leaves out), and nothing about
@@ -16,7 +17,10 @@ centre=True)`` gives that V.
 from __future__ import annotations
 
 import copy
+import math
 import time
+from decimal import Decimal
+from fractions import Fraction
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -44,6 +48,9 @@ class BandCertificate:
     #: what the claim leaves out, in words
     not_proved: str = ""
     boxes: int = 0
+    #: when certified: ``m`` with ``-V'(x) >= m > 0`` proved on the band (the largest upper bound
+    #: of ``V'`` over the boxes the proof needed, negated); ``None`` otherwise or when no box needed it
+    margin: float | None = None
     wall_time_s: float = 0.0
     stopped_by: str | None = None
     #: points of the band where ``V' >= 0`` was proved, ``(K, n)``
@@ -55,6 +62,14 @@ class BandCertificate:
         d["n_counterexamples"] = 0 if cex is None else len(cex)
         d["counterexample_points"] = [] if cex is None else cex[:10].tolist()
         return d
+
+
+def _down(m: float, digits: int = 3) -> str:
+    """``m > 0`` written with ``digits`` significant digits, rounded towards 0 exactly (a claim
+    never states more than was proved)."""
+    e = math.floor(math.log10(m)) - (digits - 1)
+    k = math.floor(Fraction(m) / Fraction(10) ** e)
+    return str(Decimal(k).scaleb(e))
 
 
 def certify_band(system, vnet, ctrl, c1: float, c2: float, box: Box | None = None,
@@ -94,7 +109,11 @@ def certify_band(system, vnet, ctrl, c1: float, c2: float, box: Box | None = Non
                   not_proved=("nothing about {V < c1} (whether trajectories entering it converge) or about "
                               "where {V <= c2} meets the box's edge (trajectories may leave the box there)"))
     if res.status == Status.VERIFIED:
-        return BandCertificate(True, "certified", f"proved: {claim}", proved=claim, **common)
+        worst = res.stats.get("max_proved_bound", -math.inf)
+        margin = None if worst == -math.inf else -worst
+        said = "" if margin is None else f", with -V' >= {_down(margin)} there"
+        return BandCertificate(True, "certified", f"proved: {claim}{said}", proved=claim + said, margin=margin,
+                               **common)
     if res.status == Status.COUNTEREXAMPLES:
         return BandCertificate(False, "counterexamples", f"refuted: {len(res.points)} points of the band with "
                                f"V' >= 0 proved, the first at {res.points[0].tolist()}", counterexamples=res.points,

@@ -501,4 +501,4 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
                        + (f" ({last.message})" if last else "") + (f"; budget spent: {stopped_by}" if stopped_by else ""),
                        loc, None, None, None, boxes, time.perf_counter() - t0,
                        None if last is None else last.points, stopped_by,
-                       getattr(last, "unproved", None) if status == "unknown" else None)
+                       None if last is None or status != "unknown" else last.unproved)

@@ -10,10 +10,20 @@ namespace (intervals, affine models, jets, exact, sympy, dReal) evaluates it. Su
 - ``nn.Sigmoid``: ``0.5 + 0.5 tanh(z / 2)`` (the same function);
 - ``nn.ReLU``: ``(z + |z|) / 2``, ``nn.LeakyReLU(a)``: ``(1 + a) z / 2 + (1 - a) |z| / 2``: kinks,
   which the verifier treats as such (no second derivative across them);
+- ``nn.Softplus(beta, threshold)``: ``ops.softplus(beta z) / beta``, the exact function. Torch
+  returns ``z`` itself where ``beta z > threshold``, which differs from it by less than
+  ``log(1 + e^-threshold) / beta`` (2.1e-9 for the defaults); what is proved is about the exact
+  function;
 - ``nn.Identity``; a nested ``nn.Sequential``.
 
 Anything else is one error naming the layer. The translation is checked where a certificate
 is attempted: its premises compare ``symbolic`` with ``forward`` on 100,000 points.
+
+ONNX (``pip install onnx``, the ``onnx`` extra): :func:`sequential_from_onnx` reads a graph that
+is one chain of ``Gemm``, ``MatMul`` (+ ``Add`` of a constant), ``Mul``/``Div`` by a constant
+(read as a diagonal ``nn.Linear``), ``Tanh``, ``Sigmoid``, ``Relu``, ``LeakyRelu``, ``Softplus``
+and ``Identity`` nodes (what ``torch.onnx.export`` writes for such an ``nn.Sequential``) into
+that ``nn.Sequential``, float64; any other node is one error naming it.
 """
 from __future__ import annotations
 
@@ -25,17 +35,20 @@ from nlc_registry import ParameterError
 from .controllers import Controller
 from .vnets import VNet
 
-__all__ = ["SUPPORTED_LAYERS", "sequential_symbolic", "TorchVNet", "TorchController", "vnet_from_torch",
-           "controller_from_torch"]
+__all__ = ["SUPPORTED_LAYERS", "ONNX_OPS", "sequential_symbolic", "sequential_from_onnx", "TorchVNet",
+           "TorchController", "vnet_from_torch", "controller_from_torch"]
 
-SUPPORTED_LAYERS = ("Linear", "Tanh", "Sigmoid", "ReLU", "LeakyReLU", "Identity", "Sequential")
+SUPPORTED_LAYERS = ("Linear", "Tanh", "Sigmoid", "ReLU", "LeakyReLU", "Softplus", "Identity", "Sequential")
+_LAYER_TYPES = (nn.Linear, nn.Tanh, nn.Sigmoid, nn.ReLU, nn.LeakyReLU, nn.Softplus, nn.Identity)
+#: the ONNX node types :func:`sequential_from_onnx` reads
+ONNX_OPS = ("Gemm", "MatMul", "Add", "Mul", "Div", "Tanh", "Sigmoid", "Relu", "LeakyRelu", "Softplus", "Identity")
 
 
 def _layers(module: nn.Module) -> list[nn.Module]:
     if isinstance(module, nn.Sequential):
         return [leaf for child in module for leaf in _layers(child)]
     name = type(module).__name__
-    if not isinstance(module, (nn.Linear, nn.Tanh, nn.Sigmoid, nn.ReLU, nn.LeakyReLU, nn.Identity)):
+    if not isinstance(module, _LAYER_TYPES):
         raise ParameterError(f"layer {name} ({module}) has no symbolic form here; supported: "
                              f"{', '.join(SUPPORTED_LAYERS)} (write a VNet or Controller subclass for others)")
     return [module]
@@ -64,6 +77,9 @@ def sequential_symbolic(module: nn.Module):
             elif isinstance(layer, nn.LeakyReLU):
                 a = float(layer.negative_slope)
                 x = x * (0.5 * (1 + a)) + ops.abs(x) * (0.5 * (1 - a))
+            elif isinstance(layer, nn.Softplus):
+                beta = float(layer.beta)
+                x = ops.softplus(x * beta) * (1.0 / beta) if beta != 1.0 else ops.softplus(x)
         return x
 
     return fn
@@ -154,3 +170,103 @@ def controller_from_torch(net: nn.Module, system, centre: bool = True, scale: fl
     """A :class:`nlc.controllers.Controller` of the network ``net``, float64: ``u = scale
     tanh(net(x) - net(0) + bias)`` (see :class:`TorchController`)."""
     return TorchController(system, _module(net), centre=centre, scale=scale, bias=bias, saturate=saturate).double()
+
+
+def _import_onnx():
+    try:
+        import onnx
+    except ImportError:
+        raise ParameterError("reading ONNX files needs the onnx package: pip install onnx "
+                             "(or the extra: pip install -e \".[onnx]\")") from None
+    return onnx
+
+
+def _attributes(node, onnx) -> dict:
+    return {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
+
+
+def _onnx_layer(node, consts: dict, onnx, layers: list):
+    """The torch layer of one ONNX node of the chain after ``layers`` (``None`` where the node
+    completes the last layer: the ``Add`` of a ``MatMul``)."""
+    pending = layers[-1] if layers else None
+    op, attrs = node.op_type, _attributes(node, onnx)
+    data = [i for i in node.input if i and i not in consts]
+    params = [consts[i] for i in node.input if i in consts]
+    if len(data) != 1:
+        raise ParameterError(f"ONNX node {node.name or op} ({op}) has {len(data)} inputs that are not constants; "
+                             "only a chain of layers is read")
+    if op == "Gemm":
+        if attrs.get("transA", 0):
+            raise ParameterError(f"ONNX Gemm {node.name} with transA=1 is not read")
+        W = params[0] if attrs.get("transB", 0) else params[0].T
+        W = W * float(attrs.get("alpha", 1.0))
+        b = params[1] * float(attrs.get("beta", 1.0)) if len(params) > 1 else None
+        return _linear(W, b)
+    if op == "MatMul":
+        return _linear(params[0].T, None)  # x @ M: the weight is M^T
+    if op == "Add":
+        if not isinstance(pending, nn.Linear) or pending.bias is not None:
+            raise ParameterError(f"ONNX Add {node.name} is read only as the bias of the MatMul before it")
+        b = np.broadcast_to(params[0], (pending.out_features,))
+        pending.bias = nn.Parameter(torch.as_tensor(np.array(b, dtype=np.float64)))
+        return None
+    if op in ("Mul", "Div"):  # by a constant (Softplus(beta) exports as Mul, Softplus, Div)
+        width = next((m.out_features for m in reversed(layers) if isinstance(m, nn.Linear)), None)
+        if width is None or not params:
+            raise ParameterError(f"ONNX {op} {node.name} is read only as a constant scaling after a layer")
+        c = np.broadcast_to(params[0].reshape(-1), (width,)).astype(np.float64)
+        return _linear(np.diag(c if op == "Mul" else 1.0 / c), None)
+    if op == "LeakyRelu":
+        return nn.LeakyReLU(float(attrs.get("alpha", 0.01)))
+    simple = {"Tanh": nn.Tanh, "Sigmoid": nn.Sigmoid, "Relu": nn.ReLU, "Softplus": nn.Softplus,
+              "Identity": nn.Identity}
+    if op in simple:
+        return simple[op]()
+    raise ParameterError(f"ONNX node {node.name or op} of type {op} is not supported; supported: "
+                         f"{', '.join(ONNX_OPS)}")
+
+
+def _linear(W, b) -> nn.Linear:
+    W = np.asarray(W, dtype=np.float64)
+    layer = nn.Linear(W.shape[1], W.shape[0], bias=False).double()
+    layer.weight = nn.Parameter(torch.as_tensor(W.copy()))
+    if b is not None:
+        layer.bias = nn.Parameter(torch.as_tensor(np.array(b, dtype=np.float64).reshape(-1)))
+    return layer
+
+
+def sequential_from_onnx(path_or_model) -> nn.Sequential:
+    """The ``nn.Sequential`` (float64) of an ONNX graph that is one chain of :data:`ONNX_OPS`.
+
+    Arguments:
+        path_or_model: a ``.onnx`` file or an ``onnx.ModelProto``.
+
+    Raises ``ParameterError`` naming the first node that is not read, and when ``onnx`` is not
+    installed (with what to install)."""
+    onnx = _import_onnx()
+    from google.protobuf.message import DecodeError  # protobuf comes with onnx
+    try:
+        model = path_or_model if isinstance(path_or_model, onnx.ModelProto) else onnx.load(str(path_or_model))
+    except (OSError, DecodeError) as e:
+        raise ParameterError(f"cannot read the ONNX file {path_or_model}: {e}") from None
+    g = model.graph
+    consts = {t.name: onnx.numpy_helper.to_array(t).astype(np.float64) for t in g.initializer}
+    for node in g.node:
+        if node.op_type == "Constant":
+            consts[node.output[0]] = onnx.numpy_helper.to_array(_attributes(node, onnx)["value"]).astype(np.float64)
+    layers, current = [], None
+    inputs = [i.name for i in g.input if i.name not in consts]
+    if len(inputs) != 1:
+        raise ParameterError(f"the ONNX graph has {len(inputs)} inputs; a network of one state vector has 1")
+    current = inputs[0]
+    for node in (n for n in g.node if n.op_type != "Constant"):
+        if current not in node.input:
+            raise ParameterError(f"ONNX node {node.name or node.op_type} does not take the previous node's output; "
+                                 "only a chain of layers is read")
+        layer = _onnx_layer(node, consts, onnx, layers)
+        if layer is not None:
+            layers.append(layer)
+        current = node.output[0]
+    if current != g.output[0].name:
+        raise ParameterError("the ONNX graph's output is not the end of its chain of layers")
+    return nn.Sequential(*layers).double()

@@ -12,7 +12,8 @@ error, 3 a runtime failure (a cluster lost mid-run).
 A model trained elsewhere, and a claim of the field's form (``nlc.band.certify_band``):
 ``python -m nlc.verify --system NAME --vnet-from V.pt --controller-from U.pt --band C1 C2
 [--box H1,...,Hn] [--controller-scale S] [--import my_models.py] [--json]``, where ``V.pt`` is an
-``nn.Sequential`` saved with ``torch.save(model, path)`` (or ``MODULE:OBJECT``, ``FILE.py:OBJECT``)
+``nn.Sequential`` saved with ``torch.save(model, path)``, an ONNX file ``V.onnx`` of the same layers
+(needs ``pip install onnx``), or ``MODULE:OBJECT`` / ``FILE.py:OBJECT``,
 and ``--box`` gives the half-widths of the box (default the system's domain).
 """
 from __future__ import annotations
@@ -51,8 +52,9 @@ def main(argv=None) -> int:
     p.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
                    help="with --band: import a module or .py file that registers systems (repeatable; a run "
                         "directory imports the modules its config.json names)")
-    p.add_argument("--vnet-from", metavar="FILE.pt|MODULE:OBJ", help="with --band: V, a torch nn.Sequential")
-    p.add_argument("--controller-from", metavar="FILE.pt|MODULE:OBJ", help="with --band: the controller network")
+    p.add_argument("--vnet-from", metavar="FILE.pt|FILE.onnx|MODULE:OBJ", help="with --band: V, a torch nn.Sequential (.pt), an ONNX file (.onnx) or MODULE:OBJ")
+    p.add_argument("--controller-from", metavar="FILE.pt|FILE.onnx|MODULE:OBJ",
+                   help="with --band: the controller network")
     p.add_argument("--controller-scale", type=float, default=None,
                    help="u = scale * tanh(h(x) - h(0)) (default: u = h(x) - h(0))")
     p.add_argument("--band", nargs=2, type=float, metavar=("C1", "C2"),
@@ -63,7 +65,7 @@ def main(argv=None) -> int:
     p.add_argument("--time-limit", type=_positive(float), default=None,
                    help="seconds before giving up (default: no clock)")
     p.add_argument("--json", action="store_true", help="print one JSON object (status, reason, boxes, ...)")
-    p.add_argument("--relaxation", choices=RELAXATIONS, default="affine",
+    p.add_argument("--relaxation", choices=list(RELAXATIONS), default="affine",
                    help="how a box is bounded (default affine: the linear relaxation)")
     p.add_argument("--branching", choices=("widest", "sensitivity"), default="widest",
                    help="which side of a box is split (default widest)")
@@ -147,10 +149,13 @@ def main(argv=None) -> int:
 
 
 def _load_model(spec: str):
-    """An ``nn.Module`` from ``FILE.pt`` (``torch.save(model)``) or ``MODULE:OBJ`` / ``FILE.py:OBJ``."""
+    """An ``nn.Module`` from ``FILE.pt`` (``torch.save(model)``), ``FILE.onnx`` or ``MODULE:OBJ`` / ``FILE.py:OBJ``."""
     import torch
     from nlc_registry import ParameterError
     from .plugins import module
+    if spec.endswith(".onnx"):
+        from .external import sequential_from_onnx
+        return sequential_from_onnx(spec)
     if spec.endswith((".pt", ".pth")):
         try:
             return torch.load(spec, map_location="cpu", weights_only=False)

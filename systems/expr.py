@@ -5,7 +5,8 @@ of scalars and ``ops`` is one of the namespaces here (or the interval / jet name
 ``falsifiers.interval``). Scalars support ``+ - *``, unary ``-`` and division by a number; every
 other operation goes through ``ops``:
 
-    ``sin cos exp tanh abs sqrt square reciprocal``, ``where(lt(a, b), p, q, c1=False)``,
+    ``sin cos exp tanh softplus abs sqrt square reciprocal`` (``softplus(z) = log(1 + e^z)``),
+    ``where(lt(a, b), p, q, c1=False)``,
     ``clamp(a, lo, hi)``, ``stack(list) -> vector``, ``unstack(vector) -> list``,
     ``linear(vector, W, b) -> vector``, ``cat(list of vectors)``, ``take(vector, indices)``,
     ``sum(vector) -> scalar``, ``centred(fn, vector) = fn(vector, ops) - fn(0, ops)``,
@@ -53,6 +54,10 @@ class TorchOps:
     abs = staticmethod(torch.abs)
     sqrt = staticmethod(torch.sqrt)
     reciprocal = staticmethod(torch.reciprocal)
+
+    @staticmethod
+    def softplus(a):
+        return torch.logaddexp(a, torch.zeros_like(a))  # log(1 + e^a), accurate for every a
 
     @staticmethod
     def square(a):
@@ -127,13 +132,13 @@ class ObjectOps:
 
     Arguments:
         name: a label (``"sympy"``, ``"dreal"``).
-        fns: a mapping with ``sin cos exp tanh abs sqrt`` and ``ite(cond, a, b)``.
+        fns: a mapping with ``sin cos exp tanh softplus abs sqrt`` and ``ite(cond, a, b)``.
     """
 
     def __init__(self, name: str, fns: dict):
         self.name = name
         self._f = fns
-        for key in ("sin", "cos", "exp", "tanh", "abs", "sqrt"):
+        for key in ("sin", "cos", "exp", "tanh", "softplus", "abs", "sqrt"):
             setattr(self, key, self._lift(fns[key]))
 
     def _lift(self, fn):
@@ -309,7 +314,7 @@ def sympy_ops() -> ObjectOps:
 
     return ObjectOps("sympy", {
         "sin": sympy.sin, "cos": sympy.cos, "exp": sympy.exp, "tanh": sympy.tanh,
-        "abs": sympy.Abs, "sqrt": sympy.sqrt,
+        "softplus": lambda z: sympy.log(1 + sympy.exp(z)), "abs": sympy.Abs, "sqrt": sympy.sqrt,
         "ite": lambda c, a, b: sympy.Piecewise((a, c), (b, True)),
     })
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-UNARY = ("sin", "cos", "exp", "tanh", "abs", "square", "sqrt", "reciprocal")
+UNARY = ("sin", "cos", "exp", "tanh", "softplus", "abs", "square", "sqrt", "reciprocal")
 OPS = ("take", "stack", "cat", "linear", "track", "vunary", "vmul", "sum", "pick", "unary", "add", "sub",
        "mul", "neg", "scale", "shift", "div", "min", "max", "c1", "clamp", "centred")
 

@@ -15,7 +15,7 @@ from nlc_registry import ParameterError
 from systems.expr import TORCH
 
 LAYERS = {"tanh": nn.Tanh, "sigmoid": nn.Sigmoid, "relu": nn.ReLU, "leaky_relu": lambda: nn.LeakyReLU(0.1),
-          "identity": nn.Identity}
+          "softplus": nn.Softplus, "softplus_beta2": lambda: nn.Softplus(beta=2.0), "identity": nn.Identity}
 
 
 def _net(act, n=2, out=1, seed=0):
@@ -44,8 +44,8 @@ def test_wrapped_models_pass_the_premises(layer, scale):
 
 
 def test_an_unsupported_layer_is_one_error_naming_it():
-    net = nn.Sequential(nn.Linear(2, 4), nn.Softplus(), nn.Linear(4, 1))
-    with pytest.raises(ParameterError, match="layer Softplus"):
+    net = nn.Sequential(nn.Linear(2, 4), nn.ELU(), nn.Linear(4, 1))
+    with pytest.raises(ParameterError, match="layer ELU"):
         vnet_from_torch(net)
     with pytest.raises(ParameterError, match="one output"):
         vnet_from_torch(nn.Sequential(nn.Linear(2, 3)))
@@ -100,7 +100,11 @@ def test_a_band_claim_is_certified_and_a_wrong_one_refuted(saved_models):
     x = box.grid(300)
     vv, g = v.value_and_grad(x)
     inside = (vv >= 0.06) & (vv <= 0.2)
-    assert ((g * s.f(x, u(x))).sum(-1)[inside] < 0).all()
+    vdot = (g * s.f(x, u(x))).sum(-1)[inside]
+    assert (vdot < 0).all()
+    # the reported margin is proved: no sampled point of the band has -V' below it
+    assert cert.margin is not None and 0 < cert.margin <= float((-vdot).min())
+    assert f"-V' >= " in cert.reason
     wrong = certify_band(s, v, u, 0.06, 0.9, box=systems.Box.symmetric([1.0, 1.0]), max_boxes=200_000)
     assert wrong.status == "counterexamples" and len(wrong.counterexamples)
     vw, gw = v.value_and_grad(wrong.counterexamples)
@@ -121,3 +125,70 @@ def test_the_cli_proves_a_band_claim_on_saved_models(saved_models, capsys):
     assert out["status"] == "counterexamples" and out["n_counterexamples"] > 0
     assert main(base + ["--band", "0.06", "0.2", "--box", "0.3"]) == 2
     assert "--box has 1 half-widths" in capsys.readouterr().err
+
+
+def _to_onnx(net, path):
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
+        torch.onnx.export(net, (torch.zeros(1, net[0].in_features, dtype=torch.float64),), str(path), dynamo=False)
+    return path
+
+
+@pytest.mark.parametrize("layer", sorted(LAYERS))
+def test_each_layer_reads_back_from_onnx(layer, tmp_path):
+    pytest.importorskip("onnx")
+    from nlc.external import sequential_from_onnx
+    net = _net(LAYERS[layer], seed=4)
+    back = sequential_from_onnx(_to_onnx(nn.Sequential(*_flat(net)), tmp_path / "m.onnx"))
+    x = 2 * torch.rand(10_000, 2, generator=torch.Generator().manual_seed(5), dtype=torch.float64) - 1
+    with torch.no_grad():
+        # ONNX stores LeakyRelu's slope as a float32: the network read back is that network
+        torch.testing.assert_close(back(x), net(x), rtol=1e-7, atol=1e-7)
+        torch.testing.assert_close(sequential_symbolic(back)(x, TORCH), back(x), rtol=1e-12, atol=1e-12)
+    assert check_premises(systems.make("van_der_pol"), vnet_from_torch(back, centre=True),
+                          controllers.make("none", systems.make("van_der_pol")).double()) is None
+
+
+def _flat(net):
+    return [m for m in net.modules() if not isinstance(m, nn.Sequential)]
+
+
+def test_an_unsupported_onnx_node_is_one_error_naming_it(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    import numpy as np
+    from onnx import TensorProto, helper, numpy_helper
+    from nlc.external import sequential_from_onnx
+    W = numpy_helper.from_array(np.ones((2, 3)), "W")
+    b = numpy_helper.from_array(np.zeros(3), "b")
+    x = helper.make_tensor_value_info("x", TensorProto.DOUBLE, [1, 2])
+    y = helper.make_tensor_value_info("y", TensorProto.DOUBLE, [1, 3])
+
+    def graph(*nodes):
+        return helper.make_model(helper.make_graph(list(nodes), "g", [x], [y], [W, b]))
+
+    ok = graph(helper.make_node("MatMul", ["x", "W"], ["h"]), helper.make_node("Add", ["h", "b"], ["y"]))
+    net = sequential_from_onnx(ok)
+    assert net[0].weight.shape == (3, 2) and torch.equal(net[0].bias, torch.zeros(3, dtype=torch.float64))
+    bad = graph(helper.make_node("MatMul", ["x", "W"], ["h"]), helper.make_node("Elu", ["h"], ["y"]))
+    with pytest.raises(ParameterError, match="type Elu is not supported"):
+        sequential_from_onnx(bad)
+    branch = graph(helper.make_node("MatMul", ["x", "W"], ["h"]), helper.make_node("Tanh", ["x"], ["y"]))
+    with pytest.raises(ParameterError, match="chain"):
+        sequential_from_onnx(branch)
+    (tmp_path / "junk.onnx").write_bytes(b"not a model")
+    with pytest.raises(ParameterError, match="cannot read the ONNX file"):
+        sequential_from_onnx(tmp_path / "junk.onnx")
+    assert isinstance(onnx.ModelProto(), onnx.ModelProto)
+
+
+def test_the_cli_proves_a_band_claim_on_onnx_models(saved_models, capsys):
+    pytest.importorskip("onnx")
+    from nlc.verify import main
+    _, V, h, d = saved_models
+    vp, up = _to_onnx(V, d / "V.onnx"), _to_onnx(h, d / "u.onnx")
+    args = ["--system", "van_der_pol", "--vnet-from", str(vp), "--controller-from", str(up), "--controller-scale", "3",
+            "--json", "--max-boxes", "200000", "--band", "0.06", "0.2", "--box", "0.3,0.3"]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["certified"] and out["margin"] > 0

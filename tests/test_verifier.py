@@ -191,6 +191,32 @@ def test_linear_relaxation_certifies_with_fewer_boxes():
         falsifiers.make("interval", relaxation="crown")
 
 
+def test_a_registered_relaxation_is_used_by_name_and_checked_like_the_others():
+    from falsifiers.verify import RELAXATIONS, register_relaxation, relaxation_named
+    calls = []
+
+    def value(problem, lo, hi):
+        return bound_value(problem, lo, hi, "natural")
+
+    @register_relaxation("test-natural-counted", value, "the natural form, counting its calls")
+    def counted(problem, lo, hi):
+        calls.append(len(lo))
+        return RELAXATIONS["natural"].violation(problem, lo, hi)
+
+    try:
+        prob = _linear_quadratic(box=0.3)
+        res = falsifiers.make("interval", relaxation="test-natural-counted")(prob)
+        ref = falsifiers.make("interval", relaxation="natural")(prob)
+        assert res.status == ref.status and res.stats["boxes"] == ref.stats["boxes"]
+        assert 0 < sum(calls) <= res.stats["boxes"]  # boxes inside the excluded ball are not bounded
+        with pytest.raises(ValueError, match="already registered"):
+            register_relaxation("natural", value, "")(counted)
+        with pytest.raises(ValueError, match="relaxation must be one of .*test-natural-counted"):
+            relaxation_named("crown")
+    finally:
+        RELAXATIONS.pop("test-natural-counted", None)
+
+
 def test_inner_level_excludes_the_proved_inner_set():
     prob = _linear_quadratic(box=0.3, radius=1e-6)
     full = falsifiers.make("interval")(prob)
