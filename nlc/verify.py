@@ -14,7 +14,9 @@ A model trained elsewhere, and a claim of the field's form (``nlc.band.certify_b
 [--box H1,...,Hn] [--controller-scale S] [--import my_models.py] [--json]``, where ``V.pt`` is an
 ``nn.Sequential`` saved with ``torch.save(model, path)``, an ONNX file ``V.onnx`` of the same layers
 (needs ``pip install onnx``), or ``MODULE:OBJECT`` / ``FILE.py:OBJECT``,
-and ``--box`` gives the half-widths of the box (default the system's domain).
+and ``--box`` gives the half-widths of the box (default the system's domain). Without ``--band``
+the same models get this project's own certificate (a region of attraction ``{V <= c}``) on
+``V(x) - V(0)`` and ``u = h(x) - h(0)``, in the box: it needs V's minimum at the origin.
 """
 from __future__ import annotations
 
@@ -47,19 +49,19 @@ def _positive(kind):
 
 def main(argv=None) -> int:
     p = _Parser(prog="python -m nlc.verify", description=__doc__.split("\n\n")[0])
-    p.add_argument("run_dir", nargs="?", help="a run directory of nlc.run (or give --band and the models)")
-    p.add_argument("--system", help="with --band: the system (a registered name)")
+    p.add_argument("run_dir", nargs="?", help="a run directory of nlc.run (or give --system and --vnet-from: a model trained elsewhere)")
+    p.add_argument("--system", help="with --vnet-from: the system (a registered name)")
     p.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
-                   help="with --band: import a module or .py file that registers systems (repeatable; a run "
+                   help="with --vnet-from: import a module or .py file that registers systems (repeatable; a run "
                         "directory imports the modules its config.json names)")
-    p.add_argument("--vnet-from", metavar="FILE.pt|FILE.onnx|MODULE:OBJ", help="with --band: V, a torch nn.Sequential (.pt), an ONNX file (.onnx) or MODULE:OBJ")
+    p.add_argument("--vnet-from", metavar="FILE.pt|FILE.onnx|MODULE:OBJ", help="V, a torch nn.Sequential (.pt), an ONNX file (.onnx) or MODULE:OBJ: a model trained elsewhere")
     p.add_argument("--controller-from", metavar="FILE.pt|FILE.onnx|MODULE:OBJ",
-                   help="with --band: the controller network")
+                   help="with --vnet-from: the controller network (default none: u = 0)")
     p.add_argument("--controller-scale", type=float, default=None,
                    help="u = scale * tanh(h(x) - h(0)) (default: u = h(x) - h(0))")
-    p.add_argument("--band", nargs=2, type=float, metavar=("C1", "C2"),
+    p.add_argument("--band", nargs=2, type=float, metavar=("C1", "C2"),  # with --vnet-from
                    help="prove V' < 0 on {x in the box : C1 <= V(x) <= C2}")
-    p.add_argument("--box", help="with --band: half-widths H1,...,Hn of the box (default the system's domain)")
+    p.add_argument("--box", help="with --vnet-from: half-widths H1,...,Hn of the box (default the system's domain)")
     p.add_argument("--max-boxes", type=_positive(int), default=DEFAULT_MAX_BOXES,
                    help=f"boxes the verifier may process in all (default {DEFAULT_MAX_BOXES:,})")
     p.add_argument("--time-limit", type=_positive(float), default=None,
@@ -93,10 +95,11 @@ def main(argv=None) -> int:
         print(f"error: --threads expects 0 (one per core) or a positive count, got {args.threads}", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads or os.cpu_count() or 1)
-    if args.band is not None:
-        return _band(args)
+    if args.vnet_from is not None or args.band is not None:
+        return _external(args)
     if args.run_dir is None:
-        print("error: give a run directory, or --band C1 C2 with --system and --vnet-from", file=sys.stderr)
+        print("error: give a run directory, or --system NAME and --vnet-from FILE (with --band C1 C2 for a band "
+              "claim)", file=sys.stderr)
         return 2
     d = Path(args.run_dir)
     try:
@@ -132,12 +135,18 @@ def main(argv=None) -> int:
     finally:
         if executor is not None:
             executor.close()
+    return _report(cert, args, d / "verify.json")
+
+
+def _report(cert, args, path=None) -> int:
+    """Print a certificate of :func:`nlc.certify.certify` (and write it to ``path``); the exit code."""
     out = cert.as_dict()
     out["seconds"] = out["wall_time_s"]
-    try:
-        (d / "verify.json").write_text(json.dumps(out, indent=2))
-    except OSError as e:
-        print(f"warning: could not write {d / 'verify.json'}: {e}", file=sys.stderr)
+    if path is not None:
+        try:
+            path.write_text(json.dumps(out, indent=2))
+        except OSError as e:
+            print(f"warning: could not write {path}: {e}", file=sys.stderr)
     if args.json:
         keys = ("status", "reason", "stopped_by", "boxes", "seconds", "level", "area_fraction", "certified")
         print(json.dumps({k: out[k] for k in keys}))
@@ -170,26 +179,23 @@ def _load_model(spec: str):
     return obj
 
 
-def _band(args) -> int:
+def _external(args) -> int:
+    """Models trained elsewhere: the band claim (``--band``), or this project's certificate on
+    ``V - V(0)`` and ``u = h(x) - h(0)`` (the controller re-centred), in the box."""
     import systems
     from nlc_registry import ParameterError
     from .band import certify_band
+    from .certify import certify
     from .external import controller_from_torch, vnet_from_torch
     from .plugins import import_modules, normalise
+    band = args.band is not None
     try:
         if not args.system or not args.vnet_from:
-            raise ParameterError("--band needs --system NAME and --vnet-from FILE.pt|MODULE:OBJ")
-        if not args.band[0] < args.band[1]:
+            raise ParameterError("a model trained elsewhere needs --system NAME and --vnet-from FILE.pt|FILE.onnx|MODULE:OBJ")
+        if band and not args.band[0] < args.band[1]:
             raise ParameterError(f"--band needs C1 < C2, got {args.band[0]} {args.band[1]}")
         import_modules([normalise(m) for m in args.imports])
         system = systems.make(args.system)
-        vnet = vnet_from_torch(_load_model(args.vnet_from))
-        if args.controller_from:
-            ctrl = controller_from_torch(_load_model(args.controller_from), system, scale=args.controller_scale)
-        else:
-            import nlc.controllers as controllers
-            ctrl = controllers.make("none", system).double()
-        box = system.domain
         if args.box:
             try:
                 half = [float(h) for h in args.box.split(",")]
@@ -197,11 +203,21 @@ def _band(args) -> int:
                 raise ParameterError(f"--box expects half-widths H1,...,Hn, got {args.box!r}") from None
             if len(half) != system.n_states:
                 raise ParameterError(f"--box has {len(half)} half-widths; {system.name} has {system.n_states} states")
-            box = systems.Box.symmetric(half)
+            system = systems.make(args.system, domain=half)
+        vnet = vnet_from_torch(_load_model(args.vnet_from), centre=not band)
+        if args.controller_from:
+            ctrl = controller_from_torch(_load_model(args.controller_from), system, scale=args.controller_scale)
+        else:
+            import nlc.controllers as controllers
+            ctrl = controllers.make("none", system).double()
     except (ParameterError, ValueError, KeyError) as e:  # bad input; the proof below is not caught
         print(f"error: {e}", file=sys.stderr)
         return 2
-    cert = certify_band(system, vnet, ctrl, args.band[0], args.band[1], box=box, max_boxes=args.max_boxes,
+    if not band:
+        cert = certify(system, vnet, ctrl, time_limit=args.time_limit, max_boxes=args.max_boxes,
+                       relaxation=args.relaxation, branching=args.branching, coordinates=args.coordinates)
+        return _report(cert, args)
+    cert = certify_band(system, vnet, ctrl, args.band[0], args.band[1], box=system.domain, max_boxes=args.max_boxes,
                         relaxation=args.relaxation, time_limit=args.time_limit)
     out = cert.as_dict()
     if args.json:

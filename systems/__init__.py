@@ -15,7 +15,14 @@ def names() -> list[str]:
 
 
 def make(name: str, **params) -> System:
-    """Build the system registered as ``name`` with its keyword parameters."""
+    """Build the system registered as ``name`` with its keyword parameters.
+
+    ``domain=(h1, ..., hn)`` (half-widths of the box ``|x_i| <= h_i``) is accepted by every
+    system: one whose constructor does not take it is built with its own box and then moved to
+    that one (:meth:`System.with_domain`)."""
+    if "domain" in params and "domain" not in _REGISTRY.parameters(name):
+        domain = params.pop("domain")
+        return _REGISTRY.make(name, **params).with_domain(domain)
     return _REGISTRY.make(name, **params)
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import abc
+import copy
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -162,6 +163,16 @@ class System(abc.ABC):
     def closed_loop(self, x: torch.Tensor, controller) -> torch.Tensor:
         """``f(x, u(x))``, ``(*, n) -> (*, n)``."""
         return self.f(x, controller(x))
+
+    def with_domain(self, half_widths) -> "System":
+        """A copy of this system on the box ``|x_i| <= half_widths[i]`` (recorded in its
+        :meth:`params`, so a saved run rebuilds it: ``systems.make(name, domain=...)`` takes
+        ``domain`` for every system)."""
+        from .params import half_width_box
+        out = copy.copy(self)
+        out.domain = half_width_box(self.name, half_widths, self.n_states)
+        out._params = {**self.params(), "domain": [float(h) for h in out.domain.upper]}
+        return out
 
     def f_symbolic_torch(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return self.f_vector(x, u, TORCH)

@@ -125,6 +125,10 @@ def test_the_cli_proves_a_band_claim_on_saved_models(saved_models, capsys):
     assert out["status"] == "counterexamples" and out["n_counterexamples"] > 0
     assert main(base + ["--band", "0.06", "0.2", "--box", "0.3"]) == 2
     assert "--box has 1 half-widths" in capsys.readouterr().err
+    # without --band: this project's certificate (a region of attraction) on V - V(0)
+    assert main(base + ["--box", "0.3,0.3"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["certified"] and out["level"] > 0 and 0 < out["area_fraction"] <= 1
 
 
 def _to_onnx(net, path):

@@ -20,6 +20,21 @@ def test_docstring_is_a_spec(name):
     assert doc and "References" in doc and "State" in doc
 
 
+@pytest.mark.parametrize("name", systems.names())
+def test_every_system_takes_a_domain_and_a_saved_one_rebuilds_it(name):
+    base = systems.make(name)
+    half = [0.5 * h for h in base.domain.upper]
+    s = systems.make(name, domain=half)
+    assert s.domain == systems.Box.symmetric(half) and base.domain != s.domain
+    again = systems.make(name, **s.params())
+    assert again.domain == s.domain and again.params() == s.params()
+    x = s.domain.sample(50, torch.Generator().manual_seed(0))
+    u = torch.zeros(50, s.n_inputs, dtype=torch.float64)
+    torch.testing.assert_close(s.f(x, u), base.f(x, u))  # the same equations on another box
+    with pytest.raises(systems.ParameterError, match="half-widths"):
+        systems.make(name, domain=half[:-1])
+
+
 def test_paper_eq12_linearisation_matches_equation():
     A, B = systems.make("paper_eq12").linearize()
     np.testing.assert_allclose(A, [[0, 1], [math.pi / 2, 0]], atol=1e-12)
