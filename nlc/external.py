@@ -14,6 +14,8 @@ namespace (intervals, affine models, jets, exact, sympy, dReal) evaluates it. Su
   returns ``z`` itself where ``beta z > threshold``, which differs from it by less than
   ``log(1 + e^-threshold) / beta`` (2.1e-9 for the defaults); what is proved is about the exact
   function;
+- ``nn.Hardtanh(a, b)`` (``nn.ReLU6`` too): ``ops.clamp(z, a, b)``, kinks at ``a`` and ``b``; an
+  output clamp of a controller is such a layer;
 - ``nn.Identity``; a nested ``nn.Sequential``.
 
 Anything else is one error naming the layer. The translation is checked where a certificate
@@ -21,8 +23,8 @@ is attempted: its premises compare ``symbolic`` with ``forward`` on 100,000 poin
 
 ONNX (``pip install onnx``, the ``onnx`` extra): :func:`sequential_from_onnx` reads a graph that
 is one chain of ``Gemm``, ``MatMul`` (+ ``Add`` of a constant), ``Mul``/``Div`` by a constant
-(read as a diagonal ``nn.Linear``), ``Tanh``, ``Sigmoid``, ``Relu``, ``LeakyRelu``, ``Softplus``
-and ``Identity`` nodes (what ``torch.onnx.export`` writes for such an ``nn.Sequential``) into
+(read as a diagonal ``nn.Linear``), ``Tanh``, ``Sigmoid``, ``Relu``, ``LeakyRelu``, ``Softplus``,
+``Clip`` (with both bounds) and ``Identity`` nodes (what ``torch.onnx.export`` writes for such an ``nn.Sequential``) into
 that ``nn.Sequential``, float64; any other node is one error naming it.
 """
 from __future__ import annotations
@@ -38,10 +40,11 @@ from .vnets import VNet
 __all__ = ["SUPPORTED_LAYERS", "ONNX_OPS", "sequential_symbolic", "sequential_from_onnx", "TorchVNet",
            "TorchController", "vnet_from_torch", "controller_from_torch"]
 
-SUPPORTED_LAYERS = ("Linear", "Tanh", "Sigmoid", "ReLU", "LeakyReLU", "Softplus", "Identity", "Sequential")
-_LAYER_TYPES = (nn.Linear, nn.Tanh, nn.Sigmoid, nn.ReLU, nn.LeakyReLU, nn.Softplus, nn.Identity)
+SUPPORTED_LAYERS = ("Linear", "Tanh", "Sigmoid", "ReLU", "LeakyReLU", "Softplus", "Hardtanh", "Identity", "Sequential")
+_LAYER_TYPES = (nn.Linear, nn.Tanh, nn.Sigmoid, nn.ReLU, nn.LeakyReLU, nn.Softplus, nn.Hardtanh, nn.Identity)
 #: the ONNX node types :func:`sequential_from_onnx` reads
-ONNX_OPS = ("Gemm", "MatMul", "Add", "Mul", "Div", "Tanh", "Sigmoid", "Relu", "LeakyRelu", "Softplus", "Identity")
+ONNX_OPS = ("Gemm", "MatMul", "Add", "Mul", "Div", "Tanh", "Sigmoid", "Relu", "LeakyRelu", "Softplus", "Clip",
+            "Identity")
 
 
 def _layers(module: nn.Module) -> list[nn.Module]:
@@ -77,6 +80,8 @@ def sequential_symbolic(module: nn.Module):
             elif isinstance(layer, nn.LeakyReLU):
                 a = float(layer.negative_slope)
                 x = x * (0.5 * (1 + a)) + ops.abs(x) * (0.5 * (1 - a))
+            elif isinstance(layer, nn.Hardtanh):  # a clamp (ReLU6 too): a kink at each bound
+                x = ops.clamp(x, float(layer.min_val), float(layer.max_val))
             elif isinstance(layer, nn.Softplus):
                 beta = float(layer.beta)
                 x = ops.softplus(x * beta) * (1.0 / beta) if beta != 1.0 else ops.softplus(x)
@@ -216,6 +221,13 @@ def _onnx_layer(node, consts: dict, onnx, layers: list):
             raise ParameterError(f"ONNX {op} {node.name} is read only as a constant scaling after a layer")
         c = np.broadcast_to(params[0].reshape(-1), (width,)).astype(np.float64)
         return _linear(np.diag(c if op == "Mul" else 1.0 / c), None)
+    if op == "Clip":  # min and max as inputs (opset >= 11) or as attributes
+        bounds = [consts[i] for i in node.input[1:] if i in consts] if len(node.input) > 1 else []
+        lo = float(bounds[0]) if len(node.input) > 1 and node.input[1] else float(attrs.get("min", -np.inf))
+        hi = float(bounds[-1]) if len(node.input) > 2 and node.input[2] else float(attrs.get("max", np.inf))
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            raise ParameterError(f"ONNX Clip {node.name} needs both bounds to be read as a clamp")
+        return nn.Hardtanh(lo, hi)
     if op == "LeakyRelu":
         return nn.LeakyReLU(float(attrs.get("alpha", 0.01)))
     simple = {"Tanh": nn.Tanh, "Sigmoid": nn.Sigmoid, "Relu": nn.ReLU, "Softplus": nn.Softplus,

@@ -15,7 +15,8 @@ from nlc_registry import ParameterError
 from systems.expr import TORCH
 
 LAYERS = {"tanh": nn.Tanh, "sigmoid": nn.Sigmoid, "relu": nn.ReLU, "leaky_relu": lambda: nn.LeakyReLU(0.1),
-          "softplus": nn.Softplus, "softplus_beta2": lambda: nn.Softplus(beta=2.0), "identity": nn.Identity}
+          "softplus": nn.Softplus, "softplus_beta2": lambda: nn.Softplus(beta=2.0), "hardtanh": lambda: nn.Hardtanh(-0.3, 0.4),
+          "relu6": nn.ReLU6, "identity": nn.Identity}
 
 
 def _net(act, n=2, out=1, seed=0):
