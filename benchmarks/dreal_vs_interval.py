@@ -2,7 +2,7 @@
 
 ``python -m benchmarks.dreal_vs_interval RUN_DIR [RUN_DIR ...] [--timeout S] [--out FILE.jsonl]``
 
-For each run directory (``nlc.run``'s output), :func:`nlc.certify.certify` runs twice with one
+For each run directory (``nlc.run``'s output), :func:`nlc.certify` runs twice with one
 level (``level_steps=1``: the top level, just below the sound lower bound of V on the domain
 boundary), so both answer the same question, ``V' < 0`` on ``{V <= c}`` outside the local
 ellipsoid: once with the default branch and bound, once with dReal for that annulus
@@ -22,7 +22,7 @@ from pathlib import Path
 
 def _row(run: Path, timeout: float) -> dict:
     import falsifiers
-    from nlc.certify import certify
+    from nlc.certificate import certify
     from nlc.rundir import load_run
     cfg, system, vnet, ctrl = load_run(run)
     out = {"run": str(run), "system": system.name, "vnet": cfg.vnet.name}

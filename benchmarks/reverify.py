@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     import torch
     torch.set_num_threads(1)
-    from nlc.certify import certify
+    from nlc.certificate import certify
     from nlc.rundir import load_run
 
     from benchmarks import cells

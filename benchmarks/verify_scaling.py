@@ -16,7 +16,7 @@ import numpy as np
 
 
 def _rows(name, system, vnet, ctrl, settings, max_boxes):
-    from nlc.certify import certify
+    from nlc.certificate import certify
 
     for relaxation, branching, coordinates in settings:
         t = time.perf_counter()

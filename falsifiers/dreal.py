@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from systems.expr import ObjectOps, sympy_ops
-from nlc_registry import ParameterError
+from nlc_registry import ParameterError, UsageError
 from .base import Falsifier, Problem, Result, Status, register
 
 __all__ = ["SolverUnavailable", "import_dreal", "DRealOps", "dreal_ops", "Dual", "DualOps", "build_formula",
@@ -36,7 +36,7 @@ INSTALL_HINT = (
 )
 
 
-class SolverUnavailable(ImportError):
+class SolverUnavailable(UsageError, ImportError):
     """An optional solver is missing; the message says what to install."""
 
 

@@ -18,7 +18,13 @@ import math
 import numpy as np
 import torch
 
-__all__ = ["Interval", "INTERVAL", "Jet", "JetOps", "nan_to"]
+from nlc_registry import RunFailure
+
+__all__ = ["Interval", "INTERVAL", "Jet", "JetOps", "UndefinedOnBox", "nan_to"]
+
+
+class UndefinedOnBox(RunFailure, ValueError):
+    """An operation met an argument where it is not defined (``sqrt`` below 0, ``1/x`` across 0)."""
 
 _INF = math.inf
 _TRANSCENDENTAL_ULPS = 4  # libm tanh/exp/sin are faithful to a few ulp; widen by more than that
@@ -219,7 +225,8 @@ class IntervalOps:
     @staticmethod
     def sqrt(x):
         if (x.lo < 0).any():
-            raise ValueError("interval sqrt of an interval reaching below 0")
+            raise UndefinedOnBox("interval sqrt of an interval reaching below 0: the symbolic form takes sqrt of a "
+                                 "quantity that can be negative on the verified box (bound its argument away from 0)")
         out = _monotone(torch.sqrt, x)
         return Interval(torch.clamp(out.lo, min=0.0), out.hi)
 
@@ -255,7 +262,8 @@ class IntervalOps:
     @staticmethod
     def reciprocal(x):
         if ((x.lo <= 0) & (x.hi >= 0)).any():
-            raise ValueError("interval reciprocal of an interval containing 0")
+            raise UndefinedOnBox("interval reciprocal of an interval containing 0: the symbolic form divides by a "
+                                 "quantity that can be 0 on the verified box (bound it away from 0)")
         return Interval(_down(1.0 / x.hi), _up(1.0 / x.lo))
 
     @staticmethod

@@ -2,7 +2,7 @@
 
 Tools that train a Lyapunov function elsewhere publish this claim (with V not necessarily 0 at
 the origin, often a sigmoid output in (0, 1)). :func:`certify_band` proves it with the same
-branch and bound as :func:`nlc.certify.certify`, on the band alone, and says exactly what was
+branch and bound as :func:`nlc.certify`, on the band alone, and says exactly what was
 proved and what was not. It proves the claim with no tolerance: ``V'`` strictly below 0 on
 every point of the band (a GPU verifier of the field accepts ``V' <= 1e-6``), and a certified
 band reports its proved margin: ``-V' >= margin`` on the whole band.
@@ -10,7 +10,7 @@ band reports its proved margin: ``-V' >= margin`` on the whole band.
 What a certified band does not say by itself: nothing about ``{V < c1}`` (whether the
 trajectories that enter it converge: a local argument the claim leaves out), and nothing about
 where ``{V <= c2}`` meets the box's edge (a trajectory may leave the box there). When V has
-its minimum at the origin, :func:`nlc.certify.certify` on ``V - V(0)`` proves the full
+its minimum at the origin, :func:`nlc.certify` on ``V - V(0)`` proves the full
 statement of this project (a region of attraction); ``nlc.external.vnet_from_torch(net,
 centre=True)`` gives that V.
 """
@@ -27,6 +27,7 @@ import torch
 
 from falsifiers import Condition, Problem, Region, Status
 from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier
+from nlc_registry import ParameterError
 from systems import Box
 from .premises import check_premises
 
@@ -91,10 +92,10 @@ def certify_band(system, vnet, ctrl, c1: float, c2: float, box: Box | None = Non
     """
     c1, c2 = float(c1), float(c2)
     if not c1 < c2:
-        raise ValueError(f"a band needs c1 < c2, got c1={c1}, c2={c2}")
+        raise ParameterError(f"a band needs c1 < c2, got c1={c1}, c2={c2}")
     box = system.domain if box is None else box
     if box.dim != system.n_states:
-        raise ValueError(f"the box has {box.dim} coordinates; {system.name} has {system.n_states} states")
+        raise ParameterError(f"the box has {box.dim} coordinates; {system.name} has {system.n_states} states")
     t0 = time.perf_counter()
     v64, c64 = copy.deepcopy(vnet).cpu().double(), copy.deepcopy(ctrl).cpu().double()
     where = (tuple(box.lower), tuple(box.upper))

@@ -13,9 +13,9 @@ a worker without the module cannot unpickle them. On a remote cluster a file giv
 """
 from __future__ import annotations
 
-from nlc_registry import ParameterError
+from nlc_registry import ParameterError, RunFailure
 
-__all__ = ["DaskExecutor"]
+__all__ = ["ClusterLost", "DaskExecutor"]
 
 _INSTALL = "the parallel verifier needs dask: pip install 'dask[distributed]'"
 
@@ -45,6 +45,10 @@ def _imports_plugin(names):
     return Imports(names)
 
 
+class ClusterLost(RunFailure):
+    """The cluster stopped answering during a search."""
+
+
 class DaskExecutor:
     """``map`` over a Dask cluster; a context manager that closes what it started."""
 
@@ -60,8 +64,18 @@ class DaskExecutor:
         return max(1, len(self.client.scheduler_info().get("workers", {})))
 
     def map(self, fn, items):
-        futures = self.client.map(fn, list(items), pure=False)
-        return self.client.gather(futures)
+        """``[fn(item) for item in items]`` on the cluster; a cluster lost on the way (a worker
+        killed, the scheduler gone) is a :class:`ClusterLost`, an error raised by ``fn`` itself
+        keeps its type."""
+        import asyncio
+
+        from distributed import KilledWorker
+        try:
+            futures = self.client.map(fn, list(items), pure=False)
+            return self.client.gather(futures)
+        except (KilledWorker, OSError, TimeoutError, asyncio.CancelledError) as e:
+            raise ClusterLost(f"the Dask cluster failed during the search ({type(e).__name__}: {e}); "
+                              "nothing was certified") from e
 
     @classmethod
     def local(cls, jobs: int) -> "DaskExecutor":

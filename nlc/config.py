@@ -119,7 +119,7 @@ class RunConfig:
     verify_max_boxes: int = 1_000_000
     verify_time_limit: float | None = None
     #: the boxes the verifier splits: ``auto`` (state up to 3 states, whitened above), ``state``
-    #: or ``whitened`` (``nlc.certify.certify``)
+    #: or ``whitened`` (``nlc.certify``)
     verify_coordinates: str = "auto"
     loss: LossConfig = LossConfig()
     loop: LoopConfig = LoopConfig()

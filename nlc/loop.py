@@ -28,8 +28,9 @@ from pathlib import Path
 import torch
 
 import falsifiers
-from nlc_registry import UnknownNameError
-from .certify import certify
+from falsifiers.dreal import SolverUnavailable
+from nlc_registry import RunFailure, UnknownNameError
+from .certificate import certify
 from .components import build, resolve_controller, saved_controller
 from .config import ConfigError, RunConfig
 from .errors import Interrupted, TrainingDiverged
@@ -195,11 +196,11 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
                           f"0..{system.n_states - 1} ({', '.join(system.state_names) or 'unnamed'}); name two of them")
     missing = falsifier.unavailable_reason()
     if missing:
-        raise RuntimeError(f"falsifier {config.falsifier.name!r} is unavailable: {missing}")
+        raise SolverUnavailable(f"falsifier {config.falsifier.name!r} is unavailable: {missing}")
     if config.verifier == "dreal":
         missing = falsifiers.make("dreal").unavailable_reason()
         if missing:
-            raise RuntimeError(f"verifier 'dreal' is unavailable: {missing}")
+            raise SolverUnavailable(f"verifier 'dreal' is unavailable: {missing}")
     region = falsifiers.Region(system.domain, config.loop.exclude_radius)
     canonical = config.loss.kind == "canonical" or (config.loss.kind == "auto" and not vnet.positive_definite)
     condition = falsifiers.Condition(config.loss.margin, config.loss.margin_rate, check_positivity=canonical)
@@ -304,7 +305,7 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
                 problem.seed += 7919
                 result = _stronger(config, falsifier)(problem, warm)
             if result.status == falsifiers.Status.UNAVAILABLE:
-                raise RuntimeError(f"falsifier {config.falsifier.name!r} is unavailable: {result.message}")
+                raise RunFailure(f"falsifier {config.falsifier.name!r} is unavailable: {result.message}")
             pts = result.points.detach().to("cpu", dtype)
             at = at_counterexamples(system, vnet, ctrl, pts)
             if len(pts):

@@ -4,11 +4,32 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 
-__all__ = ["lqr", "lyapunov_lmi", "LMIError"]
+from nlc_registry import RunFailure, UsageError
+
+__all__ = ["lqr", "lyapunov_lmi", "LMIError", "NotStabilisable"]
 
 
-class LMIError(RuntimeError):
+class LMIError(RunFailure):
     """The LMI has no solution (the closed loop is not Hurwitz) or no solver could solve it."""
+
+
+class NotStabilisable(UsageError):
+    """LQR asked of an ``(A, B)`` that no linear feedback stabilises; the message names the mode."""
+
+
+def _uncontrollable_unstable_modes(A, B, tol: float = 1e-9) -> list[complex]:
+    """Eigenvalues ``lam`` of ``A`` with ``Re lam >= 0`` where ``[A - lam I, B]`` loses rank
+    (the PBH test): the modes no input reaches."""
+    n = A.shape[0]
+    scale = max(1.0, float(np.abs(A).max()), float(np.abs(B).max()) if B.size else 0.0)
+    bad = []
+    for lam in np.linalg.eigvals(A):
+        if lam.real < -tol * scale:
+            continue
+        M = np.hstack([A - lam * np.eye(n), B])
+        if np.linalg.matrix_rank(M, tol=tol * scale * max(M.shape)) < n:
+            bad.append(complex(lam))
+    return bad
 
 
 def lqr(A, B, Q=None, R=None) -> tuple[np.ndarray, np.ndarray]:
@@ -23,10 +44,22 @@ def lqr(A, B, Q=None, R=None) -> tuple[np.ndarray, np.ndarray]:
     A, B = np.atleast_2d(np.asarray(A, float)), np.atleast_2d(np.asarray(B, float))
     n, m = B.shape
     if A.shape != (n, n):
-        raise ValueError(f"lqr: A must be ({n}, {n}) to match B of shape {B.shape}, got {A.shape}")
+        raise UsageError(f"lqr: A must be ({n}, {n}) to match B of shape {B.shape}, got {A.shape}")
     Q = np.eye(n) if Q is None else np.atleast_2d(np.asarray(Q, float))
     R = np.eye(m) if R is None else np.atleast_2d(np.asarray(R, float))
-    S = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    bad = _uncontrollable_unstable_modes(A, B)
+    if bad:
+        modes = ", ".join(f"{z.real:.4g}" + (f"{z.imag:+.4g}j" if abs(z.imag) > 1e-12 else "") for z in bad)
+        raise NotStabilisable(
+            f"lqr: the linearisation (A, B) at the origin cannot be stabilised: the eigenvalue(s) {modes} of A "
+            "with Re >= 0 are not reached by any input (PBH test: rank [A - lam I, B] < n), so no controller "
+            "makes the origin's linearisation stable, which the local certificate needs; give the system an input "
+            "that acts on that mode")
+    try:
+        S = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    except (np.linalg.LinAlgError, ValueError) as e:
+        raise NotStabilisable(f"lqr: the Riccati equation of (A, B) has no stabilising solution ({e}); "
+                              "check that (A, B) is stabilisable and Q, R are positive definite") from None
     K = np.linalg.solve(R, B.T @ S)
     return K, S
 

@@ -6,7 +6,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
-from nlc_registry import positive_int
+from nlc_registry import ParameterError, positive_int
 
 __all__ = ["MLP", "check_dim", "positive_int"]
 
@@ -15,9 +15,9 @@ def check_dim(x: torch.Tensor, n: int, who: str) -> None:
     if torch.jit.is_tracing():  # a traced shape test reads a tensor: the trace's inputs were checked
         return
     if not isinstance(x, torch.Tensor):
-        raise TypeError(f"{who} expects a torch.Tensor of shape (*, {n}), got {type(x).__name__}")
+        raise ParameterError(f"{who} expects a torch.Tensor of shape (*, {n}), got {type(x).__name__}")
     if x.dim() == 0 or x.shape[-1] != n:
-        raise ValueError(f"{who} was built for {n} state(s) and expects shape (*, {n}), got {tuple(x.shape)}; "
+        raise ParameterError(f"{who} was built for {n} state(s) and expects shape (*, {n}), got {tuple(x.shape)}; "
                          f"build it with n_states={x.shape[-1] if x.dim() else '?'} or pass states of size {n}")
 
 

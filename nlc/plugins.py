@@ -19,13 +19,15 @@ import os
 import sys
 from pathlib import Path
 
+from nlc_registry import UsageError
+
 __all__ = ["ENV", "from_environment", "import_modules", "imported", "module", "normalise"]
 
 ENV = "NLC_IMPORT"
 _IMPORTED: list[str] = []  # in the order imported: what a worker process must import too
 
 
-class ImportFailed(ValueError):
+class ImportFailed(UsageError):
     """A user module that does not exist or raised while being imported."""
 
 

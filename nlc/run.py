@@ -148,12 +148,12 @@ def main(argv=None) -> int:
         args = parser().parse_args(argv)
     except SystemExit as e:  # --help (0) or a usage error (2), already printed by argparse
         return int(e.code or 0)
-    from nlc_registry import ParameterError
+    from nlc_registry import RunFailure, UnknownNameError, UsageError
     if args.list:
         from .plugins import import_modules
         try:
             import_modules(_imports(args))
-        except ValueError as e:
+        except UsageError as e:
             print(f"error: {e}", file=sys.stderr)
             return EXIT_USAGE
         _list(args.verbose)
@@ -170,9 +170,8 @@ def main(argv=None) -> int:
                   "cannot be changed on a resumed run (only --iterations N, to go on further; start a new run, "
                   "or re-verify a finished one with python -m nlc.verify RUN_DIR --max-boxes N)", file=sys.stderr)
             return EXIT_USAGE
-    from systems import SystemCheckError  # noqa: F401  (a ValueError: exit 2 below)
     from .allocator import retain_freed_memory
-    from .loop import Interrupted, TrainingDiverged, synthesise
+    from .loop import Interrupted, synthesise
 
     retain_freed_memory()
     if not args.quiet and not sys.stderr.isatty():  # a log line per iteration when redirected
@@ -182,21 +181,18 @@ def main(argv=None) -> int:
             res = synthesise(resume=args.resume, progress=not args.quiet, iterations=args.iterations)
         else:
             res = synthesise(config_from_args(args), progress=not args.quiet)
-    except (ParameterError, KeyError, ValueError, TypeError) as e:
-        from nlc_registry import UnknownNameError
+    except UsageError as e:  # bad input, found before the loop starts
         hint = (" A component defined in your own module or file: --import MODULE_OR_FILE."
                 if isinstance(e, UnknownNameError) else "")
         print(f"error: {e}{hint}", file=sys.stderr)
         return EXIT_USAGE
-    except TrainingDiverged as e:
+    except (RunFailure, OSError) as e:  # the run could not go on (its checkpoint stays on disk)
         print(f"error: {e}", file=sys.stderr)
         return EXIT_RUNTIME
     except Interrupted as e:
         print(f"\n{e}", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except (RuntimeError, ImportError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_RUNTIME
+    # anything else is a bug: it raises with its traceback (exit 1)
     _print_summary(res)
     return EXIT_OK
 

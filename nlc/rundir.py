@@ -4,15 +4,17 @@ from __future__ import annotations
 import csv
 import json
 import os
+import pickle
 import time
 from pathlib import Path
 
 import torch
 
+from nlc_registry import UsageError
 from .components import build, saved_controller
 from .config import RunConfig
 
-__all__ = ["FORMAT_VERSION", "RUN_FILES", "load_run", "atomic_save", "atomic_write_text", "write_history",
+__all__ = ["FORMAT_VERSION", "RUN_FILES", "RunDirError", "load_run", "atomic_save", "atomic_write_text", "write_history",
            "new_run_dir"]
 
 FORMAT_VERSION = 1
@@ -21,18 +23,31 @@ FORMAT_VERSION = 1
 RUN_FILES = ("config.json", "vnet.pt", "controller.pt")
 
 
+class RunDirError(UsageError):
+    """A path that is not a readable run directory of ``nlc.run``: the message says which file and why."""
+
+
 def load_run(run_dir) -> tuple:
     """``(config, system, vnet, controller)`` of a finished run directory, on the CPU.
 
-    Raises ``FileNotFoundError`` naming the first of :data:`RUN_FILES` that is missing."""
+    Raises :class:`RunDirError` naming the first of :data:`RUN_FILES` that is missing or cannot
+    be read (a configuration error keeps its own ``ConfigError``)."""
     d = Path(run_dir)
     for f in RUN_FILES:
         if not (d / f).is_file():
-            raise FileNotFoundError(f"{d} is not a finished run directory (no {f}); run python -m nlc.run first")
-    config = saved_controller(RunConfig.from_dict(json.loads((d / "config.json").read_text()))).replace(device="cpu")
+            raise RunDirError(f"{d} is not a finished run directory (no {f}); run python -m nlc.run first")
+    try:
+        data = json.loads((d / "config.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise RunDirError(f"cannot load {d}: config.json is not readable JSON ({e})") from None
+    config = saved_controller(RunConfig.from_dict(data)).replace(device="cpu")
     system, vnet, ctrl, _ = build(config)
-    vnet.load_state_dict(torch.load(d / "vnet.pt", map_location="cpu"))
-    ctrl.load_state_dict(torch.load(d / "controller.pt", map_location="cpu"))
+    for net, f in ((vnet, "vnet.pt"), (ctrl, "controller.pt")):
+        try:
+            net.load_state_dict(torch.load(d / f, map_location="cpu"))
+        except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
+            raise RunDirError(f"cannot load {d}: {f} does not hold the weights of the networks config.json "
+                              f"describes ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
     return config, system, vnet, ctrl
 
 

@@ -89,7 +89,7 @@ def main(argv=None) -> int:
 
     import torch
 
-    from .certify import certify
+    from .certificate import certify
     from .rundir import load_run
     if args.threads < 0:
         print(f"error: --threads expects 0 (one per core) or a positive count, got {args.threads}", file=sys.stderr)
@@ -101,35 +101,27 @@ def main(argv=None) -> int:
         print("error: give a run directory, or --system NAME and --vnet-from FILE (with --band C1 C2 for a band "
               "claim)", file=sys.stderr)
         return 2
+    from nlc_registry import RunFailure, UsageError
     d = Path(args.run_dir)
-    try:
-        _, system, vnet, ctrl = load_run(d)
-    except FileNotFoundError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except (ValueError, KeyError, TypeError, RuntimeError) as e:
-        print(f"error: cannot load {d}: {e}", file=sys.stderr)
-        return 2
     if args.jobs > 1 and args.scheduler:
         print("error: give --jobs (local processes) or --scheduler (a cluster), not both", file=sys.stderr)
         return 2
-    from nlc_registry import ParameterError
     executor = None
     try:
+        _, system, vnet, ctrl = load_run(d)
         if args.scheduler:
             from .cluster import DaskExecutor
             executor = DaskExecutor.connect(args.scheduler, timeout=args.scheduler_timeout)
         elif args.jobs > 1:
             from .cluster import DaskExecutor
             executor = DaskExecutor.local(args.jobs)
-    except ParameterError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    try:
         cert = certify(system, vnet, ctrl, time_limit=args.time_limit, max_boxes=args.max_boxes,
                        relaxation=args.relaxation, branching=args.branching, executor=executor,
                        coordinates=args.coordinates)
-    except (OSError, RuntimeError) as e:
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except (RunFailure, OSError) as e:
         print(f"error: the verification failed: {e}", file=sys.stderr)
         return 3
     finally:
@@ -139,7 +131,7 @@ def main(argv=None) -> int:
 
 
 def _report(cert, args, path=None) -> int:
-    """Print a certificate of :func:`nlc.certify.certify` (and write it to ``path``); the exit code."""
+    """Print a certificate of :func:`nlc.certify` (and write it to ``path``); the exit code."""
     out = cert.as_dict()
     out["seconds"] = out["wall_time_s"]
     if path is not None:
@@ -183,9 +175,9 @@ def _external(args) -> int:
     """Models trained elsewhere: the band claim (``--band``), or this project's certificate on
     ``V - V(0)`` and ``u = h(x) - h(0)`` (the controller re-centred), in the box."""
     import systems
-    from nlc_registry import ParameterError
+    from nlc_registry import ParameterError, RunFailure, UsageError
     from .band import certify_band
-    from .certify import certify
+    from .certificate import certify
     from .external import controller_from_torch, vnet_from_torch
     from .plugins import import_modules, normalise
     band = args.band is not None
@@ -210,15 +202,19 @@ def _external(args) -> int:
         else:
             import nlc.controllers as controllers
             ctrl = controllers.make("none", system).double()
-    except (ParameterError, ValueError, KeyError) as e:  # bad input; the proof below is not caught
+    except UsageError as e:  # bad input, found before the proof starts
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if not band:
-        cert = certify(system, vnet, ctrl, time_limit=args.time_limit, max_boxes=args.max_boxes,
-                       relaxation=args.relaxation, branching=args.branching, coordinates=args.coordinates)
-        return _report(cert, args)
-    cert = certify_band(system, vnet, ctrl, args.band[0], args.band[1], box=system.domain, max_boxes=args.max_boxes,
-                        relaxation=args.relaxation, time_limit=args.time_limit)
+    try:
+        if not band:
+            cert = certify(system, vnet, ctrl, time_limit=args.time_limit, max_boxes=args.max_boxes,
+                           relaxation=args.relaxation, branching=args.branching, coordinates=args.coordinates)
+            return _report(cert, args)
+        cert = certify_band(system, vnet, ctrl, args.band[0], args.band[1], box=system.domain,
+                            max_boxes=args.max_boxes, relaxation=args.relaxation, time_limit=args.time_limit)
+    except RunFailure as e:
+        print(f"error: the verification failed: {e}", file=sys.stderr)
+        return 3
     out = cert.as_dict()
     if args.json:
         print(json.dumps(out))

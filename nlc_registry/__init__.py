@@ -12,17 +12,36 @@ from typing import Callable, Generic, TypeVar
 
 T = TypeVar("T")
 
-__all__ = ["Registry", "UnknownNameError", "ParameterError", "positive_int"]
+__all__ = ["Registry", "NLCError", "UsageError", "RunFailure", "UnknownNameError", "ParameterError",
+           "positive_int"]
 
 
-class UnknownNameError(KeyError, ValueError):
+class NLCError(Exception):
+    """The base of every error this project raises on purpose (``nlc.errors`` lists them all).
+
+    The command-line tools turn a :class:`UsageError` into one line and exit 2, a
+    :class:`RunFailure` into one line and exit 3; any other exception is a bug and keeps its
+    traceback (exit 1)."""
+
+
+class UsageError(NLCError, ValueError):
+    """Bad input: a name, parameter, file or setting that cannot be used; the message says what
+    was expected and how to fix it."""
+
+
+class RunFailure(NLCError, RuntimeError):
+    """Valid input, but the run could not go on (a diverged training, a solver that failed, a
+    lost cluster); what was saved is kept."""
+
+
+class UnknownNameError(UsageError, KeyError):
     """An unknown registered name; the message lists the names and the closest match."""
 
     def __str__(self):  # KeyError would quote the message
         return str(self.args[0])
 
 
-class ParameterError(TypeError, ValueError):
+class ParameterError(UsageError, TypeError):
     """A parameter that does not exist or has a value of the wrong type or range."""
 
 
@@ -40,7 +59,7 @@ class Registry(Generic[T]):
     def register(self, name: str):
         def deco(factory):
             if name in self._factories:
-                raise ValueError(f"{self.kind} {name!r} is registered twice")
+                raise UsageError(f"{self.kind} {name!r} is registered twice")
             self._factories[name] = factory
             factory.registry_name = name
             return factory

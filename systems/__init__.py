@@ -21,8 +21,10 @@ def make(name: str, **params) -> System:
     system: one whose constructor does not take it is built with its own box and then moved to
     that one (:meth:`System.with_domain`)."""
     if "domain" in params and "domain" not in _REGISTRY.parameters(name):
+        from .params import half_width_box
         domain = params.pop("domain")
-        return _REGISTRY.make(name, **params).with_domain(domain)
+        system = _REGISTRY.make(name, **params)
+        return system.with_domain(half_width_box(name, domain, system.n_states))
     return _REGISTRY.make(name, **params)
 
 

@@ -164,14 +164,16 @@ class System(abc.ABC):
         """``f(x, u(x))``, ``(*, n) -> (*, n)``."""
         return self.f(x, controller(x))
 
-    def with_domain(self, half_widths) -> "System":
-        """A copy of this system on the box ``|x_i| <= half_widths[i]`` (recorded in its
-        :meth:`params`, so a saved run rebuilds it: ``systems.make(name, domain=...)`` takes
-        ``domain`` for every system)."""
-        from .params import half_width_box
+    def with_domain(self, box: Box) -> "System":
+        """A copy of this system on the box ``box`` (symmetric about the origin), recorded in
+        its :meth:`params` as half-widths, so that a saved run rebuilds it:
+        ``systems.make(name, domain=[h1, ...])`` takes ``domain`` for every system."""
+        if not isinstance(box, Box) or box.dim != self.n_states or box.lower != tuple(-h for h in box.upper):
+            raise ParameterError(f"{self.name}: the domain must be a Box of {self.n_states} coordinates "
+                                 f"symmetric about the origin, got {box!r}")
         out = copy.copy(self)
-        out.domain = half_width_box(self.name, half_widths, self.n_states)
-        out._params = {**self.params(), "domain": [float(h) for h in out.domain.upper]}
+        out.domain = box
+        out._params = {**self.params(), "domain": list(box.upper)}
         return out
 
     def f_symbolic_torch(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:

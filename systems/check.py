@@ -4,13 +4,15 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from nlc_registry import UsageError
+
 from .base import Box, System
 from .expr import TORCH, check_where_continuity, sympy_ops
 
 __all__ = ["SystemCheckError", "check_system"]
 
 
-class SystemCheckError(ValueError):
+class SystemCheckError(UsageError):
     """A system that breaks the ``System`` contract; the message names the check and the point."""
 
 

@@ -256,7 +256,7 @@ def test_tracking_polarnet_layers_tightens_a_4_state_lyapunov_derivative():
 
     from falsifiers.base import Condition, Problem, Region
     from falsifiers.verify import _affine_violation
-    from nlc.certify import _whitening, local_certificate
+    from nlc.certificate import _whitening, local_certificate
     from nlc.rundir import load_run
 
     _, sys_, v, u = load_run("benchmarks/results/examples/cartpole__cegis__polarnet__s0")

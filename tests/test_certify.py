@@ -9,7 +9,7 @@ import nlc.controllers as controllers
 import nlc.vnets as vnets
 import systems
 from nlc.analysis import simulate
-from nlc.certify import certify, local_certificate
+from nlc.certificate import certify, local_certificate
 from nlc.lqr import lyapunov_lmi
 from nlc.verify import main as verify_main
 
@@ -137,7 +137,7 @@ def test_verdict_does_not_depend_on_the_clock(monkeypatch):
     sys_, v, u, _ = _lqr_pair()
     idle = certify(sys_, v, u)
     import falsifiers.verify as fv
-    import nlc.certify as nc
+    import nlc.certificate as nc
     clock = _SlowClock()
     monkeypatch.setattr(fv.time, "perf_counter", clock)
     monkeypatch.setattr(nc.time, "perf_counter", clock)
@@ -225,7 +225,7 @@ def test_the_grown_ellipsoid_stops_short_of_the_closed_loops_other_equilibria():
     can be in the region of attraction, so growing the local ellipsoid on x^T P x must stop
     before it, however large the budget; states sampled in the grown ellipsoid converge."""
     from nlc.analysis import closed_loop_equilibria
-    from nlc.certify import _grow_ellipsoid
+    from nlc.certificate import _grow_ellipsoid
     sys_ = systems.make("paper_eq12")
     u = controllers.make("linear", sys_).double()
     others = closed_loop_equilibria(sys_, u)

@@ -211,7 +211,7 @@ def test_unknown_goes_on_only_where_the_risk_is_positive():
     import nlc.controllers as controllers
     import nlc.vnets as vnets
     import systems
-    from nlc.certify import Certificate, LocalCertificate
+    from nlc.certificate import Certificate, LocalCertificate
     from nlc.config import RunConfig
     from nlc.loop import _learnable
     sys_ = systems.make("paper_eq12")
@@ -244,3 +244,40 @@ def test_unknown_goes_on_only_where_the_risk_is_positive():
     big_margin_free = RunConfig.from_dict({"loss": {"margin": 0.0, "margin_rate": 0.0}})
     assert not _learnable(stable, v, controllers.make("none", stable), cert_s, big_margin_free, False,
                           torch.float32, "cpu")  # V' < 0 there already: nothing to learn
+
+
+def test_a_bug_after_the_loop_raises_with_its_traceback_and_keeps_the_run(tmp_path, monkeypatch):
+    # only the project's own errors are exit 2/3; anything else is a bug and is not hidden
+    import nlc.run
+
+    def broken(res):
+        raise ZeroDivisionError("a bug in the summary")
+
+    monkeypatch.setattr(nlc.run, "_print_summary", broken)
+    with pytest.raises(ZeroDivisionError, match="a bug in the summary"):
+        main(["--system", "paper_eq12", "--out", str(tmp_path), *TINY])
+    assert (_run_dir(tmp_path) / "summary.json").is_file()  # the run's results are on disk
+
+
+UNSTABILISABLE = textwrap.dedent('''
+    import systems
+
+    @systems.register("my_unreachable_mode")
+    class Unreachable(systems.System):
+        """x1' = x1 (unstable, no input reaches it), x2' = u."""
+        n_states, n_inputs = 2, 1
+        domain = systems.Box((-1.0, -1.0), (1.0, 1.0))
+
+        def f_symbolic(self, x, u, ops):
+            return [x[0] * 1.0, u[0] * 1.0]
+''')
+
+
+def test_an_unstabilisable_linearisation_says_which_mode(tmp_path):
+    f = tmp_path / "unreachable.py"
+    f.write_text(UNSTABILISABLE)
+    p = subprocess.run([sys.executable, "-m", "nlc.run", "--import", str(f), "--system", "my_unreachable_mode",
+                        "--controller", "linear", "--out", str(tmp_path / "runs"), *TINY],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert "cannot be stabilised" in p.stderr and "eigenvalue(s) 1 of A" in p.stderr

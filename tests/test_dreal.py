@@ -82,7 +82,7 @@ def test_cli_verifier_dreal_without_solver_exits_3(tmp_path, capsys):
 
 
 def test_certify_rejects_an_unsound_annulus_method():
-    from nlc.certify import certify
+    from nlc.certificate import certify
     sys_ = systems.make("paper_eq12")
     u = controllers.make("linear", sys_).double()
     v = vnets.make("quadratic", 2).double()

@@ -91,3 +91,14 @@ def test_every_module_imports_alone():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip() == f"ok {len(names)}"
+
+
+def test_the_public_api_is_importable_and_lazy():
+    import subprocess
+    import sys
+    code = ("import sys, nlc; heavy = 'torch' in sys.modules; "
+            "names = [getattr(nlc, n) for n in nlc.__all__]; "
+            "assert callable(nlc.certify) and callable(nlc.synthesise) and nlc.vnets.names(); print(heavy)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"  # import nlc alone does not import torch

@@ -367,7 +367,7 @@ def test_max_verifications_ends_the_run_at_the_last_verdict(tmp_path, monkeypatc
     loop.max_verifications the last verdict it allows ends the run (here every verdict is an
     unknown with something to learn, so without the cap the run goes on verifying)."""
     import nlc.loop as loop_mod
-    from nlc.certify import Certificate, LocalCertificate
+    from nlc.certificate import Certificate, LocalCertificate
     box = torch.tensor([[[0.5, 0.5], [0.6, 0.6]]], dtype=torch.float64)
     seen = []
 
@@ -397,7 +397,7 @@ def test_a_held_certificate_goes_on_and_the_largest_set_is_the_runs(tmp_path, mo
     the data and the loop goes on. The run ends certified with the networks of the largest set
     certified: the first when a later verdict is unknown, the later one when it is larger."""
     import nlc.loop as loop_mod
-    from nlc.certify import Certificate, LocalCertificate
+    from nlc.certificate import Certificate, LocalCertificate
     points = torch.tensor([[0.01, 0.02]], dtype=torch.float64)
     snapshots = []
 

@@ -20,7 +20,7 @@ from falsifiers import Condition, Problem, Region, Status
 from falsifiers.exact import EXACT, ExactInterval, is_exact_zero
 from falsifiers.interval import Interval, Jet, JetOps
 from falsifiers.verify import bound_value, bound_violation
-from nlc.certify import certify, local_certificate
+from nlc.certificate import certify, local_certificate
 from nlc.lqr import lyapunov_lmi
 from nlc.controllers import Controller
 from nlc.premises import check_premises

@@ -249,7 +249,7 @@ def test_exclude_ellipsoid_skips_the_proved_inner_set_and_reports_no_point_insid
 
 @pytest.mark.parametrize("vnet", ["quadratic", "polarnet", "sos_eth"])
 def test_boundary_lower_bound_is_below_and_close_to_the_sampled_minimum(vnet):
-    from nlc.certify import _boundary_lower_bound
+    from nlc.certificate import _boundary_lower_bound
     torch.manual_seed(1)
     sys_ = systems.make("paper_eq12")
     v = vnets.make(vnet, 2).double()
@@ -271,7 +271,7 @@ def test_boundary_lower_bound_on_a_4_state_box_is_useful_when_the_budget_ends_ea
     value, and at 20,000 boxes returned the bound of the worst unrefined cell: 7e-5 for this
     PolarNet, whose boundary minimum is 0.6 (and 0 for a trained cart-pole V at 50,000). The
     staged search refines the cells far below first and keeps the best finished round's bound."""
-    from nlc.certify import _boundary_lower_bound
+    from nlc.certificate import _boundary_lower_bound
     torch.manual_seed(1)
     sys_ = systems.make("cartpole")
     v = vnets.make("polarnet", 4).double()

@@ -73,7 +73,7 @@ class LocalCertificate:
     #: of ``lambda_min(P)``, so that ``E`` lies in the ball of radius ``rho``
     gamma: float = 0.0
     #: the ellipsoid ``{x^T grown_P x <= grown_gamma}`` that :func:`certify` proved by branch
-    #: and bound on the quadratic itself (``nlc.certify._grow_ellipsoid``); ``E`` if none
+    #: and bound on the quadratic itself (``nlc.certificate._grow_ellipsoid``); ``E`` if none
     grown_gamma: float | None = None
     grown_P: list | None = None
 
@@ -369,11 +369,11 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     extra whose firing is reported as ``stopped_by="time_limit"``.
     """
     if isinstance(max_boxes, bool) or not isinstance(max_boxes, int) or max_boxes < 1:
-        raise ValueError(f"certify max_boxes must be a positive int, got {max_boxes!r}")
+        raise ParameterError(f"certify max_boxes must be a positive int, got {max_boxes!r}")
     if time_limit is not None and not (isinstance(time_limit, (int, float)) and time_limit > 0):
-        raise ValueError(f"certify time_limit must be None or a positive number of seconds, got {time_limit!r}")
+        raise ParameterError(f"certify time_limit must be None or a positive number of seconds, got {time_limit!r}")
     if coordinates not in COORDINATES:
-        raise ValueError(f"certify coordinates must be one of {', '.join(COORDINATES)}, got {coordinates!r}")
+        raise ParameterError(f"certify coordinates must be one of {', '.join(COORDINATES)}, got {coordinates!r}")
     if coordinates == "auto":
         coordinates = "state" if system.n_states <= 3 else "whitened"
     if grow is None:
@@ -428,7 +428,7 @@ def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_ver
                            loc, boxes=boxes, wall_time_s=time.perf_counter() - t0)
     level = c_boundary * _SAFETY
     if annulus_verifier is not None and not getattr(annulus_verifier, "sound", False):
-        raise ValueError(f"certify needs a sound verifier for the annulus, got {type(annulus_verifier).__name__}")
+        raise ParameterError(f"certify needs a sound verifier for the annulus, got {type(annulus_verifier).__name__}")
     last, stopped_by = None, None
 
     def attempt(level, share):
