@@ -195,16 +195,23 @@ def _x_box(problem: Problem, lo, hi):
     return box.lo, box.hi
 
 
-@register_relaxation("affine", _affine_value, "linear relaxation: V, grad V and F as first-order Taylor models")
 def _affine_violation(problem: Problem, lo, hi):
+    """The linear relaxation of ``V' + margin + margin_rate ||x||^2`` and of ``V`` on the boxes
+    (two :class:`Affine` models)."""
     X = _state(problem, lo, hi)
     V = problem.vnet.symbolic(Jet.variables(X, order=1), AFFINE_JET)
     F = _closed_loop(problem, X)
     # grad V . F with the products' quadratic parts bounded together: they cancel near 0
     n = lo.shape[-1]
-    vdot = dot([V.g[..., i] for i in range(n)], [F[..., i] for i in range(n)]) + _margin(problem.condition, X, AFFINE)
+    vdot = dot([V.g[..., i] for i in range(n)], [F[..., i] for i in range(n)])
+    return vdot + _margin(problem.condition, X, AFFINE), V.v
+
+
+@register_relaxation("affine", _affine_value, "linear relaxation: V, grad V and F as first-order Taylor models")
+def _affine_bounds(problem: Problem, lo, hi):
+    vdot, V = _affine_violation(problem, lo, hi)
     upper = nan_to(vdot.hi, math.inf)
-    value = V.v.interval()
+    value = V.interval()
     sens = vdot.sensitivity()
     wide = ~torch.isfinite(upper)
     if bool(wide.any()):
@@ -225,7 +232,7 @@ def _both_violation(problem: Problem, lo, hi):
     # the linear relaxation bounds each product of grad V and F on its own, the centred form
     # integrates the Hessian of V' (small where V' is a quadratic form whose terms cancel, as
     # for an LQR closed loop with an ill-conditioned P)
-    up_a, v_a, s_a = _affine_violation(problem, lo, hi)
+    up_a, v_a, s_a = _affine_bounds(problem, lo, hi)
     up_c, v_c, _ = _centred_violation(problem, lo, hi)
     return torch.minimum(up_a, up_c), _tighter(v_a, v_c), s_a
 
