@@ -44,7 +44,7 @@ from .rundir import (FORMAT_VERSION, RUN_FILES, atomic_save, atomic_write_text, 
 # modules imported above and are re-exported here for the callers that know them from nlc.loop
 _LOG = logging.getLogger("nlc")
 
-__all__ = ["synthesise", "RunResult", "add_verifier_counterexamples", "TrainingDiverged", "Interrupted", "build",
+__all__ = ["synthesise", "RunResult", "LoopState", "after_verification", "add_verifier_counterexamples", "TrainingDiverged", "Interrupted", "build",
            "load_run", "detect", "initial_states", "lyapunov_risk", "RUN_FILES"]
 
 @dataclass
@@ -174,8 +174,65 @@ def _resolve(config, resume, iterations=None):
     return config, state
 
 
-def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResult:
-    started = time.time()
+@dataclass
+class LoopState:
+    """What the cegis loop carries from one iteration to the next; its checkpoint is this plus
+    the networks, the optimiser and the random generators (:meth:`to_checkpoint`)."""
+
+    data: torch.Tensor
+    history: list = field(default_factory=list)
+    iteration: int = 0
+    warm: torch.Tensor | None = None
+    wall_time_s: float = 0.0
+    status: str | None = None
+    certificate: dict | None = None
+    best: dict | None = None
+
+    def to_checkpoint(self, vnet, ctrl, opt, gen) -> dict:
+        return {"format": FORMAT_VERSION, "vnet": vnet.state_dict(), "controller": ctrl.state_dict(),
+                "optimizer": opt.state_dict(), "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
+                "data": self.data, "history": self.history, "iteration": self.iteration, "warm": self.warm,
+                "wall_time_s": self.wall_time_s, "status": self.status, "certificate": self.certificate,
+                "best": self.best}
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict, vnet, ctrl, opt, gen) -> "LoopState":
+        """The state of ``ckpt`` (:meth:`to_checkpoint`), with the networks, the optimiser and
+        the generators restored from it."""
+        vnet.load_state_dict(ckpt["vnet"])
+        ctrl.load_state_dict(ckpt["controller"])
+        opt.load_state_dict(ckpt["optimizer"])
+        gen.set_state(ckpt["generator"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        return cls(ckpt["data"], ckpt["history"], ckpt["iteration"], ckpt["warm"], ckpt["wall_time_s"],
+                   ckpt["status"], ckpt.get("certificate"), ckpt.get("best"))
+
+
+def after_verification(status: str, certified: bool, has_points: bool, again: bool, learnable) -> tuple:
+    """What the loop does with a verdict: ``(run status or None to go on, what goes into the data)``.
+
+    Arguments:
+        status, certified: the certificate's ``status`` and ``certified``.
+        has_points: it holds points with ``V' >= 0`` (a refutation, or a certificate held below them).
+        again: iterations and verifications remain.
+        learnable: ``() -> bool``, whether the undecided boxes give training a positive risk
+            (called only when it matters).
+
+    Returns ``(None, "counterexamples")``: train on the verifier's points and go on;
+    ``("certified", None)``; ``(None, "undecided")``: train on the undecided boxes' centres and go
+    on; ``("counterexamples" | "unknown", None)``: the run ends there."""
+    if has_points and again:
+        return None, "counterexamples"
+    if certified:
+        return "certified", None
+    if status == "unknown" and again and learnable():
+        return None, "undecided"
+    return ("counterexamples" if status == "counterexamples" else "unknown"), None
+
+
+def _checked_components(config, resume):
+    """The config with its controller resolved, and the built components, after every check
+    that needs no training: bad input fails here, before a run directory is written."""
     if config.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"device {config.device!r} was asked for but torch.cuda.is_available() is False; "
                           "use --device cpu or install a CUDA build of torch")
@@ -188,7 +245,6 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
             raise ConfigError("--resume continues cegis runs only; re-run the recipe instead")
     elif config.trainer.params:
         raise ConfigError(f"trainer 'cegis' takes its settings from loop.*, got trainer.params {config.trainer.params}")
-
     config = resolve_controller(config)  # the name it resolves to is what config.json keeps
     system, vnet, ctrl, falsifier = build(config)
     if system.n_states >= 2 and max(config.figure_slice) >= system.n_states:
@@ -201,186 +257,217 @@ def _synthesise(config, state, resume, run_dir, progress, stop_after) -> RunResu
         missing = falsifiers.make("dreal").unavailable_reason()
         if missing:
             raise SolverUnavailable(f"verifier 'dreal' is unavailable: {missing}")
-    region = falsifiers.Region(system.domain, config.loop.exclude_radius)
-    canonical = config.loss.kind == "canonical" or (config.loss.kind == "auto" and not vnet.positive_definite)
-    condition = falsifiers.Condition(config.loss.margin, config.loss.margin_rate, check_positivity=canonical)
-    dtype, device = getattr(torch, config.dtype), config.device
-    opt = torch.optim.Adam([{"params": [p for p in vnet.parameters() if p.requires_grad], "lr": config.loop.lr_v},
-                            {"params": [p for p in ctrl.parameters() if p.requires_grad], "lr": config.loop.lr_u}])
-    gen = torch.Generator().manual_seed(config.seed)
-    lo, hi = system.domain.tensors(dtype)
-    width = hi - lo
+    return config, system, vnet, ctrl, falsifier
 
-    bar = _Progress(config.loop.iterations if config.trainer.name == "cegis" else
-                    config.trainer.params.get("outer", config.trainer.params.get("epochs", 200)), progress)
-    if state is None:
-        try:
-            run_path = Path(run_dir) if run_dir is not None else new_run_dir(config)
-            run_path.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(json.dumps(config.to_dict(), indent=2), run_path / "config.json")
-        except OSError as e:
-            raise ConfigError(f"cannot write a run directory under {str(run_dir or config.out)!r}: "
-                              f"{e.strerror or e}; choose a writable --out") from None
+
+def _new_run_path(config, run_dir) -> Path:
+    try:
+        run_path = Path(run_dir) if run_dir is not None else new_run_dir(config)
+        run_path.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(json.dumps(config.to_dict(), indent=2), run_path / "config.json")
+    except OSError as e:
+        raise ConfigError(f"cannot write a run directory under {str(run_dir or config.out)!r}: "
+                          f"{e.strerror or e}; choose a writable --out") from None
+    return run_path
+
+
+def _synthesise(config, ckpt, resume, run_dir, progress, stop_after) -> RunResult:
+    started = time.time()
+    config, system, vnet, ctrl, falsifier = _checked_components(config, resume)
+    loop = _Cegis(config, system, vnet, ctrl, falsifier, progress)
+    if ckpt is None:
+        loop.run_path = _new_run_path(config, run_dir)
         if config.loop.pretrain_steps and config.trainer.name == "cegis":  # recipes pre-train their own way
-            bar.phase(f"pre-training V ({config.loop.pretrain_steps} steps)")
-            pretrain_v(system, vnet, ctrl, config, gen)
-        data = region.sample(config.loop.n_initial, gen, dtype=dtype)
-        history, start, warm, t_used, status = [], 0, None, 0.0, None
-        certificate = best = None
+            loop.bar.phase(f"pre-training V ({config.loop.pretrain_steps} steps)")
+            pretrain_v(system, vnet, ctrl, config, loop.gen)
+        # drawn for a recipe too, which gets the generator after it (its runs' numbers depend on that)
+        state = LoopState(loop.region.sample(config.loop.n_initial, loop.gen, dtype=loop.dtype))
+        if config.trainer.name != "cegis":
+            return _run_recipe(config, system, vnet, ctrl, falsifier, loop.region, loop.condition, loop.gen,
+                               loop.run_path, loop.bar, started)
     else:
-        run_path = Path(resume)
-        vnet.load_state_dict(state["vnet"])
-        ctrl.load_state_dict(state["controller"])
-        opt.load_state_dict(state["optimizer"])
-        gen.set_state(state["generator"])
-        torch.set_rng_state(state["torch_rng"])
-        data, history, start, warm = state["data"], state["history"], state["iteration"], state["warm"]
-        t_used, status = state["wall_time_s"], state["status"]
-        certificate, best = state.get("certificate"), state.get("best")
+        loop.run_path = Path(resume)
+        state = LoopState.from_checkpoint(ckpt, vnet, ctrl, loop.opt, loop.gen)
+    return loop.run(state, stop_after, started)
 
-    def checkpoint(iteration, status):
-        atomic_save({"format": FORMAT_VERSION, "vnet": vnet.state_dict(), "controller": ctrl.state_dict(),
-                      "optimizer": opt.state_dict(), "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
-                      "data": data, "history": history, "iteration": iteration, "warm": warm,
-                      "wall_time_s": t_used, "status": status, "certificate": certificate, "best": best},
-                     run_path / "checkpoint.pt")
-        write_history(history, run_path / "history.csv")
 
-    if config.trainer.name != "cegis":
-        return _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, run_path, bar, started)
+class _Cegis:
+    """The cegis loop over one run's components: what stays fixed while a :class:`LoopState`
+    goes from iteration to iteration."""
 
-    # loop.region = "sublevel": V must decrease only inside {V <= level}, level a fraction of V's
-    # minimum on the boundary samples (drawn from the seed alone, so a resumed run sees the same),
-    # but never below V's maximum on the sphere of 3x the excluded radius: a V whose sublevel sets
-    # shrank into the excluded ball would leave the falsifier nothing to search (an unstable
-    # linearisation then passed as falsifier clean)
-    boundary = ring = None
-    if config.loop.region == "sublevel":
-        g = torch.Generator().manual_seed(config.seed + 7)
-        boundary = system.domain.boundary_sample(8192, g, dtype=dtype)
-        d = torch.randn(1024, system.n_states, generator=g, dtype=dtype)
-        ring = system.domain.project(3 * config.loop.exclude_radius * d / d.norm(dim=-1, keepdim=True))
+    def __init__(self, config, system, vnet, ctrl, falsifier, progress):
+        self.config, self.system, self.vnet, self.ctrl, self.falsifier = config, system, vnet, ctrl, falsifier
+        self.region = falsifiers.Region(system.domain, config.loop.exclude_radius)
+        self.canonical = config.loss.kind == "canonical" or (config.loss.kind == "auto" and not vnet.positive_definite)
+        self.condition = falsifiers.Condition(config.loss.margin, config.loss.margin_rate,
+                                              check_positivity=self.canonical)
+        self.dtype, self.device = getattr(torch, config.dtype), config.device
+        self.opt = torch.optim.Adam(
+            [{"params": [p for p in vnet.parameters() if p.requires_grad], "lr": config.loop.lr_v},
+             {"params": [p for p in ctrl.parameters() if p.requires_grad], "lr": config.loop.lr_u}])
+        self.gen = torch.Generator().manual_seed(config.seed)
+        lo, hi = system.domain.tensors(self.dtype)
+        self.width = hi - lo
+        self.bar = _Progress(config.loop.iterations if config.trainer.name == "cegis" else
+                             config.trainer.params.get("outer", config.trainer.params.get("epochs", 200)), progress)
+        self.run_path = None
+        # loop.region = "sublevel": V must decrease only inside {V <= level}, level a fraction of
+        # V's minimum on the boundary samples (drawn from the seed alone, so a resumed run sees
+        # the same), but never below V's maximum on the sphere of 3x the excluded radius: a V
+        # whose sublevel sets shrank into the excluded ball would leave the falsifier nothing to
+        # search (an unstable linearisation then passed as falsifier clean)
+        self.boundary = self.ring = None
+        if config.loop.region == "sublevel":
+            g = torch.Generator().manual_seed(config.seed + 7)
+            self.boundary = system.domain.boundary_sample(8192, g, dtype=self.dtype)
+            d = torch.randn(1024, system.n_states, generator=g, dtype=self.dtype)
+            self.ring = system.domain.project(3 * config.loop.exclude_radius * d / d.norm(dim=-1, keepdim=True))
 
-    def current_level():
-        if boundary is None:
+    def level(self):
+        if self.boundary is None:
             return None
         with torch.no_grad():
-            return max(config.loop.level_fraction * float(vnet(boundary.to(device)).min()),
-                       float(vnet(ring.to(device)).max()))
+            return max(self.config.loop.level_fraction * float(self.vnet(self.boundary.to(self.device)).min()),
+                       float(self.vnet(self.ring.to(self.device)).max()))
 
-    t_start = time.perf_counter() - t_used
-    it = start
-    try:
-        while status is None and it < config.loop.iterations:
-            if stop_after is not None and it - start >= stop_after:
-                break
-            t_iter = time.perf_counter()
-            losses, gv, gu = [], [], []
-            level = current_level()
-            for _ in range(config.loop.steps_per_iteration):
-                idx = torch.randint(0, len(data), (min(config.loop.batch_size, len(data)),), generator=gen)
-                x = data[idx].to(device)
-                loss = lyapunov_risk(system, vnet, ctrl, x, config, canonical, level)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                gv.append(_grad_norm(vnet.parameters()))
-                gu.append(_grad_norm(ctrl.parameters()))
-                torch.nn.utils.clip_grad_norm_(list(vnet.parameters()) + list(ctrl.parameters()), config.loop.grad_clip)
-                loss_value = float(loss.detach())
-                if not math.isfinite(loss_value) or not all(math.isfinite(g) for g in (gv[-1], gu[-1])):
-                    raise TrainingDiverged(
-                        f"the loss became {loss_value} at iteration {it}; the last good checkpoint "
-                        f"(iteration {it - 1 if it else 'none'}) is in {run_path}. Lower loop.lr_v / loop.lr_u.")
-                opt.step()
-                losses.append(loss_value)
-            level = current_level()
-            searched = region if level is None or not level > 0 else dataclasses.replace(region, level=level)
-            problem = falsifiers.Problem(system, vnet, ctrl, searched, condition, seed=config.seed * 100_003 + it)
-            result = falsifier(problem, warm)
-            final_check = False
-            if not result.found and result.status != falsifiers.Status.UNAVAILABLE:
-                final_check = True
-                bar.phase(f"iteration {it + 1}: falsifier clean ({result.status}), final check with "
-                          f"{config.loop.final_check_factor}x the budget")
-                problem.seed += 7919
-                result = _stronger(config, falsifier)(problem, warm)
-            if result.status == falsifiers.Status.UNAVAILABLE:
-                raise RunFailure(f"falsifier {config.falsifier.name!r} is unavailable: {result.message}")
-            pts = result.points.detach().to("cpu", dtype)
-            at = at_counterexamples(system, vnet, ctrl, pts)
-            if len(pts):
-                copies = [pts] + [pts + config.loop.jitter_scale * width * torch.randn(pts.shape, generator=gen, dtype=dtype)
-                                  for _ in range(config.loop.jitter_copies)]
-                new = region.project(torch.cat(copies))
-                data = torch.cat([data, new])[-config.loop.max_data:]
-                warm = pts
-            else:
-                warm = None
-            history.append({"iteration": it, "loss": sum(losses) / len(losses), "final_loss": losses[-1],
-                            "n_counterexamples": len(pts),
-                            "worst_violation": float(result.violations.max()) if len(pts) else None,
-                            "grad_norm_v": gv[-1], "grad_norm_u": gu[-1],
-                            "grad_norm_v_mean": sum(gv) / len(gv), "grad_norm_u_mean": sum(gu) / len(gu),
-                            "cex_grad_v_norm": at[0], "cex_f_norm": at[1],
-                            "falsifier_status": str(result.status), "final_check": final_check,
-                            "evaluations": result.stats.get("evaluations"),
-                            "data_size": len(data), "wall_time_s": time.perf_counter() - t_iter,
-                            **({} if level is None else {"level": level})})
-            it += 1
-            if not len(pts):
-                status = "falsifier_clean"
-                if config.verifier != "none":
-                    bar.phase(f"iteration {it}: falsifier clean twice ({result.status}), verifying")
-                    cert = _certify(config, system, vnet, ctrl)
-                    bar.phase(f"verifier: {cert.status} after {cert.boxes:,} boxes")
-                    history[-1]["verifier_status"] = cert.status
-                    history[-1]["verifier_boxes"] = cert.boxes
-                    history[-1]["verifier_time_s"] = cert.wall_time_s
-                    certificate = cert.as_dict()
-                    # another round only while iterations and verifications remain
-                    verified = sum(1 for h in history if "verifier_status" in h)
-                    again = it < config.loop.iterations and (config.loop.max_verifications is None or
-                                                             verified < config.loop.max_verifications)
-                    if cert.certified:
-                        best = _better(best, cert, vnet, ctrl, it)
-                    if cert.counterexamples is not None and len(cert.counterexamples) and again:
-                        # refuted, or certified but held below points where V' >= 0 (kept in
-                        # best: the largest certified set is the run's): train on them, go on
-                        new = cert.counterexamples.to(dtype)
-                        history[-1]["verifier_counterexamples"] = len(new)
-                        data = add_verifier_counterexamples(data, new, region, config.loop.max_data)
-                        warm, status = new, None
-                    elif cert.certified:
-                        status = "certified"
-                    elif cert.status == "unknown" and again and \
-                            _learnable(system, vnet, ctrl, cert, config, canonical, dtype, device):
-                        # unproved is not refuted: train where the verifier could not decide
-                        # and go on while iterations remain
-                        centres = _undecided_points(system, cert, config).to(dtype)
-                        history[-1]["verifier_unproved_added"] = len(centres)
-                        data = add_verifier_counterexamples(data, centres, region, config.loop.max_data)
-                        warm, status = None, None
-                    else:
-                        status = cert.status if cert.status == "counterexamples" else "unknown"
-            t_used = time.perf_counter() - t_start
-            checkpoint(it, status)
-            bar.update(it, f"loss {history[-1]['loss']:.3g} cex {len(pts)}")
-    except KeyboardInterrupt:
-        bar.close()
-        raise Interrupted(run_path) from None
-    bar.close(stopped_at=it)
-    if status is None and it < config.loop.iterations:  # stop_after: leave it resumable
-        return RunResult(run_path, {"status": "incomplete", "iterations": it}, history, system, vnet, ctrl)
-    if best is not None:  # the networks of the largest certified set, whatever the later rounds did
-        vnet.load_state_dict(best["vnet"])
-        ctrl.load_state_dict(best["controller"])
-        certificate, status = best["certificate"], "certified"
-    if status is None:
-        status = "stalled" if stall_signature(history)["stalled"] else "budget_exhausted"
-    checkpoint(it, status)
-    bar.phase("summary: equilibria, critical points, trajectories")
-    return _finish(config, system, vnet, ctrl, history, status, t_used, run_path, certificate,
-                   stall_signature(history), started)
+    def checkpoint(self, state: LoopState):
+        atomic_save(state.to_checkpoint(self.vnet, self.ctrl, self.opt, self.gen), self.run_path / "checkpoint.pt")
+        write_history(state.history, self.run_path / "history.csv")
+
+    def run(self, state: LoopState, stop_after, started) -> RunResult:
+        config, start = self.config, state.iteration
+        t_start = time.perf_counter() - state.wall_time_s
+        try:
+            while state.status is None and state.iteration < config.loop.iterations:
+                if stop_after is not None and state.iteration - start >= stop_after:
+                    break
+                n_points = self.iterate(state)
+                state.wall_time_s = time.perf_counter() - t_start
+                self.checkpoint(state)
+                self.bar.update(state.iteration, f"loss {state.history[-1]['loss']:.3g} cex {n_points}")
+        except KeyboardInterrupt:
+            self.bar.close()
+            raise Interrupted(self.run_path) from None
+        self.bar.close(stopped_at=state.iteration)
+        if state.status is None and state.iteration < config.loop.iterations:  # stop_after: leave it resumable
+            return RunResult(self.run_path, {"status": "incomplete", "iterations": state.iteration}, state.history,
+                             self.system, self.vnet, self.ctrl)
+        if state.best is not None:  # the networks of the largest certified set, whatever the later rounds did
+            self.vnet.load_state_dict(state.best["vnet"])
+            self.ctrl.load_state_dict(state.best["controller"])
+            state.certificate, state.status = state.best["certificate"], "certified"
+        if state.status is None:
+            state.status = "stalled" if stall_signature(state.history)["stalled"] else "budget_exhausted"
+        self.checkpoint(state)
+        self.bar.phase("summary: equilibria, critical points, trajectories")
+        return _finish(config, self.system, self.vnet, self.ctrl, state.history, state.status, state.wall_time_s,
+                       self.run_path, state.certificate, stall_signature(state.history), started)
+
+    def iterate(self, state: LoopState) -> int:
+        """One iteration: train, falsify, add the counterexamples, verify when clean; the number
+        of counterexamples."""
+        t_iter = time.perf_counter()
+        losses, gv, gu = self.train(state)
+        level = self.level()
+        result, final_check = self.falsify(state, level)
+        pts = result.points.detach().to("cpu", self.dtype)
+        at = at_counterexamples(self.system, self.vnet, self.ctrl, pts)
+        if len(pts):
+            cfg = self.config.loop
+            copies = [pts] + [pts + cfg.jitter_scale * self.width * torch.randn(pts.shape, generator=self.gen,
+                                                                                 dtype=self.dtype)
+                              for _ in range(cfg.jitter_copies)]
+            state.data = torch.cat([state.data, self.region.project(torch.cat(copies))])[-cfg.max_data:]
+        state.warm = pts if len(pts) else None
+        state.history.append({
+            "iteration": state.iteration, "loss": sum(losses) / len(losses), "final_loss": losses[-1],
+            "n_counterexamples": len(pts), "worst_violation": float(result.violations.max()) if len(pts) else None,
+            "grad_norm_v": gv[-1], "grad_norm_u": gu[-1],
+            "grad_norm_v_mean": sum(gv) / len(gv), "grad_norm_u_mean": sum(gu) / len(gu),
+            "cex_grad_v_norm": at[0], "cex_f_norm": at[1], "falsifier_status": str(result.status),
+            "final_check": final_check, "evaluations": result.stats.get("evaluations"),
+            "data_size": len(state.data), "wall_time_s": time.perf_counter() - t_iter,
+            **({} if level is None else {"level": level})})
+        state.iteration += 1
+        if not len(pts):
+            state.status = "falsifier_clean"
+            if self.config.verifier != "none":
+                self.bar.phase(f"iteration {state.iteration}: falsifier clean twice ({result.status}), verifying")
+                self.verify(state)
+        return len(pts)
+
+    def train(self, state: LoopState):
+        """``steps_per_iteration`` Adam steps on batches of the data; the losses and gradient norms."""
+        config, losses, gv, gu = self.config, [], [], []
+        level = self.level()
+        params = list(self.vnet.parameters()) + list(self.ctrl.parameters())
+        for _ in range(config.loop.steps_per_iteration):
+            idx = torch.randint(0, len(state.data), (min(config.loop.batch_size, len(state.data)),), generator=self.gen)
+            x = state.data[idx].to(self.device)
+            loss = lyapunov_risk(self.system, self.vnet, self.ctrl, x, config, self.canonical, level)
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gv.append(_grad_norm(self.vnet.parameters()))
+            gu.append(_grad_norm(self.ctrl.parameters()))
+            torch.nn.utils.clip_grad_norm_(params, config.loop.grad_clip)
+            loss_value = float(loss.detach())
+            if not math.isfinite(loss_value) or not all(math.isfinite(g) for g in (gv[-1], gu[-1])):
+                it = state.iteration
+                raise TrainingDiverged(
+                    f"the loss became {loss_value} at iteration {it}; the last good checkpoint "
+                    f"(iteration {it - 1 if it else 'none'}) is in {self.run_path}. Lower loop.lr_v / loop.lr_u.")
+            self.opt.step()
+            losses.append(loss_value)
+        return losses, gv, gu
+
+    def falsify(self, state: LoopState, level):
+        """The falsifier on the region (within ``{V <= level}`` when given), and the stronger final
+        check when it comes back clean; ``(result, whether the final check ran)``."""
+        config = self.config
+        searched = self.region if level is None or not level > 0 else dataclasses.replace(self.region, level=level)
+        problem = falsifiers.Problem(self.system, self.vnet, self.ctrl, searched, self.condition,
+                                     seed=config.seed * 100_003 + state.iteration)
+        result = self.falsifier(problem, state.warm)
+        final_check = False
+        if not result.found and result.status != falsifiers.Status.UNAVAILABLE:
+            final_check = True
+            self.bar.phase(f"iteration {state.iteration + 1}: falsifier clean ({result.status}), final check with "
+                           f"{config.loop.final_check_factor}x the budget")
+            problem.seed += 7919
+            result = _stronger(config, self.falsifier)(problem, state.warm)
+        if result.status == falsifiers.Status.UNAVAILABLE:
+            raise RunFailure(f"falsifier {config.falsifier.name!r} is unavailable: {result.message}")
+        return result, final_check
+
+    def verify(self, state: LoopState):
+        """The verifier on the current networks, and what its verdict does (:func:`after_verification`)."""
+        config, row = self.config, state.history[-1]
+        cert = _certify(config, self.system, self.vnet, self.ctrl)
+        self.bar.phase(f"verifier: {cert.status} after {cert.boxes:,} boxes")
+        row.update(verifier_status=cert.status, verifier_boxes=cert.boxes, verifier_time_s=cert.wall_time_s)
+        state.certificate = cert.as_dict()
+        verified = sum(1 for h in state.history if "verifier_status" in h)
+        again = state.iteration < config.loop.iterations and (config.loop.max_verifications is None or
+                                                              verified < config.loop.max_verifications)
+        if cert.certified:
+            state.best = _better(state.best, cert, self.vnet, self.ctrl, state.iteration)
+        learnable = lambda: _learnable(self.system, self.vnet, self.ctrl, cert, config, self.canonical, self.dtype,
+                                       self.device)
+        has_points = cert.counterexamples is not None and len(cert.counterexamples) > 0
+        state.status, add = after_verification(cert.status, cert.certified, has_points, again, learnable)
+        if add == "counterexamples":
+            # refuted, or certified but held below points where V' >= 0 (kept in best: the
+            # largest certified set is the run's): train on them, go on
+            new = cert.counterexamples.to(self.dtype)
+            row["verifier_counterexamples"] = len(new)
+            state.data = add_verifier_counterexamples(state.data, new, self.region, config.loop.max_data)
+            state.warm = new
+        elif add == "undecided":
+            # unproved is not refuted: train where the verifier could not decide, go on
+            centres = _undecided_points(self.system, cert, config).to(self.dtype)
+            row["verifier_unproved_added"] = len(centres)
+            state.data = add_verifier_counterexamples(state.data, centres, self.region, config.loop.max_data)
+            state.warm = None
 
 
 def _finish(config, system, vnet, ctrl, history, status, wall, run_path, certificate, stall, started) -> RunResult:

@@ -427,3 +427,47 @@ def test_a_held_certificate_goes_on_and_the_largest_set_is_the_runs(tmp_path, mo
         torch.testing.assert_close(res.vnet.state_dict()[k], t)
     if later == "unknown":  # the later rounds trained V on: the first networks were put back
         assert any(not torch.equal(snapshots[0][k], snapshots[1][k]) for k in snapshots[0])
+
+
+@pytest.mark.parametrize("status,certified,points,again,learnable,expected", [
+    ("certified", True, False, True, None, ("certified", None)),
+    ("certified", True, True, True, None, (None, "counterexamples")),    # held below points: go on
+    ("certified", True, True, False, None, ("certified", None)),          # ... unless nothing remains
+    ("counterexamples", False, True, True, None, (None, "counterexamples")),
+    ("counterexamples", False, True, False, None, ("counterexamples", None)),
+    ("unknown", False, False, True, True, (None, "undecided")),
+    ("unknown", False, False, True, False, ("unknown", None)),           # a zero risk: nothing to learn
+    ("unknown", False, False, False, True, ("unknown", None)),
+    ("refused", False, False, True, True, ("unknown", None)),
+])
+def test_after_verification_decides_from_the_verdict_alone(status, certified, points, again, learnable, expected):
+    from nlc.loop import after_verification
+    calls = []
+
+    def ask():
+        calls.append(1)
+        return learnable
+
+    assert after_verification(status, certified, points, again, ask) == expected
+    assert len(calls) <= 1 and (learnable is not None or not calls)  # asked only where it decides
+
+
+def test_loop_state_round_trips_through_its_checkpoint(tmp_path):
+    from nlc.loop import LoopState
+    sys_ = systems.make("paper_eq12")
+    v, u = vnets.make("polarnet", 2), controllers.make("mlp", sys_)
+    opt = torch.optim.Adam(list(v.parameters()) + list(u.parameters()), lr=1e-3)
+    gen = torch.Generator().manual_seed(3)
+    state = LoopState(torch.randn(5, 2, generator=gen), [{"iteration": 0}], 1, torch.ones(1, 2), 2.5, None,
+                      {"status": "unknown"}, None)
+    torch.save(state.to_checkpoint(v, u, opt, gen), tmp_path / "c.pt")
+    expected_draw = torch.rand(3, generator=gen)
+    v2, u2 = vnets.make("polarnet", 2), controllers.make("mlp", sys_)
+    opt2 = torch.optim.Adam(list(v2.parameters()) + list(u2.parameters()), lr=1e-3)
+    gen2 = torch.Generator().manual_seed(99)
+    back = LoopState.from_checkpoint(torch.load(tmp_path / "c.pt", weights_only=False), v2, u2, opt2, gen2)
+    assert torch.equal(back.data, state.data) and back.history == state.history and back.iteration == 1
+    assert torch.equal(back.warm, state.warm) and back.wall_time_s == 2.5 and back.certificate == {"status": "unknown"}
+    assert torch.equal(torch.rand(3, generator=gen2), expected_draw)  # the generator goes on where it was
+    for a, b in zip(v.state_dict().values(), v2.state_dict().values()):
+        assert torch.equal(a, b)
