@@ -13,14 +13,13 @@ forked child process that is killed at ``timeout`` seconds, so a query cannot ha
 """
 from __future__ import annotations
 
-import math
 import multiprocessing as mp
 import time
 
 import numpy as np
 import torch
 
-from systems.expr import ObjectOps, sympy_ops
+from systems.expr import ObjectOps
 from nlc_registry import ParameterError, UsageError
 from .base import Falsifier, Problem, Result, Status, register
 

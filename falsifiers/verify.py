@@ -324,14 +324,51 @@ def _frame(region):
     return region.domain.tensors(torch.float64)
 
 
-def _initial_boxes(region, k: int):
-    dlo, dhi = _frame(region)
-    n = len(dlo)
-    edges = [torch.linspace(float(a), float(b), k + 1, dtype=torch.float64) for a, b in zip(dlo, dhi)]
-    idx = torch.cartesian_prod(*[torch.arange(k)] * n).reshape(-1, n)
+def grid_cells(lower, upper, k: int, fixed: tuple | None = None):
+    """The ``k^n`` cells of a regular grid of the box ``[lower, upper]`` as ``(lo, hi)``,
+    ``(k^n, n)`` float64 each (the cells' corners are the grid's points, so they tile the box
+    exactly). ``fixed=(i, value)``: the face ``x_i = value`` instead, as ``k^(n-1)`` degenerate
+    cells with ``lo_i = hi_i = value``."""
+    n = len(lower)
+    edges = [torch.linspace(float(a), float(b), k + 1, dtype=torch.float64) for a, b in zip(lower, upper)]
+    idx = torch.cartesian_prod(*[torch.arange(k)] * n).reshape(-1, n) if n > 1 else torch.arange(k)[:, None]
+    if fixed is not None:
+        idx = idx[idx[:, fixed[0]] == 0]
     lo = torch.stack([edges[i][idx[:, i]] for i in range(n)], -1)
     hi = torch.stack([edges[i][idx[:, i] + 1] for i in range(n)], -1)
+    if fixed is not None:
+        lo[:, fixed[0]] = hi[:, fixed[0]] = float(fixed[1])
     return lo, hi
+
+
+def bisect(lo, hi, axis):
+    """Each box ``[lo, hi]`` split in two at the midpoint of its side ``axis`` (``(B,)``): the
+    ``2B`` children as ``(lo, hi)``, the first halves then the second halves."""
+    mid = (0.5 * (lo + hi)).gather(1, axis[:, None])[:, 0]
+    rows = torch.arange(len(lo))
+    hi_left, lo_right = hi.clone(), lo.clone()
+    hi_left[rows, axis] = mid
+    lo_right[rows, axis] = mid
+    return torch.cat([lo, lo_right]), torch.cat([hi_left, hi])
+
+
+def _initial_boxes(region, k: int):
+    dlo, dhi = _frame(region)
+    return grid_cells(dlo, dhi, k)
+
+
+def _needs_proof(region, lo, hi) -> torch.Tensor:
+    """``(B,)``: the boxes that meet the region. A box wholly inside the open excluded ball needs
+    no proof, nor (in other coordinates) a box of ``z`` whose state lies wholly outside the domain."""
+    t = region.transform
+    if t is None:
+        far = torch.maximum(lo.abs(), hi.abs()).norm(dim=-1)
+        return ~(far < region.exclude_radius)
+    xb = t.x_hull(lo, hi)
+    d_lo, d_hi = region.domain.tensors(torch.float64)
+    far = torch.maximum(xb.lo.abs(), xb.hi.abs()).norm(dim=-1)
+    missed = ((xb.hi < d_lo) | (xb.lo > d_hi)).any(-1)
+    return ~(far < region.exclude_radius) & ~missed
 
 
 def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
@@ -341,13 +378,10 @@ def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
     dlo, dhi = _frame(region)
     n = len(dlo)
     t = region.transform
-    if t is not None:
-        d_lo, d_hi = region.domain.tensors(torch.float64)
     stack = [(lo, hi)] if len(lo) else []
     processed = proved = 0
     min_w = b.min_width * (dhi - dlo)
     found, found_val, unknown = [], [], []
-    r = region.exclude_radius
     stop_reason = None
     worst = -math.inf
     with torch.no_grad():
@@ -363,15 +397,7 @@ def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
                 stack.append((lo[b.batch:], hi[b.batch:]))
                 lo, hi = lo[:b.batch], hi[:b.batch]
             processed += len(lo)
-            if t is None:
-                far = torch.maximum(lo.abs(), hi.abs()).norm(dim=-1)
-                outside = ~(far < r)  # boxes wholly inside the open ball need no proof
-            else:
-                xb = t.x_hull(lo, hi)
-                far = torch.maximum(xb.lo.abs(), xb.hi.abs()).norm(dim=-1)
-                # ... nor boxes of z whose state lies wholly outside the domain
-                missed = ((xb.hi < d_lo) | (xb.lo > d_hi)).any(-1)
-                outside = ~(far < r) & ~missed
+            outside = _needs_proof(region, lo, hi)
             proved += int((~outside).sum())
             lo, hi = lo[outside], hi[outside]
             if not len(lo):
@@ -410,23 +436,25 @@ def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
                 known = torch.isfinite(score).all(-1, keepdim=True)
                 key = torch.where(known, score + 1e-12 * key, key)
                 key = torch.where(width > min_w, key, -math.inf)  # a side at the minimum width stays
-            axis = torch.argmax(key, dim=-1)
-            mid = centre[splittable].gather(1, axis[:, None])[:, 0]
-            rows = torch.arange(len(lo))
-            hi_left, lo_right = hi.clone(), lo.clone()
-            hi_left[rows, axis] = mid
-            lo_right[rows, axis] = mid
-            stack.append((torch.cat([lo, lo_right]), torch.cat([hi_left, hi])))
+            stack.append(bisect(lo, hi, torch.argmax(key, dim=-1)))
+    stats = {"boxes": processed, "evaluations": processed, "proved_boxes": proved, "max_proved_bound": worst,
+             "wall_time_s": time.perf_counter() - t0}
+    return _outcome(stop_reason, [torch.stack([a, c], 1) for a, c in stack], unknown, found, found_val, stats,
+                    b.max_points, n)
+
+
+def _outcome(stop_reason, frontier: list, unknown: list, points: list, values: list, stats: dict, max_points: int,
+             n: int) -> BranchAndBound:
+    """A search's :class:`BranchAndBound` from the boxes it left (``frontier``: still splittable,
+    ``unknown``: at the minimum width; lists of ``(K, 2, n)``) and the points it proved."""
     empty = torch.zeros(0, 2, n, dtype=torch.float64)
-    frontier = [torch.stack([a, c], 1) for a, c in stack]
     frontier = torch.cat(frontier) if frontier else empty
     unknown = torch.cat(unknown) if unknown else empty
     unproved = torch.cat([frontier, unknown])
-    stats = {"boxes": processed, "evaluations": processed, "proved_boxes": proved, "unproved_boxes": int(len(unproved)),
-             "max_proved_bound": worst, "wall_time_s": time.perf_counter() - t0}
-    if found:
-        pts, vals = torch.cat(found), torch.cat(found_val)
-        order = torch.argsort(vals, descending=True)[: b.max_points]
+    stats["unproved_boxes"] = int(len(unproved))
+    if points:
+        pts, vals = torch.cat(points), torch.cat(values)
+        order = torch.argsort(vals, descending=True)[:max_points]
         return BranchAndBound(False, stop_reason or "counterexamples", unproved, pts[order], vals[order], stats, frontier)
     if stop_reason is None and len(unknown):
         stop_reason = "min_width"
@@ -501,17 +529,10 @@ def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBo
         if points:
             stop_reason = "counterexamples"
             break
-    unknown = torch.cat(unknown) if unknown else torch.zeros(0, 2, n, dtype=torch.float64)
-    unproved = torch.cat([frontier, unknown])
-    stats = {"boxes": used, "evaluations": used, "proved_boxes": proved, "unproved_boxes": int(len(unproved)),
-             "max_proved_bound": worst, "wall_time_s": time.perf_counter() - t0, "workers": workers}
-    if points:
-        pts, vals = torch.cat(points), torch.cat(values)
-        order = torch.argsort(vals, descending=True)[: s.max_points]
-        return BranchAndBound(False, "counterexamples", unproved, pts[order], vals[order], stats, frontier)
-    if stop_reason is None and len(unknown):
-        stop_reason = "min_width"
-    return BranchAndBound(stop_reason is None, stop_reason, unproved, None, None, stats, frontier)
+    stats = {"boxes": used, "evaluations": used, "proved_boxes": proved, "max_proved_bound": worst,
+             "wall_time_s": time.perf_counter() - t0, "workers": workers}
+    return _outcome("counterexamples" if points else stop_reason, [frontier], unknown, points, values, stats,
+                    s.max_points, n)
 
 
 @register("interval")

@@ -18,9 +18,6 @@
    the boxes proved cover ``S`` minus the interior of ``E`` and are compact, so ``V' <= -d < 0``
    there, and as V is bounded below on ``D`` the trajectory enters ``E`` in finite time, where
    step 1 takes over. Nothing about V inside ``E`` is needed, and V need not be positive.
-   (Until this round a second phase first proved ``{V <= c1} in E`` for a small ``c1`` by
-   bounding V on every box of the domain, and the annulus started at ``c1``; on a trained
-   4-state cart-pole that phase alone spent 500,000 boxes without finishing.)
 
 Before any of this, :func:`nlc.premises.check_premises` checks what the proof rests on
 (symbolic forms equal to torch on 100,000 quasi-random points, every enclosing namespace
@@ -45,12 +42,12 @@ import torch
 from falsifiers import Condition, Problem, Region, Status
 from falsifiers.interval import INTERVAL, Interval, Jet, JetOps
 from falsifiers.coords import Coordinates
-from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bound_value
+from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bisect, bound_value, grid_cells
 from nlc_registry import ParameterError
 from .lqr import LMIError, lyapunov_lmi
 from .premises import check_premises
 
-__all__ = ["LocalCertificate", "Certificate", "COORDINATES", "local_certificate", "certify"]
+__all__ = ["LocalCertificate", "Certificate", "CertifySettings", "COORDINATES", "local_certificate", "certify"]
 
 #: what :func:`certify` splits boxes of: ``auto`` is ``state`` up to 3 states, ``whitened`` above
 COORDINATES = ("auto", "state", "whitened")
@@ -88,9 +85,6 @@ class Certificate:
     local: LocalCertificate
     level: float | None = None
     area_fraction: float | None = None
-    #: ``None`` since the verifier stopped proving a sublevel set of V inside the local
-    #: ellipsoid (kept so that certificates saved before read the same)
-    inner_level: float | None = None
     boxes: int = 0
     wall_time_s: float = 0.0
     #: points with ``V' >= 0``: those that refuted the levels tried or, on a certificate, those
@@ -154,9 +148,7 @@ def local_certificate(system, ctrl, splits: int | None = None, radii: int = 30) 
     best = LocalCertificate(False, "no radius found where the quadratic certificate holds", P=P.tolist())
     splits = splits or max(2, int(round(256 ** (1 / n))))
     for _ in range(radii):
-        edges = torch.linspace(-R, R, splits + 1, dtype=torch.float64)
-        idx = torch.cartesian_prod(*[torch.arange(splits)] * n).reshape(-1, n)
-        lo, hi = edges[idx], edges[idx + 1]
+        lo, hi = grid_cells([-R] * n, [R] * n, splits)
         F = _closed_loop(system, c64, Jet.variables(Interval(lo, hi), order=2))
         H = F.h.mag()  # (B, n, n, n): |d^2 F_i / dx_j dx_k| bounds
         M = float(H.pow(2).sum((-1, -2)).sqrt().max(0).values.pow(2).sum().sqrt()) * _UP
@@ -214,19 +206,9 @@ def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float
     bound of its worst, unrefined cell: 0 where V's boundary minimum is 0.125)."""
     lo_d, hi_d = problem.region.domain.tensors(torch.float64)
     n = len(lo_d)
-    cells_lo, cells_hi = [], []
-    for i in range(n):
-        k = max(2, min(splits, int(round(1024 ** (1 / (n - 1)))))) if n > 1 else 1  # <= ~1024 cells a face
-        edges = [torch.linspace(float(lo_d[j]), float(hi_d[j]), k + 1, dtype=torch.float64) for j in range(n)]
-        idx = torch.cartesian_prod(*[torch.arange(k)] * n).reshape(-1, n) if n > 1 else torch.zeros(1, 1, dtype=torch.long)
-        idx = idx[idx[:, i] == 0] if n > 1 else idx
-        lo = torch.stack([edges[j][idx[:, j]] for j in range(n)], -1)
-        hi = torch.stack([edges[j][idx[:, j] + 1] for j in range(n)], -1)
-        for side in (lo_d[i], hi_d[i]):
-            a, b = lo.clone(), hi.clone()
-            a[:, i], b[:, i] = side, side
-            cells_lo.append(a)
-            cells_hi.append(b)
+    k = max(2, min(splits, int(round(1024 ** (1 / (n - 1)))))) if n > 1 else 1  # <= ~1024 cells a face
+    faces = [grid_cells(lo_d, hi_d, k, fixed=(i, side)) for i in range(n) for side in (lo_d[i], hi_d[i])]
+    cells_lo, cells_hi = [f[0] for f in faces], [f[1] for f in faces]
     lo, hi = torch.cat(cells_lo), torch.cat(cells_hi)
     tolerances = [t for t in stages if t > rtol] + [rtol]
     with torch.no_grad():
@@ -245,14 +227,7 @@ def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float
                 if used + 2 * k > max_boxes:
                     return bound, used
                 slo, shi = lo[split], hi[split]
-                w = (shi - slo) / (hi_d - lo_d)
-                axis = torch.argmax(w, dim=-1)
-                mid = (0.5 * (slo + shi)).gather(1, axis[:, None])[:, 0]
-                rows = torch.arange(k)
-                hl, lr = shi.clone(), slo.clone()
-                hl[rows, axis] = mid
-                lr[rows, axis] = mid
-                new_lo, new_hi = torch.cat([slo, lr]), torch.cat([hl, shi])
+                new_lo, new_hi = bisect(slo, shi, torch.argmax((shi - slo) / (hi_d - lo_d), dim=-1))
                 new_lb = bound_value(problem, new_lo, new_hi, relaxation).lo
                 cc = 0.5 * (new_lo + new_hi)
                 best = min(best, float(problem.vnet.symbolic(Interval(cc, cc), INTERVAL).hi.min()))
@@ -378,127 +353,174 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
         coordinates = "state" if system.n_states <= 3 else "whitened"
     if grow is None:
         grow = system.n_states >= 4
+    if annulus_verifier is not None and not getattr(annulus_verifier, "sound", False):
+        raise ParameterError(f"certify needs a sound verifier for the annulus, got {type(annulus_verifier).__name__}")
+    settings = CertifySettings(time_limit, max_boxes, level_steps, annulus_verifier, relaxation, branching, executor,
+                               coordinates, grow)
     report = {}
-    cert = _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_verifier, relaxation, branching,
-                    executor, coordinates, grow, report)
+    cert = _certify(system, vnet, ctrl, settings, report)
     cert.coordinates = coordinates
     cert.premises = report or None
     return cert
 
 
-def _certify(system, vnet, ctrl, time_limit, max_boxes, level_steps, annulus_verifier, relaxation, branching,
-             executor, coordinates, grow, report) -> Certificate:
+@dataclass(frozen=True)
+class CertifySettings:
+    """How :func:`certify` searches: its arguments, checked and resolved (``coordinates`` is
+    ``state`` or ``whitened``, ``grow`` a bool)."""
+
+    time_limit: float | None
+    max_boxes: int
+    level_steps: int
+    annulus_verifier: object
+    relaxation: str
+    branching: str
+    executor: object
+    coordinates: str
+    grow: bool
+
+
+class _Spend:
+    """The box and time budget that the phases of one certificate share, and the last verdict
+    of a level attempt (``last``, and ``stopped_by``: the budget that ended it, if one did)."""
+
+    def __init__(self, s: CertifySettings, t0: float):
+        self.s, self.t0, self.boxes = s, t0, 0
+        self.last, self.stopped_by = None, None
+
+    def verifier(self, share: float = 1.0):
+        """The verifier of the next phase, with ``share`` of the boxes left and all the time
+        left; ``None`` (and ``stopped_by`` set) when a budget is spent."""
+        s = self.s
+        if self.boxes >= s.max_boxes:
+            self.stopped_by = "max_boxes"
+            return None
+        t = None if s.time_limit is None else s.time_limit - (time.perf_counter() - self.t0)
+        if t is not None and t <= 0:
+            self.stopped_by = "time_limit"
+            return None
+        self.stopped_by = None
+        return IntervalVerifier(max_boxes=max(1, int((s.max_boxes - self.boxes) * share)), time_limit=t,
+                                relaxation=s.relaxation, branching=s.branching, executor=s.executor)
+
+    def attempt(self, problem: Problem, share: float):
+        """``V' < 0`` on the problem's region (step 2) with ``share`` of the budget left; the
+        verifier's result, or ``None`` when the budget is spent."""
+        verifier = self.verifier(share)
+        if verifier is None:
+            return None
+        res = (self.s.annulus_verifier or verifier)(problem)
+        self.boxes += res.stats.get("boxes", 0)
+        self.last = res
+        if res.status != Status.VERIFIED and res.status != Status.COUNTEREXAMPLES:
+            self.stopped_by = res.stats.get("stop_reason")
+        return res
+
+
+def _ladder(spend: _Spend, problem_at, level: float, steps: int, first, v64):
+    """The level certified below a top ``level`` that failed (``first``: its result), and the
+    points with ``V' >= 0`` found there (or ``None``): ``(level or None, points)``.
+
+    A ladder up from far below it: each rung doubles the level and may take all that is left,
+    then one rung ``sqrt(2)`` above the highest proved. A lower sublevel set is smaller and
+    easier, so this certifies what the budget allows (a descent that gave each lower level half
+    of what the level above had left gave the lowest levels of a 4-state cart-pole fewer boxes
+    than their initial ones). The rungs are fixed fractions of the top level, not placed below
+    the counterexamples found: which points a search finds first depends on its order (serial
+    or split), and the level certified must be a function of the claim alone. A rung whose set
+    holds a proved counterexample is false, so a sound search would refute it: it is not tried."""
+    refuted = first.points if first.status == Status.COUNTEREXAMPLES and len(first.points) else None
+    cap = math.inf
+    if refuted is not None:
+        with torch.no_grad():
+            cap = float(v64(refuted).min())
+    proved = None
+    for rung in [level / 2 ** k for k in range(steps - 1, 0, -1)]:
+        if not rung < cap:
+            break
+        res = spend.attempt(problem_at(rung), 1.0)
+        if res is None or res.status != Status.VERIFIED:
+            break
+        proved = rung
+    if proved is not None and proved * math.sqrt(2.0) < cap:
+        # halfway (geometrically) to the rung, or the top level, that failed
+        res = spend.attempt(problem_at(proved * math.sqrt(2.0)), 1.0)
+        if res is not None and res.status == Status.VERIFIED:
+            proved = proved * math.sqrt(2.0)
+    return proved, refuted
+
+
+def _certified(system, v64, loc, c, top, refuted, spend) -> Certificate:
+    """The certificate of ``{V <= c}``; ``refuted``: the points where ``V' >= 0`` was found at
+    the ``top`` level, above ``c`` (the set is true but held below them)."""
+    gen = torch.Generator().manual_seed(0)
+    x = system.domain.sample(200_000, gen)
+    with torch.no_grad():
+        frac = float((v64(x) <= c).double().mean())
+    held = "" if refuted is None else (f"; held below {len(refuted)} points with V' >= 0 found at the "
+                                        f"top level {top:.4g}")
+    return Certificate(certified=True, status="certified",
+                       reason="local quadratic certificate + V' < 0 proved on the sublevel set outside the local "
+                              "ellipsoid" + held,
+                       local=loc, level=c, area_fraction=frac, boxes=spend.boxes,
+                       wall_time_s=time.perf_counter() - spend.t0, counterexamples=refuted)
+
+
+def _not_certified(loc, spend: _Spend) -> Certificate:
+    last = spend.last
+    status = "counterexamples" if last is not None and last.status == Status.COUNTEREXAMPLES else "unknown"
+    stopped_by = None if status == "counterexamples" else spend.stopped_by
+    return Certificate(certified=False, status=status,
+                       reason="V' < 0 could not be proved on any sublevel annulus tried"
+                              + (f" ({last.message})" if last else "")
+                              + (f"; budget spent: {stopped_by}" if stopped_by else ""),
+                       local=loc, boxes=spend.boxes, wall_time_s=time.perf_counter() - spend.t0,
+                       counterexamples=None if last is None else last.points, stopped_by=stopped_by,
+                       unproved=None if last is None or status != "unknown" else last.unproved)
+
+
+def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
     t0 = time.perf_counter()
     v64, c64 = copy.deepcopy(vnet).cpu().double(), copy.deepcopy(ctrl).cpu().double()
     failed = check_premises(system, v64, c64, report=report)
     if failed:
-        return Certificate(False, "refused", f"a premise of the certificate does not hold: {failed}",
-                           LocalCertificate(False, failed), wall_time_s=time.perf_counter() - t0)
+        return Certificate(certified=False, status="refused", reason=f"a premise of the certificate does not hold: "
+                           f"{failed}", local=LocalCertificate(False, failed), wall_time_s=time.perf_counter() - t0)
     loc = local_certificate(system, c64)
     if not loc.ok:
-        return Certificate(False, "unknown", loc.reason, loc, wall_time_s=time.perf_counter() - t0)
-    def left(boxes_used, share=1.0):
-        """The verifier for the next phase, with ``share`` of what is left of the box budget and
-        all that is left of the time (None: spent)."""
-        if boxes_used >= max_boxes:
-            return None, "max_boxes"
-        t = None if time_limit is None else time_limit - (time.perf_counter() - t0)
-        if t is not None and t <= 0:
-            return None, "time_limit"
-        boxes = max(1, int((max_boxes - boxes_used) * share))
-        return IntervalVerifier(max_boxes=boxes, time_limit=t, relaxation=relaxation,
-                                branching=branching, executor=executor), None
-
-    transform = _whitening(v64, loc, system.domain) if coordinates == "whitened" else None
+        return Certificate(certified=False, status="unknown", reason=loc.reason, local=loc,
+                           wall_time_s=time.perf_counter() - t0)
+    spend = _Spend(s, t0)
+    transform = _whitening(v64, loc, system.domain) if s.coordinates == "whitened" else None
     base = Problem(system, v64, c64, Region(system.domain, 0.0), Condition())
     # E grown shell by shell on x^T P x itself (a fifth of the budget); the ball skipped around
     # 0 lies in it (p_norm r^2 < gamma)
-    P_e, gamma_e, r_ball, boxes = _grow_ellipsoid(system, c64, loc, max(1, max_boxes // 5) if grow else 0,
-                                                  relaxation, branching, executor)
+    P_e, gamma_e, r_ball, spend.boxes = _grow_ellipsoid(system, c64, loc, max(1, s.max_boxes // 5) if s.grow else 0,
+                                                        s.relaxation, s.branching, s.executor)
     loc.grown_gamma, loc.grown_P = gamma_e, np.asarray(P_e).tolist()
     ellipsoid = (tuple(map(tuple, np.asarray(P_e))), gamma_e)
     # a fifth of the budget (at least 50,000 boxes): 50,000 did not resolve a 4-state box's faces
-    c_boundary, used = _boundary_lower_bound(base, max_boxes=max(1, min(max(50_000, max_boxes // 5),
-                                                                        max_boxes - boxes)),
-                                             relaxation=relaxation)
-    boxes += used
+    c_boundary, used = _boundary_lower_bound(base, max_boxes=max(1, min(max(50_000, s.max_boxes // 5),
+                                                                        s.max_boxes - spend.boxes)),
+                                             relaxation=s.relaxation)
+    spend.boxes += used
     if not c_boundary > 0:
-        return Certificate(False, "unknown", f"V's sound lower bound on the domain boundary is not positive "
-                           f"({c_boundary:.3g}): no sublevel set of V is proved to stay in the domain",
-                           loc, boxes=boxes, wall_time_s=time.perf_counter() - t0)
+        return Certificate(certified=False, status="unknown",
+                           reason=f"V's sound lower bound on the domain boundary is not positive ({c_boundary:.3g}): "
+                                  "no sublevel set of V is proved to stay in the domain",
+                           local=loc, boxes=spend.boxes, wall_time_s=time.perf_counter() - t0)
     level = c_boundary * _SAFETY
-    if annulus_verifier is not None and not getattr(annulus_verifier, "sound", False):
-        raise ParameterError(f"certify needs a sound verifier for the annulus, got {type(annulus_verifier).__name__}")
-    last, stopped_by = None, None
 
-    def attempt(level, share):
-        """``V' < 0`` on ``{V <= level}`` outside ``E`` (step 2), with ``share`` of the budget left."""
-        nonlocal boxes, last, stopped_by
-        verifier, stopped_by = left(boxes, share)
-        if verifier is None:
-            return None
-        prob = Problem(system, v64, c64, Region(system.domain, r_ball, level=level, transform=transform,
+    def problem_at(c):
+        return Problem(system, v64, c64, Region(system.domain, r_ball, level=c, transform=transform,
                                                 exclude_ellipsoid=ellipsoid), Condition())
-        res = (annulus_verifier or verifier)(prob)
-        boxes += res.stats.get("boxes", 0)
-        last = res
-        if res.status != Status.VERIFIED and res.status != Status.COUNTEREXAMPLES:
-            stopped_by = res.stats.get("stop_reason")
-        return res
-
-    def certified(c, refuted=None):
-        """The certificate of ``{V <= c}``; ``refuted``: the points where ``V' >= 0`` was found
-        at the top level, above ``c`` (the set is true but held below them)."""
-        gen = torch.Generator().manual_seed(0)
-        x = system.domain.sample(200_000, gen)
-        with torch.no_grad():
-            frac = float((v64(x) <= c).double().mean())
-        held = "" if refuted is None else (f"; held below {len(refuted)} points with V' >= 0 found at the "
-                                            f"top level {level:.4g}")
-        return Certificate(True, "certified", "local quadratic certificate + V' < 0 proved on the sublevel set "
-                           "outside the local ellipsoid" + held, loc, c, frac, None, boxes,
-                           time.perf_counter() - t0, refuted)
 
     # the highest level first, with half of the budget: where it is proved (most 2-D runs) that is all
-    res = attempt(level, 0.5 if level_steps > 1 else 1.0) if level > 0 else None
+    res = spend.attempt(problem_at(level), 0.5 if s.level_steps > 1 else 1.0) if level > 0 else None
     if res is not None and res.status == Status.VERIFIED:
-        return certified(level)
-    if res is not None and stopped_by != "time_limit" and level_steps > 1:
-        # then a ladder up from far below it: each rung doubles the level and may take all that
-        # is left, and the highest rung proved is the certificate. A lower sublevel set is
-        # smaller and easier, so this certifies what the budget allows; the descent it replaced
-        # gave each lower level half of the budget the level above had left, and on a 4-state
-        # cart-pole the lowest levels got 5,000 boxes, fewer than their initial boxes.
-        refuted = res.points if res.status == Status.COUNTEREXAMPLES and len(res.points) else None
-        # the rungs are fixed fractions of the top level, not placed below the counterexamples
-        # found: which points a search finds first depends on its order (serial or split), and
-        # the level certified must be a function of the claim alone. A rung whose set holds a proved counterexample is false,
-        # so a sound search would refute it: it is not tried (the outcome is the same).
-        cap = math.inf
-        if refuted is not None:
-            with torch.no_grad():
-                cap = float(v64(refuted).min())
-        rungs = [level / 2 ** k for k in range(level_steps - 1, 0, -1)]
-        proved = None
-        for rung in rungs:  # attempt() keeps the last verdict in ``last``
-            if not rung < cap:
-                break
-            res = attempt(rung, 1.0)
-            if res is None or res.status != Status.VERIFIED:
-                break
-            proved = rung
-        if proved is not None and proved * math.sqrt(2.0) < cap:
-            # halfway (geometrically) to the rung, or the top level, that failed
-            res = attempt(proved * math.sqrt(2.0), 1.0)
-            if res is not None and res.status == Status.VERIFIED:
-                proved = proved * math.sqrt(2.0)
+        return _certified(system, v64, loc, level, level, None, spend)
+    if res is not None and spend.stopped_by != "time_limit" and s.level_steps > 1:
+        proved, refuted = _ladder(spend, problem_at, level, s.level_steps, res, v64)
         if proved is not None:
-            return certified(proved, refuted)
-    status = "counterexamples" if last is not None and last.status == Status.COUNTEREXAMPLES else "unknown"
-    if status == "counterexamples":
-        stopped_by = None
-    return Certificate(False, status, "V' < 0 could not be proved on any sublevel annulus tried"
-                       + (f" ({last.message})" if last else "") + (f"; budget spent: {stopped_by}" if stopped_by else ""),
-                       loc, None, None, None, boxes, time.perf_counter() - t0,
-                       None if last is None else last.points, stopped_by,
-                       None if last is None or status != "unknown" else last.unproved)
+            return _certified(system, v64, loc, proved, level, refuted, spend)
+    return _not_certified(loc, spend)

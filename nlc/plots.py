@@ -51,82 +51,107 @@ def fig4(system, vnet, ctrl, traj, critical, equilibria, out_dir, exclude_radius
     nrm = np.where(alive, nrm, np.nan)
 
     fig, ax = plt.subplots(1, 4, figsize=(19, 4.6))
-    lo, hi = system.domain.lower, system.domain.upper
     names = system.state_names or tuple(f"x{k + 1}" for k in range(system.n_states))
-    from matplotlib.lines import Line2D
     if system.n_states >= 2:
-        i, j = plane
-        g = 161
-        xs, ys = np.linspace(lo[i], hi[i], g), np.linspace(lo[j], hi[j], g)
-        X, Y = np.meshgrid(xs, ys)
-        flat = np.zeros((g * g, system.n_states))
-        flat[:, i], flat[:, j] = X.ravel(), Y.ravel()
-        pts = torch.tensor(flat, dtype=dtype)
-        with torch.no_grad():
-            V = vnet(pts).double().numpy().reshape(g, g)
-            F = system.f(pts, ctrl(pts)).double().numpy()
-        cs = ax[0].contourf(X, Y, V, levels=30, cmap="viridis")
-        ax[0].contour(X, Y, V, levels=30, colors="k", linewidths=0.3)
-        fig.colorbar(cs, ax=ax[0]).set_label("V")
-        for p in critical:
-            ax[0].plot(p.x[i], p.x[j], "x", color="red", ms=9, mew=2)
-        for p in equilibria:
-            ax[0].plot(p.x[i], p.x[j], "o", mfc="none", mec="orange", ms=10, mew=2)
-        ax[0].plot(0, 0, "*", color="white", ms=10)
-        handles = [Line2D([], [], marker="x", color="red", ls="", mew=2, label="critical point of V"),
-                   Line2D([], [], marker="o", mfc="none", mec="orange", ls="", mew=2, label="spurious equilibrium"),
-                   Line2D([], [], marker="*", color="white", mec="k", ls="", label="origin")]
-        if certified_level is not None:
-            ax[0].contour(X, Y, V, levels=[certified_level], colors="white", linewidths=2)
-            ax[1].contour(X, Y, V, levels=[certified_level], colors="green", linewidths=1.5)
-            handles.append(Line2D([], [], color="white", lw=2, label=f"certified {{V <= {certified_level:.4g}}}"))
-        elif estimated_level is not None and estimated_level > 0:
-            ax[0].contour(X, Y, V, levels=[estimated_level], colors="white", linewidths=1.5, linestyles="--")
-            ax[1].contour(X, Y, V, levels=[estimated_level], colors="green", linewidths=1.2, linestyles="--")
-            handles.append(Line2D([], [], color="white", lw=1.5, ls="--",
-                                  label=f"estimated RoA {{V <= {estimated_level:.4g}}} (not certified)"))
-        leg = ax[0].legend(handles=handles, loc="lower left", fontsize=7, framealpha=0.8)
-        leg.get_frame().set_facecolor("0.85")
-        sliced = "" if system.n_states == 2 else "; slice: other states 0"
-        ax[0].set_title("(1) V(x)" + sliced, fontsize=10)
-        ax[1].streamplot(X, Y, F[:, i].reshape(g, g), F[:, j].reshape(g, g), color="0.6", density=1.1, linewidth=0.6)
-        s = states.double().numpy()
-        for k in range(s.shape[1]):
-            m = alive[:, k]
-            ax[1].plot(s[m, k, i], s[m, k, j], color="tab:blue" if ok[k] else "red", lw=1.2)
-            ax[1].plot(s[0, k, i], s[0, k, j], ".", color="k", ms=4)
-        ax[1].add_patch(plt.Circle((0, 0), exclude_radius, fill=False, ls="--", color="k"))
-        ax[1].set_xlim(lo[i], hi[i]); ax[1].set_ylim(lo[j], hi[j])
-        ax[1].legend(handles=[Line2D([], [], color="tab:blue", label="converges"),
-                              Line2D([], [], color="red", label="does not converge"),
-                              Line2D([], [], color="k", ls="--", label=f"excluded ball r = {exclude_radius:g}")]
-                     + ([Line2D([], [], color="green", label="certified level set")] if certified_level is not None else []),
-                     loc="lower left", fontsize=7, framealpha=0.8)
-        ax[1].set_title(f"(2) phase portrait: {int(ok.sum())}/{len(ok)} converge"
-                        + ("" if system.n_states == 2 else " (projected)"), fontsize=10)
-        for a in ax[:2]:
-            a.set_xlabel(names[i])
-            a.set_ylabel(names[j])
-            a.set_aspect("equal")
+        _plane_panels(fig, ax, system, vnet, ctrl, dtype, states, alive, ok, critical, equilibria, exclude_radius,
+                      certified_level, estimated_level, plane, names)
     else:
-        xs = np.linspace(lo[0], hi[0], 801)
-        pts = torch.tensor(xs[:, None], dtype=dtype)
-        with torch.no_grad():
-            V = vnet(pts).double().numpy()
-            F = system.f(pts, ctrl(pts)).double().numpy()[:, 0]
-        ax[0].plot(xs, V, label="V")
-        for p in critical:
-            ax[0].axvline(p.x[0], color="red", ls=":")
-        if certified_level is not None:
-            ax[0].axhline(certified_level, color="green", label=f"certified level {certified_level:.4g}")
-        ax[0].legend(fontsize=7)
-        ax[0].set_title("(1) V(x), critical points dotted"); ax[0].set_xlabel(names[0]); ax[0].set_ylabel("V")
-        ax[1].plot(xs, F)
-        ax[1].axhline(0, color="k", lw=0.5)
-        for p in equilibria:
-            ax[1].plot(p.x[0], 0, "o", mfc="none", mec="orange", ms=10, mew=2)
-        ax[1].set_title("(2) closed loop f(x, u(x)), o spurious equilibria")
-        ax[1].set_xlabel(names[0]); ax[1].set_ylabel(f"d{names[0]}/dt")
+        _line_panels(ax, system, vnet, ctrl, dtype, critical, equilibria, certified_level, names)
+    _time_panels(ax, t, v_t, nrm, ok)
+    fig.suptitle(title or f"{system.name}: {type(vnet).__name__}")
+    fig.tight_layout()
+    path = out_dir / name
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return [path]
+
+
+def _plane_panels(fig, ax, system, vnet, ctrl, dtype, states, alive, ok, critical, equilibria, exclude_radius,
+                  certified_level, estimated_level, plane, names):
+    """Panels (1) and (2) on the plane of the states ``plane`` through the origin."""
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    lo, hi = system.domain.lower, system.domain.upper
+    i, j = plane
+    g = 161
+    xs, ys = np.linspace(lo[i], hi[i], g), np.linspace(lo[j], hi[j], g)
+    X, Y = np.meshgrid(xs, ys)
+    flat = np.zeros((g * g, system.n_states))
+    flat[:, i], flat[:, j] = X.ravel(), Y.ravel()
+    pts = torch.tensor(flat, dtype=dtype)
+    with torch.no_grad():
+        V = vnet(pts).double().numpy().reshape(g, g)
+        F = system.f(pts, ctrl(pts)).double().numpy()
+    cs = ax[0].contourf(X, Y, V, levels=30, cmap="viridis")
+    ax[0].contour(X, Y, V, levels=30, colors="k", linewidths=0.3)
+    fig.colorbar(cs, ax=ax[0]).set_label("V")
+    for p in critical:
+        ax[0].plot(p.x[i], p.x[j], "x", color="red", ms=9, mew=2)
+    for p in equilibria:
+        ax[0].plot(p.x[i], p.x[j], "o", mfc="none", mec="orange", ms=10, mew=2)
+    ax[0].plot(0, 0, "*", color="white", ms=10)
+    handles = [Line2D([], [], marker="x", color="red", ls="", mew=2, label="critical point of V"),
+               Line2D([], [], marker="o", mfc="none", mec="orange", ls="", mew=2, label="spurious equilibrium"),
+               Line2D([], [], marker="*", color="white", mec="k", ls="", label="origin")]
+    if certified_level is not None:
+        ax[0].contour(X, Y, V, levels=[certified_level], colors="white", linewidths=2)
+        ax[1].contour(X, Y, V, levels=[certified_level], colors="green", linewidths=1.5)
+        handles.append(Line2D([], [], color="white", lw=2, label=f"certified {{V <= {certified_level:.4g}}}"))
+    elif estimated_level is not None and estimated_level > 0:
+        ax[0].contour(X, Y, V, levels=[estimated_level], colors="white", linewidths=1.5, linestyles="--")
+        ax[1].contour(X, Y, V, levels=[estimated_level], colors="green", linewidths=1.2, linestyles="--")
+        handles.append(Line2D([], [], color="white", lw=1.5, ls="--",
+                              label=f"estimated RoA {{V <= {estimated_level:.4g}}} (not certified)"))
+    leg = ax[0].legend(handles=handles, loc="lower left", fontsize=7, framealpha=0.8)
+    leg.get_frame().set_facecolor("0.85")
+    sliced = "" if system.n_states == 2 else "; slice: other states 0"
+    ax[0].set_title("(1) V(x)" + sliced, fontsize=10)
+    ax[1].streamplot(X, Y, F[:, i].reshape(g, g), F[:, j].reshape(g, g), color="0.6", density=1.1, linewidth=0.6)
+    s = states.double().numpy()
+    for k in range(s.shape[1]):
+        m = alive[:, k]
+        ax[1].plot(s[m, k, i], s[m, k, j], color="tab:blue" if ok[k] else "red", lw=1.2)
+        ax[1].plot(s[0, k, i], s[0, k, j], ".", color="k", ms=4)
+    ax[1].add_patch(plt.Circle((0, 0), exclude_radius, fill=False, ls="--", color="k"))
+    ax[1].set_xlim(lo[i], hi[i]); ax[1].set_ylim(lo[j], hi[j])
+    ax[1].legend(handles=[Line2D([], [], color="tab:blue", label="converges"),
+                          Line2D([], [], color="red", label="does not converge"),
+                          Line2D([], [], color="k", ls="--", label=f"excluded ball r = {exclude_radius:g}")]
+                 + ([Line2D([], [], color="green", label="certified level set")] if certified_level is not None else []),
+                 loc="lower left", fontsize=7, framealpha=0.8)
+    ax[1].set_title(f"(2) phase portrait: {int(ok.sum())}/{len(ok)} converge"
+                    + ("" if system.n_states == 2 else " (projected)"), fontsize=10)
+    for a in ax[:2]:
+        a.set_xlabel(names[i])
+        a.set_ylabel(names[j])
+        a.set_aspect("equal")
+
+
+def _line_panels(ax, system, vnet, ctrl, dtype, critical, equilibria, certified_level, names):
+    """Panels (1) and (2) of a one-state system: V and the closed loop on a line."""
+    lo, hi = system.domain.lower, system.domain.upper
+    xs = np.linspace(lo[0], hi[0], 801)
+    pts = torch.tensor(xs[:, None], dtype=dtype)
+    with torch.no_grad():
+        V = vnet(pts).double().numpy()
+        F = system.f(pts, ctrl(pts)).double().numpy()[:, 0]
+    ax[0].plot(xs, V, label="V")
+    for p in critical:
+        ax[0].axvline(p.x[0], color="red", ls=":")
+    if certified_level is not None:
+        ax[0].axhline(certified_level, color="green", label=f"certified level {certified_level:.4g}")
+    ax[0].legend(fontsize=7)
+    ax[0].set_title("(1) V(x), critical points dotted"); ax[0].set_xlabel(names[0]); ax[0].set_ylabel("V")
+    ax[1].plot(xs, F)
+    ax[1].axhline(0, color="k", lw=0.5)
+    for p in equilibria:
+        ax[1].plot(p.x[0], 0, "o", mfc="none", mec="orange", ms=10, mew=2)
+    ax[1].set_title("(2) closed loop f(x, u(x)), o spurious equilibria")
+    ax[1].set_xlabel(names[0]); ax[1].set_ylabel(f"d{names[0]}/dt")
+
+
+def _time_panels(ax, t, v_t, nrm, ok):
+    """Panel (3): V(x(t)) and ||x(t)|| over the transient."""
     for i in range(v_t.shape[1]):
         c = "tab:blue" if ok[i] else "red"
         ax[2].plot(t, v_t[:, i], color=c, lw=1)
@@ -138,9 +163,3 @@ def fig4(system, vnet, ctrl, traj, critical, equilibria, out_dir, exclude_radius
     if t_end < t[-1]:
         ax[3].text(0.98, 0.95, f"shown to t = {t_end:.3g} of {t[-1]:.3g}", transform=ax[3].transAxes,
                    ha="right", va="top", fontsize=8)
-    fig.suptitle(title or f"{system.name}: {type(vnet).__name__}")
-    fig.tight_layout()
-    path = out_dir / name
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return [path]

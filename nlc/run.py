@@ -11,19 +11,16 @@ import json
 import logging
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-EXIT_OK, EXIT_USAGE, EXIT_RUNTIME, EXIT_INTERRUPTED = 0, 2, 3, 130
+from .cli import EXIT_INTERRUPTED, EXIT_OK, EXIT_RUNTIME, EXIT_USAGE, Parser
 
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # argparse's own errors: same exit code as ours
-        self.print_usage(sys.stderr)
-        print(f"error: {message}", file=sys.stderr)
-        raise SystemExit(EXIT_USAGE)
+if TYPE_CHECKING:  # the CLI imports torch and the config only when it runs (a fast --help)
+    from .config import RunConfig
 
 
 def parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m nlc.run", description=__doc__.split("\n\n")[0],
+    p = Parser(prog="python -m nlc.run", description=__doc__.split("\n\n")[0],
                 epilog="Exit codes: 0 finished, 2 usage/config error, 3 runtime failure, 130 interrupted.")
     p.add_argument("--system", help="registered system (see --list)")
     p.add_argument("--vnet", help="registered V network")

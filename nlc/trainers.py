@@ -64,6 +64,17 @@ def _exp_stable_level(v, vdot, X, alpha, safe_ball, boundary, floor=1e-4) -> flo
     return max(min(c, float(v[boundary].min())), floor)
 
 
+def _fit_quadratic(vnet, X, gen, steps: int, lr: float, batch: int, scale: float):
+    """V fitted by MSE to ``scale ||x||^2`` on batches of the points ``X`` (plain SGD)."""
+    opt = torch.optim.SGD(vnet.parameters(), lr=lr)
+    for _ in range(steps):
+        x = X[torch.randint(0, len(X), (batch,), generator=gen)]
+        loss = ((vnet(x) - scale * (x * x).sum(-1)) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+
 @TRAINERS.register("wei2023")
 def wei2023(system, vnet, ctrl, gen, *, outer: int = 200, inner: int = 100, batch: int = 32,
             lr_v: float = 5e-6, lr_u: float = 5e-6, lr_step: int = 50, lr_gamma: float = 0.5,
@@ -109,21 +120,12 @@ def wei2023(system, vnet, ctrl, gen, *, outer: int = 200, inner: int = 100, batc
         lr_v = lr_u = float(lr)
     dtype = next(vnet.parameters()).dtype
     X = _grid(system, grid, dtype)
-    boundary = ~system.domain.contains(X, strict=True)
-    in_ball = X.norm(dim=-1) <= cutoff_radius
+    boundary, in_ball = ~system.domain.contains(X, strict=True), X.norm(dim=-1) <= cutoff_radius
     ball = X[in_ball]
-    opt_pre = torch.optim.SGD(vnet.parameters(), lr=pretrain_lr)
-    for _ in range(pretrain_steps):
-        x = X[torch.randint(0, len(X), (pretrain_batch,), generator=gen)]
-        loss = ((vnet(x) - pretrain_scale * (x * x).sum(-1)) ** 2).mean()
-        opt_pre.zero_grad(set_to_none=True)
-        loss.backward()
-        opt_pre.step()
-    params_v = [p for p in vnet.parameters() if p.requires_grad]
-    params_u = [p for p in ctrl.parameters() if p.requires_grad]
+    _fit_quadratic(vnet, X, gen, pretrain_steps, pretrain_lr, pretrain_batch, pretrain_scale)
+    params_v, params_u = [p for p in vnet.parameters() if p.requires_grad], [p for p in ctrl.parameters() if p.requires_grad]
     opt = torch.optim.SGD([{"params": params_v, "lr": lr_v}, {"params": params_u, "lr": lr_u}])
-    shift = torch.full((system.n_states,), float(lipschitz_step), dtype=dtype)
-    history = []
+    shift, history = torch.full((system.n_states,), float(lipschitz_step), dtype=dtype), []
     for it in range(outer):
         t0 = time.perf_counter()
         if it and it % lr_step == 0:

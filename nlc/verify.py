@@ -26,13 +26,7 @@ import sys
 from pathlib import Path
 
 from falsifiers.verify import DEFAULT_MAX_BOXES, RELAXATIONS
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        self.print_usage(sys.stderr)
-        print(f"error: {message}", file=sys.stderr)
-        raise SystemExit(2)
+from .cli import EXIT_NOT_CERTIFIED, EXIT_OK, EXIT_RUNTIME, Parser, fail
 
 
 def _positive(kind):
@@ -47,8 +41,8 @@ def _positive(kind):
     return parse
 
 
-def main(argv=None) -> int:
-    p = _Parser(prog="python -m nlc.verify", description=__doc__.split("\n\n")[0])
+def parser() -> argparse.ArgumentParser:
+    p = Parser(prog="python -m nlc.verify", description=__doc__.split("\n\n")[0])
     p.add_argument("run_dir", nargs="?", help="a run directory of nlc.run (or give --system and --vnet-from: a model trained elsewhere)")
     p.add_argument("--system", help="with --vnet-from: the system (a registered name)")
     p.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
@@ -81,31 +75,35 @@ def main(argv=None) -> int:
                    help="seconds to wait for the scheduler (default 5)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (default 1, as nlc.run: two threads beside a busy process were 4.6x slower)")
+    return p
+
+
+def main(argv=None) -> int:
     try:
-        args = p.parse_args(argv)
+        args = parser().parse_args(argv)
     except SystemExit as e:
         return int(e.code or 0)
     import os
 
     import torch
-
-    from .certificate import certify
-    from .rundir import load_run
     if args.threads < 0:
-        print(f"error: --threads expects 0 (one per core) or a positive count, got {args.threads}", file=sys.stderr)
-        return 2
+        return fail(f"--threads expects 0 (one per core) or a positive count, got {args.threads}")
     torch.set_num_threads(args.threads or os.cpu_count() or 1)
     if args.vnet_from is not None or args.band is not None:
         return _external(args)
     if args.run_dir is None:
-        print("error: give a run directory, or --system NAME and --vnet-from FILE (with --band C1 C2 for a band "
-              "claim)", file=sys.stderr)
-        return 2
-    from nlc_registry import RunFailure, UsageError
-    d = Path(args.run_dir)
+        return fail("give a run directory, or --system NAME and --vnet-from FILE (with --band C1 C2 for a band claim)")
     if args.jobs > 1 and args.scheduler:
-        print("error: give --jobs (local processes) or --scheduler (a cluster), not both", file=sys.stderr)
-        return 2
+        return fail("give --jobs (local processes) or --scheduler (a cluster), not both")
+    return _run_dir(args)
+
+
+def _run_dir(args) -> int:
+    """Re-verify a saved run directory (this project's certificate)."""
+    from nlc_registry import RunFailure, UsageError
+    from .certificate import certify
+    from .rundir import load_run
+    d = Path(args.run_dir)
     executor = None
     try:
         _, system, vnet, ctrl = load_run(d)
@@ -119,11 +117,9 @@ def main(argv=None) -> int:
                        relaxation=args.relaxation, branching=args.branching, executor=executor,
                        coordinates=args.coordinates)
     except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return fail(str(e))
     except (RunFailure, OSError) as e:
-        print(f"error: the verification failed: {e}", file=sys.stderr)
-        return 3
+        return fail(f"the verification failed: {e}", EXIT_RUNTIME)
     finally:
         if executor is not None:
             executor.close()
@@ -146,7 +142,7 @@ def _report(cert, args, path=None) -> int:
         print(f"{cert.status}: {cert.reason}")
         print(f"boxes {cert.boxes}, {cert.wall_time_s:.1f} s; local certificate radius {cert.local.rho:.3g}"
               + (f"; certified level {cert.level:.4g}, area fraction {cert.area_fraction:.3f}" if cert.certified else ""))
-    return 0 if cert.certified else 1
+    return EXIT_OK if cert.certified else EXIT_NOT_CERTIFIED
 
 
 def _load_model(spec: str):
@@ -203,8 +199,7 @@ def _external(args) -> int:
             import nlc.controllers as controllers
             ctrl = controllers.make("none", system).double()
     except UsageError as e:  # bad input, found before the proof starts
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return fail(str(e))
     try:
         if not band:
             cert = certify(system, vnet, ctrl, time_limit=args.time_limit, max_boxes=args.max_boxes,
@@ -213,15 +208,14 @@ def _external(args) -> int:
         cert = certify_band(system, vnet, ctrl, args.band[0], args.band[1], box=system.domain,
                             max_boxes=args.max_boxes, relaxation=args.relaxation, time_limit=args.time_limit)
     except RunFailure as e:
-        print(f"error: the verification failed: {e}", file=sys.stderr)
-        return 3
+        return fail(f"the verification failed: {e}", EXIT_RUNTIME)
     out = cert.as_dict()
     if args.json:
         print(json.dumps(out))
     else:
         print(f"{cert.status}: {cert.reason}")
         print(f"boxes {cert.boxes}, {cert.wall_time_s:.1f} s; not claimed: {cert.not_proved}")
-    return 0 if cert.certified else 1
+    return EXIT_OK if cert.certified else EXIT_NOT_CERTIFIED
 
 
 if __name__ == "__main__":

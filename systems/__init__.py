@@ -32,7 +32,7 @@ def parameters(name: str) -> dict:
     return _REGISTRY.parameters(name)
 
 
-from . import paper, classic, literature, robotics  # noqa: E402  (registers the built-in systems)
+from . import paper, classic, literature, robotics  # noqa: E402, F401  (registers the built-in systems)
 from .check import SystemCheckError, check_system  # noqa: E402
 
 __all__ = ["Box", "System", "register", "names", "make", "parameters", "check_system",

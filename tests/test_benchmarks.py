@@ -1,6 +1,5 @@
 """The benchmark harness end to end on quick settings (the full runs are opt-in: -m slow)."""
 import json
-import math
 
 import pytest
 import torch

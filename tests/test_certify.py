@@ -32,8 +32,8 @@ def test_unstable_origin_is_not_certified(system, K):
     loc = local_certificate(sys_, u)
     assert not loc.ok and "not Hurwitz" in loc.reason
     v = vnets.make("quadratic", sys_.n_states).double()
-    cert = certify(sys_, v, u, time_limit=10)
-    assert not cert.certified and cert.status == "unknown"
+    cert = certify(sys_, v, u, max_boxes=50_000)
+    assert not cert.certified and cert.status == "unknown" and "not Hurwitz" in cert.reason
 
 
 def _cartpole_closed_form(scale=0.5):
@@ -55,7 +55,7 @@ def test_the_cart_pole_closed_form_is_certified_and_agrees_with_simulation():
     assert cert.coordinates == "whitened"  # the default above 3 states
     # V' < 0 is proved on {V <= c2} outside the local ellipsoid (the verifier's exclude_ellipsoid),
     # grown first on the quadratic itself; no phase proves a sublevel set of V inside it any more
-    assert "outside the local ellipsoid" in cert.reason and cert.inner_level is None
+    assert "outside the local ellipsoid" in cert.reason
     assert cert.local.grown_gamma > 50 * cert.local.gamma
     _certified_set_converges(cp, v, u, cert.level, samples=200_000, keep=200, least=20, t_final=20.0)
 
@@ -97,7 +97,7 @@ def _lqr_pair():
 
 def test_certified_region_agrees_with_simulation():
     sys_, v, u, _ = _lqr_pair()
-    cert = certify(sys_, v, u, time_limit=60)
+    cert = certify(sys_, v, u, max_boxes=200_000)
     assert cert.certified, cert.reason
     assert 0 < cert.level and 0 < cert.area_fraction < 1
     # every state sampled in the certified sublevel set converges in simulation
@@ -144,7 +144,7 @@ def test_verdict_does_not_depend_on_the_clock(monkeypatch):
     busy = certify(sys_, v, u)
     assert idle.certified and busy.certified
     assert (busy.status, busy.level, busy.boxes) == (idle.status, idle.level, idle.boxes)
-    timed = certify(sys_, v, u, time_limit=1.0)  # an explicit clock that the slow machine overruns
+    timed = certify(sys_, v, u, time_limit=1.0)  # the patched clock jumps 1000 s a call: it fires
     assert not timed.certified and timed.status == "unknown" and timed.stopped_by == "time_limit"
 
 

@@ -9,7 +9,7 @@ import nlc.controllers as controllers
 import nlc.vnets as vnets
 import systems
 from falsifiers import Condition, Problem, Region, Status
-from falsifiers.dreal import INSTALL_HINT, build_formula, import_dreal
+from falsifiers.dreal import build_formula, import_dreal
 from systems.expr import sympy_ops
 
 CASES = [("paper_eq12", "polarnet", {"layers": 2, "width": 3}, "lqr_mlp"),

@@ -105,7 +105,7 @@ def test_a_band_claim_is_certified_and_a_wrong_one_refuted(saved_models):
     assert (vdot < 0).all()
     # the reported margin is proved: no sampled point of the band has -V' below it
     assert cert.margin is not None and 0 < cert.margin <= float((-vdot).min())
-    assert f"-V' >= " in cert.reason
+    assert "-V' >= " in cert.reason
     wrong = certify_band(s, v, u, 0.06, 0.9, box=systems.Box.symmetric([1.0, 1.0]), max_boxes=200_000)
     assert wrong.status == "counterexamples" and len(wrong.counterexamples)
     vw, gw = v.value_and_grad(wrong.counterexamples)

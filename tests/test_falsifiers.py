@@ -27,7 +27,7 @@ def needs_solver(name):
         pytest.skip("dReal cannot be imported here (it needs dReal's ibex 2.7.4 libibex.so); "
                     "its formulas are tested in test_dreal.py without the solver")
 SMALL = {"pgd": {"n_starts": 256, "steps": 30}, "sampling": {"n_samples": 4000}, "scipy": {"n_starts": 32, "max_iter": 50},
-         "interval": {"time_limit": 30}, "dreal": {"timeout": 60}}
+         "interval": {"max_boxes": 200_000}, "dreal": {"timeout": 60}}
 
 
 class Spiral(systems.System):

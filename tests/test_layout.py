@@ -102,3 +102,16 @@ def test_the_public_api_is_importable_and_lazy():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"  # import nlc alone does not import torch
+
+
+def test_no_function_in_the_library_is_longer_than_80_lines():
+    # a newcomer reads a function whole: past 80 lines (docstring included) it wants splitting
+    long = []
+    for pkg in ("nlc", "falsifiers"):
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    n = node.end_lineno - node.lineno + 1
+                    if n >= 80:
+                        long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({n} lines)")
+    assert not long, long

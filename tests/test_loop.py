@@ -201,28 +201,31 @@ def test_resume_after_stop_matches_uninterrupted(tmp_path, tiny_seed0):
     assert _numbers(resumed.summary) == _numbers(full.summary)
 
 
+KILL_AFTER_CHECKPOINT = """
+import os, signal, sys
+import nlc.loop as loop
+write = loop._Cegis.checkpoint
+def write_then_die(self, state):  # SIGKILL right after the checkpoint of iteration 2: no race
+    write(self, state)
+    if state.iteration == 2 and state.status is None:
+        os.kill(os.getpid(), signal.SIGKILL)
+loop._Cegis.checkpoint = write_then_die
+from nlc.run import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 def test_cli_sigkill_then_resume(tmp_path):
     cfg = dict(TINY, out=str(tmp_path / "killed"))
     cfg["loop"] = dict(cfg["loop"], iterations=8)
     cfg_file = tmp_path / "cfg.json"
     cfg_file.write_text(json.dumps(cfg))
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    proc = subprocess.Popen([sys.executable, "-m", "nlc.run", "--config", str(cfg_file), "--quiet"], env=env)
-    ckpt = None
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
-        found = list((tmp_path / "killed").glob("*/checkpoint.pt"))
-        if found:
-            state = torch.load(found[0], weights_only=False)  # a valid checkpoint at every moment
-            if state["iteration"] >= 2:
-                ckpt = found[0]
-                break
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
-    assert ckpt is not None
-    torch.load(ckpt, weights_only=False)  # still loadable after the kill
+    proc = subprocess.run([sys.executable, "-c", KILL_AFTER_CHECKPOINT, "--config", str(cfg_file), "--quiet"],
+                          env=env, timeout=300)
+    assert proc.returncode == -signal.SIGKILL, "the run ended before it was killed"
+    (ckpt,) = (tmp_path / "killed").glob("*/checkpoint.pt")
+    assert torch.load(ckpt, weights_only=False)["iteration"] == 2  # loadable after the kill
     assert main(["--resume", str(ckpt.parent), "--quiet"]) == 0
     resumed = json.loads((ckpt.parent / "summary.json").read_text())
     ref = synthesise(RunConfig.from_dict(dict(cfg, out=str(tmp_path / "ref"))), progress=False).summary

@@ -25,7 +25,7 @@ from nlc.lqr import lyapunov_lmi
 from nlc.controllers import Controller
 from nlc.premises import check_premises
 from nlc.vnets import PolarNet, VNet
-from systems.expr import TORCH, check_where_continuity
+from systems.expr import check_where_continuity
 from tests.networks import perturbed_networks
 
 GEN = lambda s=0: torch.Generator().manual_seed(s)
@@ -60,12 +60,16 @@ class Stable(systems.System):
 
     def f(self, x, u):
         x1, x2 = x[..., 0], x[..., 1]
-        dx1 = -x1 + u[..., 0] + self.kink * (x1.abs() - x1.abs().clamp(max=0.5))
+        dx1 = -x1 + u[..., 0]
+        if self.kink:  # kinks at |x1| = 0.5 only: smooth (zero) around the origin
+            dx1 = dx1 + self.kink * ((x1 - 0.5).clamp(min=0) + (-x1 - 0.5).clamp(min=0))
         return torch.stack([dx1, -x2 + self.q * x1 * x1 + self.offset], -1)
 
     def f_symbolic(self, x, u, ops):
         x1, x2 = x
-        dx1 = -x1 + u[0] + self.kink * (ops.abs(x1) - ops.clamp(ops.abs(x1), -1.0, 0.5))
+        dx1 = -x1 + u[0]
+        if self.kink:
+            dx1 = dx1 + self.kink * (ops.clamp(x1, 0.5, 10.0) - 0.5 + (-0.5 - ops.clamp(x1, -10.0, -0.5)))
         return [dx1, -x2 + self.q * x1 * x1 + self.offset]
 
 
@@ -123,21 +127,24 @@ def _quadratic_decreases_on_ball(system, ctrl, loc, n=40_000):
 
 
 # -- 1. input saturation ------------------------------------------------------------------------
-@pytest.mark.parametrize("a,b,K", [(0.05, 0.2, [[-1.0, 0.0], [-1.0, 0.0]]), (0.1, 0.3, [[-1.0, 0.0], [-1.0, 0.0]]),
-                                   (0.02, 0.5, [[-2.0, 0.0], [-1.5, 0.0]])])
-def test_saturation_is_a_kink_not_a_smooth_hessian(a, b, K):
+@pytest.mark.parametrize("a,b,K,status", [(0.05, 0.2, [[-1.0, 0.0], [-1.0, 0.0]], "counterexamples"),
+                                          (0.1, 0.3, [[-1.0, 0.0], [-1.0, 0.0]], "certified"),
+                                          (0.02, 0.5, [[-2.0, 0.0], [-1.5, 0.0]], "counterexamples")])
+def test_saturation_is_a_kink_not_a_smooth_hessian(a, b, K, status):
     sys_ = Saturated(a, b)
     u = controllers.make("linear", sys_, K=K).double()
     loc = local_certificate(sys_, u)
     assert loc.ok and _quadratic_decreases_on_ball(sys_, u, loc)
     assert loc.rho <= a / abs(K[0][0]) * 1.0001  # the first switch bounds the smooth ball
-    cert = certify(sys_, vnets.make("quadratic", 2).double(), u, time_limit=60)
     v = vnets.make("quadratic", 2).double()
-    if cert.certified:
-        assert _holds_on_samples(sys_, v, u, cert)
-        # the stable spurious equilibrium of the saturated loop must lie outside {V <= c}
-        x_eq = (2 * b - 2 * a)
-        assert cert.level < x_eq ** 2
+    cert = certify(sys_, v, u, max_boxes=200_000)  # a box budget: the same verdict on any machine
+    assert cert.status == status, cert.reason
+    x_eq = (2 * b - 2 * a)  # the stable spurious equilibrium of the saturated loop, at x1 = x_eq
+    if status == "certified":
+        assert _holds_on_samples(sys_, v, u, cert) and cert.level < x_eq ** 2  # it lies outside {V <= c}
+    else:  # the full sublevel set reaches it: refuted by points proved to have V' >= 0
+        assert len(cert.counterexamples) and (Problem(sys_, v, u, Region(sys_.domain, 0.0), Condition())
+                                              .violation(cert.counterexamples) >= 0).all()
 
 
 def test_paper_appendix_high_gain_local_certificate_holds_on_its_ball():
@@ -163,7 +170,7 @@ def test_clamp_in_the_jet_algebra_has_an_unbounded_hessian_across_the_switch():
 @pytest.mark.parametrize("b", [0.2, 1e-3, 1e-12])
 def test_controller_offset_is_refused(b):
     sys_ = Stable()
-    cert = certify(sys_, vnets.make("quadratic", 2).double(), Offset(sys_, b).double(), time_limit=30)
+    cert = certify(sys_, vnets.make("quadratic", 2).double(), Offset(sys_, b).double(), max_boxes=50_000)
     assert not cert.certified and cert.status == "refused"
     assert "F(0)" in cert.reason
 
@@ -172,7 +179,7 @@ def test_controller_offset_is_refused(b):
 def test_system_offset_is_refused(offset):
     sys_ = Stable(offset=offset)
     u = controllers.make("linear", sys_, K=[[1.0, 0.0]]).double()
-    cert = certify(sys_, vnets.make("quadratic", 2).double(), u, time_limit=30)
+    cert = certify(sys_, vnets.make("quadratic", 2).double(), u, max_boxes=50_000)
     assert not cert.certified and cert.status == "refused" and "F(0)" in cert.reason
 
 
@@ -228,28 +235,31 @@ def test_mean_value_form_is_not_used_across_a_kink():
     assert float(upper) >= float(prob.violation(x).max())
 
 
-@pytest.mark.parametrize("q", [0.0, 15.0])
-def test_hinge_certificates_hold_on_samples(q):
+@pytest.mark.parametrize("q,status", [(0.0, "certified"), (15.0, "counterexamples")])
+def test_hinge_certificates_hold_on_samples(q, status):
     sys_ = Stable(q=q)
     u = controllers.make("linear", sys_, K=[[0.0, 0.0]]).double()
     v = Hinge().double()
-    cert = certify(sys_, v, u, time_limit=60)
-    assert cert.status != "refused", cert.reason
-    if cert.certified:
+    cert = certify(sys_, v, u, max_boxes=200_000)  # a box budget: the same verdict on any machine
+    assert cert.status == status, cert.reason
+    if status == "certified":  # a V with a kink (declared by its where) is certified, and it holds
         assert _holds_on_samples(sys_, v, u, cert)
+    else:  # x2' gains 15 x1^2: refuted by points where V' >= 0 is true
+        prob = Problem(sys_, v, u, Region(sys_.domain, 0.0), Condition())
+        assert len(cert.counterexamples) and (prob.violation(cert.counterexamples).detach() >= 0).all()
 
 
 def test_discontinuous_where_in_v_is_refused():
     sys_ = Stable()
     u = controllers.make("linear", sys_, K=[[1.0, 0.0]]).double()
-    cert = certify(sys_, Hinge(gap=0.01).double(), u, time_limit=30)
+    cert = certify(sys_, Hinge(gap=0.01).double(), u, max_boxes=50_000)
     assert cert.status == "refused" and "discontinuous" in cert.reason
 
 
 def test_false_c1_declaration_is_refused():
     sys_ = Stable()
     u = controllers.make("linear", sys_, K=[[1.0, 0.0]]).double()
-    cert = certify(sys_, Hinge(c1=True).double(), u, time_limit=30)
+    cert = certify(sys_, Hinge(c1=True).double(), u, max_boxes=50_000)
     assert cert.status == "refused" and "c1=True" in cert.reason
 
 
@@ -257,15 +267,14 @@ def test_kink_in_the_system_and_in_the_controller_keeps_certificates_true():
     sys_ = Stable(kink=3.0)  # x1' gains 3 (|x1| - 0.5) for |x1| > 0.5: an unstable region there
     u = controllers.make("linear", sys_, K=[[1.0, 0.0]]).double()
     v = vnets.make("quadratic", 2).double()
-    cert = certify(sys_, v, u, time_limit=60)
-    assert cert.status != "refused", cert.reason
-    if cert.certified:
-        assert _holds_on_samples(sys_, v, u, cert)
-    sat = Saturated(0.3, 0.3)
-    u = controllers.make("linear", sat, K=[[2.0, 0.0], [0.5, 0.0]]).double()
-    cert = certify(sat, v, u, time_limit=60)
-    if cert.certified:
-        assert _holds_on_samples(sat, v, u, cert)
+    cert = certify(sys_, v, u, max_boxes=200_000)
+    assert cert.certified, cert.reason
+    assert _holds_on_samples(sys_, v, u, cert)
+    sat = Saturated(0.3, 0.3)  # u1 = 2 x1 saturates at |x1| = 0.15: a kink in the controller
+    u = controllers.make("linear", sat, K=[[-2.0, 0.0], [0.5, 0.0]]).double()
+    cert = certify(sat, v, u, max_boxes=200_000)
+    assert cert.certified, cert.reason
+    assert _holds_on_samples(sat, v, u, cert)
 
 
 def test_paper_eq12_g_is_c1_and_a_fake_c1_is_caught():
@@ -307,8 +316,8 @@ def test_nan_in_the_closed_loop_is_a_refusal():
     u = controllers.make("linear", sys_, K=[[1.0, 0.0]]).double()
     with torch.no_grad():
         u.K[0, 1] = float("nan")
-    cert = certify(sys_, vnets.make("quadratic", 2).double(), u, time_limit=10)
-    assert not cert.certified
+    cert = certify(sys_, vnets.make("quadratic", 2).double(), u, max_boxes=50_000)
+    assert not cert.certified and cert.status == "refused"
 
 
 # -- symbolic == torch ------------------------------------------------------------------------
@@ -393,15 +402,20 @@ class Bumped(VNet):
         self.P = torch.as_tensor(P, dtype=torch.float64)
         self.p, self.height, self.width2 = p, height, width2
 
-    def _forward(self, x):
+    def _bump(self, x):
         d2 = ((x - torch.tensor(self.p, dtype=x.dtype)) ** 2).sum(-1)
-        return ((x @ self.P.to(x.dtype)) * x).sum(-1) + self.height * torch.exp(-d2 / self.width2)
+        return self.height * torch.exp(-d2 / self.width2)
+
+    def _forward(self, x):  # re-centred: V(0) = 0, so the certificate's premises hold
+        return ((x @ self.P.to(x.dtype)) * x).sum(-1) + self._bump(x) - self._bump(torch.zeros_like(x))
 
     def symbolic(self, x, ops):
-        x1, x2 = ops.unstack(x)
-        d2 = ops.square(x1 - self.p[0]) + ops.square(x2 - self.p[1])
+        def bump(z, o):
+            z1, z2 = o.unstack(z)
+            d2 = o.square(z1 - self.p[0]) + o.square(z2 - self.p[1])
+            return o.exp(d2 * (-1.0 / self.width2)) * self.height
         Px = ops.linear(x, self.P.numpy())
-        return ops.sum(x * Px) + self.height * ops.exp(d2 * (-1.0 / self.width2))
+        return ops.sum(x * Px) + ops.centred(bump, x)
 
 
 @pytest.mark.parametrize("relaxation", ["affine", "centred"])
@@ -424,8 +438,10 @@ def test_a_bump_added_to_a_certified_v_is_refuted_near_the_bump(relaxation):
     near = (res.points - torch.tensor(p, dtype=torch.float64)).norm(dim=-1)
     assert float(near.min()) < 3 * r and (prob.violation(res.points).detach() >= 0).all()
     cert = certify(sys_, v, u, relaxation=relaxation)
-    if cert.certified:  # a lower level may still hold; the bump's violations are then outside it
-        assert _holds_on_samples(sys_, v, u, cert)
+    # the top level is refuted near the bump and a lower level below it holds
+    assert cert.certified and len(cert.counterexamples) and cert.level < plain.level, cert.reason
+    assert _holds_on_samples(sys_, v, u, cert)
+    assert float(v(cert.counterexamples).min()) > cert.level  # every refuting point lies outside the set
 
 
 # -- 5. centred on a sub-vector (a jet built fn(0) on the state's length) -----------------------

@@ -1,5 +1,4 @@
 """Soundness of interval arithmetic, jets and the branch-and-bound verifier."""
-import math
 
 import pytest
 import torch
@@ -129,7 +128,7 @@ def test_known_stable_case_is_verified():
 def test_tiny_violation_is_never_verified_and_is_found():
     from tests.test_falsifiers import _problem
     prob = _problem(threshold=1e-7)  # violating disc of radius ~1e-3 around (0.5, 0.3)
-    res = falsifiers.make("interval", time_limit=60)(prob)
+    res = falsifiers.make("interval", max_boxes=500_000)(prob)
     assert res.status == Status.COUNTEREXAMPLES, res.message
     assert (res.points - torch.tensor([0.5, 0.3], dtype=torch.float64)).norm(dim=-1).max() < 2e-3
     assert (prob.violation(res.points).detach() >= 0).all()

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import nlc.vnets as vnets
-from nlc.analysis import critical_points, grid_local_minima, local_minima
+from nlc.analysis import critical_points, local_minima
 from systems import Box
 from systems.expr import TORCH, sympy_ops
 
