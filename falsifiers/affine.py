@@ -33,7 +33,8 @@ turns each entry's remainder into a slope on a new axis of half-width 1, numbere
 batch's frame, so that later layers carry it with its sign. PolarNet calls it after each
 coupling layer (on values; a jet's derivatives keep their remainders): on the committed 4-state
 certificate the bound of ``V'`` on a whitened box of half-width 0.01 went from 21x the sampled
-range of ``V'`` to 4.8x, and the certificate from 462,020 boxes to 200,194.
+range of ``V'`` to 4.8x, and the certificate from 462,020 boxes to 200,194 (``benchmarks/README.md``,
+"Remainders made symbols").
 
 Every float operation rounds to nearest; its error is bounded by ``(k + 2) eps`` of the
 magnitudes it was computed from (``k`` terms) and added to ``e``, which is itself rounded up,

@@ -527,7 +527,8 @@ class JetOps:
     def track(self, x):
         """The base namespace's ``track`` on the values; the derivatives keep their remainders
         as they are. (Tracking them too saved 8% of the boxes of the committed 4-state
-        certificate and took 2.8x the time: every derivative of every entry adds a symbol.)"""
+        certificate and took 2.8x the time: every derivative of every entry adds a symbol;
+        ``benchmarks/README.md``, "Remainders made symbols".)"""
         return Jet(self.I.track(x.v), x.g, x.h)
 
     def centred(self, fn, x):

@@ -1,6 +1,6 @@
 """Diagnostics of a learned pair (V, u): spurious equilibria, critical points, trajectories, RoA.
 
-These are the stall signatures of the paper's Section 2.2 (see ``shared/notes/stall.md``):
+These are the stall signatures of the paper's Section 2.2 (``docs/stall.md``):
 roots of ``f(x, u(x))`` other than the origin, critical points of ``V`` away from it, and
 trajectories that stop short of the origin.
 """
@@ -204,7 +204,7 @@ class Trajectories:
 def _rk4_step(system: System, controller, dt: float, x: torch.Tensor, trace: bool = True):
     """One classical RK4 step of ``x' = f(x, u(x))``, traced into a TorchScript graph when that
     reproduces the eager step bit for bit on ``x`` (it runs the same kernels without Python's
-    per-operation overhead: 2x faster for the 36 starts of a summary); the eager step otherwise
+    per-operation overhead); the eager step otherwise
     (``trace=False``, a step the tracer cannot follow, or an ``f`` whose Python branches read
     tensor values)."""
     if isinstance(controller, torch.nn.Module):

@@ -336,8 +336,8 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
 
     ``grow``: grow the local ellipsoid on its own quadratic first (step 1); ``None`` (the
     default) grows it from 4 states on, where proving V down to the first ellipsoid's scale
-    took the whole budget; in 2-D the shells cost more boxes than they save (5,058 boxes
-    against 2,574 for the default ``paper_eq12`` run, at the same level).
+    took the whole budget; in 2-D the shells cost more boxes than they save (measured in
+    ``benchmarks/README.md``, "The verifier at 4 and 6 states").
 
     Budgets: ``max_boxes`` boxes in all (every phase draws on the same count), so the verdict
     is a function of the networks alone; ``time_limit`` seconds, off by default, is an explicit
@@ -499,7 +499,7 @@ def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
                                                         s.relaxation, s.branching, s.executor)
     loc.grown_gamma, loc.grown_P = gamma_e, np.asarray(P_e).tolist()
     ellipsoid = (tuple(map(tuple, np.asarray(P_e))), gamma_e)
-    # a fifth of the budget (at least 50,000 boxes): 50,000 did not resolve a 4-state box's faces
+    # a fifth of the budget, and at least 50,000 boxes (a 4-state box has 8 three-dimensional faces)
     c_boundary, used = _boundary_lower_bound(base, max_boxes=max(1, min(max(50_000, s.max_boxes // 5),
                                                                         s.max_boxes - spend.boxes)),
                                              relaxation=s.relaxation)

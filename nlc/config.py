@@ -112,7 +112,9 @@ class RunConfig:
 
     system: ComponentConfig = ComponentConfig("paper_eq12")
     vnet: ComponentConfig = ComponentConfig("polarnet")
-    #: ``auto``: ``mlp`` for a system with inputs, ``none`` for an autonomous one
+    #: ``auto``: ``none`` for an autonomous system; ``lqr_mlp`` where LQR on the linearisation
+    #: exists and its closed loop has no other equilibrium in the domain, else ``mlp``
+    #: (``nlc.components.resolve_controller``; config.json keeps the resolved name)
     controller: ComponentConfig = ComponentConfig("auto")
     falsifier: ComponentConfig = ComponentConfig("pgd")
     verifier: str = "interval"
@@ -131,8 +133,8 @@ class RunConfig:
     figures: bool = True
     #: the two states the figure's contour and phase panels show (``--slice i,j``), others at 0
     figure_slice: list = field(default_factory=lambda: [0, 1])
-    #: torch threads for the run; 0 = one per core. 1 by default: on a shared machine two
-    #: threads were measured 2.6x slower than one (PGD, benchmarks/README.md), idle 1.3x faster
+    #: torch threads for the run; 0 = one per core. 1 by default: two threads beside another busy
+    #: process are several times slower than one (measured in docs/guide.md, "Threads")
     threads: int = 1
     #: user modules imported before names are resolved (``--import``, ``NLC_IMPORT``)
     imports: list = field(default_factory=list)

@@ -1,5 +1,5 @@
 """Training recipes other than the learner/falsifier loop: Wei et al. 2023 and 2025, as adapted
-by the PolarNet paper (Section 4.3 and Appendix D; ``shared/notes/baselines.md``).
+by the PolarNet paper (Section 4.3 and Appendix D; what each changes is in each docstring).
 
 Each recipe trains the given V network and controller in place and returns its history (one
 row per outer iteration). ``nlc.loop.synthesise`` then runs the same final falsifier check,

@@ -74,7 +74,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler-timeout", type=_positive(float), default=5.0,
                    help="seconds to wait for the scheduler (default 5)")
     p.add_argument("--threads", type=int, default=1,
-                   help="torch threads (default 1, as nlc.run: two threads beside a busy process were 4.6x slower)")
+                   help="torch threads (default 1, as nlc.run: safe beside other busy processes; docs/guide.md, 'Threads')")
     return p
 
 

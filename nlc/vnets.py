@@ -311,7 +311,7 @@ class PolarNet(VNet):
         # each coupling layer's relaxation error becomes a symbol of its own (systems.expr
         # track): it then cancels through the next layers' linear maps instead of being
         # multiplied by their absolute weights. On the committed 4-state certificate: 200,194
-        # boxes against 462,020 (README.md, "Falsifiers and verifiers")
+        # boxes against 462,020 (benchmarks/README.md, "Remainders made symbols")
         for layer in self.flow:
             x = ops.track(layer.symbolic(x, ops))
         return ops.sum(x * x)
