@@ -123,6 +123,12 @@ class RunConfig:
     #: the boxes the verifier splits: ``auto`` (state up to 3 states, whitened above), ``state``
     #: or ``whitened`` (``nlc.certify``)
     verify_coordinates: str = "auto"
+    #: how the verifier bounds a box: a name registered in ``falsifiers.verify.RELAXATIONS``
+    #: (``affine``, ``affine+centred``, ``centred``, ``natural``, or a user's; checked once the
+    #: run's ``imports`` are imported)
+    verify_relaxation: str = "affine"
+    #: which side of a box the verifier splits: ``widest`` or ``sensitivity``
+    verify_branching: str = "widest"
     loss: LossConfig = LossConfig()
     loop: LoopConfig = LoopConfig()
     trainer: ComponentConfig = ComponentConfig("cegis")
@@ -155,6 +161,10 @@ class RunConfig:
         _integer("verify_max_boxes", self.verify_max_boxes, minimum=1)
         if self.verify_coordinates not in ("auto", "state", "whitened"):
             raise ConfigError(f"verify_coordinates must be 'auto', 'state' or 'whitened', got {self.verify_coordinates!r}")
+        if not isinstance(self.verify_relaxation, str) or not self.verify_relaxation:
+            raise ConfigError(f"verify_relaxation must be a relaxation's name, got {self.verify_relaxation!r}")
+        if self.verify_branching not in ("widest", "sensitivity"):
+            raise ConfigError(f"verify_branching must be 'widest' or 'sensitivity', got {self.verify_branching!r}")
         if self.verify_time_limit is not None:
             _number("verify_time_limit", self.verify_time_limit, minimum=0.0, strict=True)
         if self.dtype not in ("float32", "float64"):

@@ -29,7 +29,8 @@ import torch
 
 import falsifiers
 from falsifiers.dreal import SolverUnavailable
-from nlc_registry import RunFailure, UnknownNameError
+from falsifiers.verify import relaxation_named
+from nlc_registry import ParameterError, RunFailure, UnknownNameError
 from .certificate import certify
 from .components import build, resolve_controller, saved_controller
 from .config import ConfigError, RunConfig
@@ -246,7 +247,11 @@ def _checked_components(config, resume):
     elif config.trainer.params:
         raise ConfigError(f"trainer 'cegis' takes its settings from loop.*, got trainer.params {config.trainer.params}")
     config = resolve_controller(config)  # the name it resolves to is what config.json keeps
-    system, vnet, ctrl, falsifier = build(config)
+    system, vnet, ctrl, falsifier = build(config)  # imports the run's modules first
+    try:
+        relaxation_named(config.verify_relaxation)
+    except ParameterError as e:
+        raise ConfigError(f"verify_relaxation: {e}") from None
     if system.n_states >= 2 and max(config.figure_slice) >= system.n_states:
         raise ConfigError(f"--slice {config.figure_slice[0]},{config.figure_slice[1]}: {system.name} has states "
                           f"0..{system.n_states - 1} ({', '.join(system.state_names) or 'unnamed'}); name two of them")
@@ -542,7 +547,8 @@ def _certify(config, system, vnet, ctrl):
     if config.verifier == "dreal":
         annulus = falsifiers.make("dreal", **({"timeout": config.verify_time_limit} if config.verify_time_limit else {}))
     return certify(system, vnet, ctrl, time_limit=config.verify_time_limit, max_boxes=config.verify_max_boxes,
-                   annulus_verifier=annulus, coordinates=config.verify_coordinates)
+                   annulus_verifier=annulus, coordinates=config.verify_coordinates,
+                   relaxation=config.verify_relaxation, branching=config.verify_branching)
 
 
 def _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, run_path, bar, started) -> RunResult:

@@ -6,7 +6,6 @@ from functools import lru_cache
 
 import numpy as np
 import torch
-from scipy.optimize import brentq
 
 from .base import Box, System, register
 from .params import positive as _positive
@@ -119,6 +118,7 @@ class PaperAppendix(System):
 @lru_cache(maxsize=1)
 def fig1_roots() -> tuple[float, float]:
     """``(P, Q)``: the two smallest positive roots of ``d/dx [x^2 + sin^2(pi x)] = 2x + pi sin(2 pi x)``."""
+    from scipy.optimize import brentq  # here: importing systems stays light
     d = lambda x: 2.0 * x + math.pi * math.sin(2.0 * math.pi * x)
     xs = np.linspace(1e-3, 1.5, 3001)
     vals = [d(x) for x in xs]

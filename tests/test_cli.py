@@ -281,3 +281,11 @@ def test_an_unstabilisable_linearisation_says_which_mode(tmp_path):
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert "cannot be stabilised" in p.stderr and "eigenvalue(s) 1 of A" in p.stderr
+
+
+def test_the_verifier_settings_of_a_run_are_checked_before_it_starts(tmp_path, capsys):
+    assert main(["--system", "paper_eq12", "--set", "verify_relaxation=crown", "--out", str(tmp_path), *TINY]) == 2
+    err = capsys.readouterr().err
+    assert "verify_relaxation" in err and "affine" in err and not list(tmp_path.iterdir())  # nothing written
+    assert main(["--system", "paper_eq12", "--set", "verify_branching=best", "--out", str(tmp_path), *TINY]) == 2
+    assert "verify_branching must be 'widest' or 'sensitivity'" in capsys.readouterr().err

@@ -474,3 +474,20 @@ def test_loop_state_round_trips_through_its_checkpoint(tmp_path):
     assert torch.equal(torch.rand(3, generator=gen2), expected_draw)  # the generator goes on where it was
     for a, b in zip(v.state_dict().values(), v2.state_dict().values()):
         assert torch.equal(a, b)
+
+
+def test_the_run_config_chooses_the_verifier_relaxation_and_branching(tmp_path, monkeypatch):
+    import nlc.loop as loop_mod
+    from nlc.certificate import Certificate, LocalCertificate
+    seen = {}
+
+    def fake(system, vnet, ctrl, **kw):
+        seen.update(kw)
+        return Certificate(False, "unknown", "budget", LocalCertificate(True, ""), stopped_by="max_boxes")
+
+    monkeypatch.setattr(loop_mod, "certify", fake)
+    cfg = tiny(tmp_path, verifier="interval", verify_relaxation="centred", verify_branching="sensitivity",
+               loop={**TINY["loop"], "iterations": 4}, falsifier={"name": "sampling", "params": {"n_samples": 1}})
+    synthesise(cfg, progress=False)
+    assert (seen["relaxation"], seen["branching"]) == ("centred", "sensitivity")
+    assert json.loads((next(tmp_path.iterdir()) / "config.json").read_text())["verify_relaxation"] == "centred"
