@@ -200,6 +200,10 @@ class Trajectories:
     def converged_fraction(self) -> float:
         return float(self.converged.double().mean())
 
+    def take(self, rows) -> "Trajectories":
+        """The trajectories ``rows`` (a slice or indices of the batch)."""
+        return Trajectories(self.t, self.states[:, rows], self.left[rows], self.exit_step[rows], self.converged[rows])
+
 
 def _rk4_step(system: System, controller, dt: float, x: torch.Tensor, trace: bool = True):
     """One classical RK4 step of ``x' = f(x, u(x))``, traced into a TorchScript graph when that

@@ -482,6 +482,11 @@ def _finish(config, system, vnet, ctrl, history, status, wall, run_path, certifi
     summary["certified"] = status == "certified"
     summary["certificate"] = certificate
     if certificate is not None:
+        frac = certificate["area_fraction"]
+        summary.update({"certified_volume": None if frac is None else frac * summary["domain_volume"],
+                        # certified / simulated: how much of the region the certificate covers
+                        "certified_of_simulated": None if frac is None or not summary["simulated_roa_fraction"]
+                        else frac / summary["simulated_roa_fraction"]})
         summary.update({"certified_level": certificate["level"], "certified_area_fraction": certificate["area_fraction"],
                         "verifier_boxes": certificate["boxes"], "verifier_time_s": certificate["wall_time_s"]})
     write_history(history, run_path / "history.csv")

@@ -18,6 +18,9 @@ from . import analysis
 __all__ = ["SIM_TIME", "provenance", "summarise", "detect", "initial_states", "stall_signature", "at_counterexamples"]
 
 SIM_TIME = 50.0  # seconds of simulated closed loop for the converged fraction (slow decays need it)
+#: uniform samples of the whole box simulated with the 36 (in the same batch: the batch's cost is
+#: its steps, not its size) whose converged fraction estimates the true region of attraction
+ROA_SAMPLES = 1000
 
 
 def at_counterexamples(system, vnet, ctrl, pts):
@@ -71,8 +74,11 @@ def detect(config, system, vnet, ctrl):
 
 def summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall, certified_level=None) -> dict:
     eqs, crit = detect(config, system, vnet, ctrl)
-    x0 = initial_states(system).to(next(vnet.parameters()).dtype)
-    traj = analysis.simulate(system, ctrl, x0, t_final=SIM_TIME, dt=0.01)
+    dtype = next(vnet.parameters()).dtype
+    x0 = initial_states(system).to(dtype)
+    roa_x0 = system.domain.sample(ROA_SAMPLES, torch.Generator().manual_seed(config.seed + 13), dtype=dtype)
+    both = analysis.simulate(system, ctrl, torch.cat([x0, roa_x0]), t_final=SIM_TIME, dt=0.01)
+    traj, roa = both.take(slice(0, len(x0))), both.take(slice(len(x0), None))
     level, area = analysis.estimate_roa_level(vnet, system, ctrl, n_samples=50_000,
                                               exclude_radius=config.loop.exclude_radius)
     summary = {
@@ -86,6 +92,11 @@ def summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall
         "n_trajectories": int(len(x0)),
         "roa_level_estimate": level if math.isfinite(level) else None,
         "roa_area_fraction_estimate": area,
+        # the region's size: the box, and the fraction of its uniform samples whose simulated
+        # trajectories converge (an estimate of the true region of attraction, not a proof)
+        "domain_volume": system.domain.volume(),
+        "simulated_roa_fraction": roa.converged_fraction,
+        "simulated_roa_samples": ROA_SAMPLES,
         "stall_signature": stall,
         "vnet_structurally_positive_definite": vnet.positive_definite,
         "vnet_structurally_single_critical_point": vnet.single_critical_point,

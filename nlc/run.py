@@ -131,6 +131,10 @@ def _print_summary(res):
           f"critical points of V away from 0: {len(s['critical_points'])}")
     print(f"trajectories converging: {s['converged_fraction'] * s['n_trajectories']:.0f}/{s['n_trajectories']}   "
           f"estimated RoA level: {s['roa_level_estimate']}  (area fraction {s['roa_area_fraction_estimate']:.3f})")
+    print(f"region: box volume {s['domain_volume']:.4g}; {s['simulated_roa_fraction']:.3f} of {s['simulated_roa_samples']} "
+          "uniform samples converge in simulation"
+          + (f"; certified volume {s['certified_volume']:.4g} ({s['certified_of_simulated']:.2f} of the simulated)"
+             if s.get("certified_volume") is not None and s.get("certified_of_simulated") is not None else ""))
     if s.get("certificate"):
         c = s["certificate"]
         print(f"verifier: {c['status']} — {c['reason']}; {c['boxes']} boxes, {c['wall_time_s']:.1f} s"

@@ -491,3 +491,25 @@ def test_the_run_config_chooses_the_verifier_relaxation_and_branching(tmp_path, 
     synthesise(cfg, progress=False)
     assert (seen["relaxation"], seen["branching"]) == ("centred", "sensitivity")
     assert json.loads((next(tmp_path.iterdir()) / "config.json").read_text())["verify_relaxation"] == "centred"
+
+
+def test_every_summary_reports_the_region_certified_and_simulated(tmp_path, monkeypatch):
+    import nlc.loop as loop_mod
+    from nlc.certificate import Certificate, LocalCertificate
+    monkeypatch.setattr(loop_mod, "_certify", lambda *a: Certificate(True, "certified", "stub", LocalCertificate(True, ""),
+                                                                      0.1, 0.25))
+    cfg = tiny(tmp_path, verifier="interval", loop={**TINY["loop"], "iterations": 4},
+               falsifier={"name": "sampling", "params": {"n_samples": 1}})
+    s = synthesise(cfg, progress=False).summary
+    assert s["status"] == "certified" and s["domain_volume"] == pytest.approx(4.0)  # paper_eq12: (-1, 1)^2
+    assert s["certified_volume"] == pytest.approx(0.25 * 4.0)
+    assert 0 <= s["simulated_roa_fraction"] <= 1 and s["simulated_roa_samples"] == 1000
+    sim = s["simulated_roa_fraction"]  # a barely trained pair: few samples, if any, converge
+    assert s["certified_of_simulated"] == (None if sim == 0 else pytest.approx(0.25 / sim))
+    # the estimate is the simulation's: the same samples simulated on their own agree
+    from nlc import analysis
+    from nlc.report import ROA_SAMPLES, SIM_TIME
+    x = systems.make("paper_eq12").domain.sample(ROA_SAMPLES, torch.Generator().manual_seed(cfg.seed + 13))
+    res = load_run(next(tmp_path.iterdir()))
+    alone = analysis.simulate(res[1], res[3], x.float(), t_final=SIM_TIME, dt=0.01).converged_fraction
+    assert alone == pytest.approx(s["simulated_roa_fraction"], abs=0.01)
