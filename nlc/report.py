@@ -18,9 +18,10 @@ from . import analysis
 __all__ = ["SIM_TIME", "provenance", "summarise", "detect", "initial_states", "stall_signature", "at_counterexamples"]
 
 SIM_TIME = 50.0  # seconds of simulated closed loop for the converged fraction (slow decays need it)
-#: uniform samples of the whole box simulated with the 36 (in the same batch: the batch's cost is
-#: its steps, not its size) whose converged fraction estimates the true region of attraction
-ROA_SAMPLES = 1000
+#: uniform samples of the whole box simulated with the 36, in the same batch, whose converged
+#: fraction estimates the true region of attraction (+/- 3% at one standard deviation; their cost
+#: is measured in benchmarks/README.md, "Where the card's time goes")
+ROA_SAMPLES = 256
 
 
 def at_counterexamples(system, vnet, ctrl, pts):

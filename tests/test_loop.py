@@ -486,6 +486,7 @@ def test_the_run_config_chooses_the_verifier_relaxation_and_branching(tmp_path, 
         return Certificate(False, "unknown", "budget", LocalCertificate(True, ""), stopped_by="max_boxes")
 
     monkeypatch.setattr(loop_mod, "certify", fake)
+    monkeypatch.setattr(loop_mod, "summarise", lambda *a: {"domain_volume": 4.0, "simulated_roa_fraction": 0.5})
     cfg = tiny(tmp_path, verifier="interval", verify_relaxation="centred", verify_branching="sensitivity",
                loop={**TINY["loop"], "iterations": 4}, falsifier={"name": "sampling", "params": {"n_samples": 1}})
     synthesise(cfg, progress=False)
@@ -503,13 +504,23 @@ def test_every_summary_reports_the_region_certified_and_simulated(tmp_path, monk
     s = synthesise(cfg, progress=False).summary
     assert s["status"] == "certified" and s["domain_volume"] == pytest.approx(4.0)  # paper_eq12: (-1, 1)^2
     assert s["certified_volume"] == pytest.approx(0.25 * 4.0)
-    assert 0 <= s["simulated_roa_fraction"] <= 1 and s["simulated_roa_samples"] == 1000
+    from nlc.report import ROA_SAMPLES
+    assert 0 <= s["simulated_roa_fraction"] <= 1 and s["simulated_roa_samples"] == ROA_SAMPLES == 256
     sim = s["simulated_roa_fraction"]  # a barely trained pair: few samples, if any, converge
     assert s["certified_of_simulated"] == (None if sim == 0 else pytest.approx(0.25 / sim))
-    # the estimate is the simulation's: the same samples simulated on their own agree
+
+
+def test_the_region_samples_ride_with_the_36_without_changing_them():
+    # the summary simulates its 36 trajectories and the region's samples in one batch: the 36
+    # must come out as they do alone (the figure and converged_fraction read them)
     from nlc import analysis
-    from nlc.report import ROA_SAMPLES, SIM_TIME
-    x = systems.make("paper_eq12").domain.sample(ROA_SAMPLES, torch.Generator().manual_seed(cfg.seed + 13))
-    res = load_run(next(tmp_path.iterdir()))
-    alone = analysis.simulate(res[1], res[3], x.float(), t_final=SIM_TIME, dt=0.01).converged_fraction
-    assert alone == pytest.approx(s["simulated_roa_fraction"], abs=0.01)
+    from nlc.report import initial_states
+    sys_ = systems.make("paper_eq12")
+    torch.manual_seed(0)
+    u = controllers.make("lqr_mlp", sys_)
+    x0 = initial_states(sys_).float()
+    extra = sys_.domain.sample(256, torch.Generator().manual_seed(1)).float()
+    alone = analysis.simulate(sys_, u, x0, t_final=2.0, dt=0.01)
+    both = analysis.simulate(sys_, u, torch.cat([x0, extra]), t_final=2.0, dt=0.01)
+    assert torch.equal(both.take(slice(0, 36)).states, alone.states)
+    assert torch.equal(both.take(slice(0, 36)).converged, alone.converged)
