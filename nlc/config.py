@@ -137,6 +137,10 @@ class RunConfig:
     dtype: str = "float32"
     out: str = "runs"
     figures: bool = True
+    #: the summary's analysis: spurious equilibria, critical points of V, the 36 simulated
+    #: trajectories and the region's samples, the estimated RoA level and the figure. Off
+    #: (``--no-analysis``), those fields are ``None`` and no figure is drawn
+    analysis: bool = True
     #: the two states the figure's contour and phase panels show (``--slice i,j``), others at 0
     figure_slice: list = field(default_factory=lambda: [0, 1])
     #: torch threads for the run; 0 = one per core. 1 by default: two threads beside another busy
@@ -167,6 +171,8 @@ class RunConfig:
             raise ConfigError(f"verify_branching must be 'widest' or 'sensitivity', got {self.verify_branching!r}")
         if self.verify_time_limit is not None:
             _number("verify_time_limit", self.verify_time_limit, minimum=0.0, strict=True)
+        if not isinstance(self.analysis, bool) or not isinstance(self.figures, bool):
+            raise ConfigError(f"analysis and figures must be true or false, got {self.analysis!r}, {self.figures!r}")
         if self.dtype not in ("float32", "float64"):
             raise ConfigError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         if not isinstance(self.device, str) or not (self.device == "cpu" or self.device.startswith("cuda")):

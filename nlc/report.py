@@ -74,6 +74,22 @@ def detect(config, system, vnet, ctrl):
 
 
 def summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall, certified_level=None) -> dict:
+    summary = {
+        "status": status, "iterations": len(history), "wall_time_s": wall,
+        "final_loss": history[-1]["final_loss"] if history else None,
+        "counterexamples_per_iteration": [h.get("n_counterexamples") for h in history],
+        "trainer": config.trainer.name,
+        "stall_signature": stall,
+        "vnet_structurally_positive_definite": vnet.positive_definite,
+        "vnet_structurally_single_critical_point": vnet.single_critical_point,
+        "seed": config.seed,
+        "domain_volume": system.domain.volume(),
+    }
+    if not config.analysis:  # --no-analysis: the same keys, nothing computed
+        summary.update(dict.fromkeys(("spurious_equilibria", "critical_points", "converged_fraction", "n_trajectories",
+                                      "roa_level_estimate", "roa_area_fraction_estimate", "simulated_roa_fraction",
+                                      "simulated_roa_samples")))
+        return summary
     eqs, crit = detect(config, system, vnet, ctrl)
     dtype = next(vnet.parameters()).dtype
     x0 = initial_states(system).to(dtype)
@@ -82,27 +98,18 @@ def summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall
     traj, roa = both.take(slice(0, len(x0))), both.take(slice(len(x0), None))
     level, area = analysis.estimate_roa_level(vnet, system, ctrl, n_samples=50_000,
                                               exclude_radius=config.loop.exclude_radius)
-    summary = {
-        "status": status, "iterations": len(history), "wall_time_s": wall,
-        "final_loss": history[-1]["final_loss"] if history else None,
-        "counterexamples_per_iteration": [h.get("n_counterexamples") for h in history],
-        "trainer": config.trainer.name,
+    summary.update({
         "spurious_equilibria": [p.as_dict() for p in eqs],
         "critical_points": [p.as_dict() for p in crit],
         "converged_fraction": traj.converged_fraction,
         "n_trajectories": int(len(x0)),
         "roa_level_estimate": level if math.isfinite(level) else None,
         "roa_area_fraction_estimate": area,
-        # the region's size: the box, and the fraction of its uniform samples whose simulated
+        # the region's size: the fraction of uniform samples of the box whose simulated
         # trajectories converge (an estimate of the true region of attraction, not a proof)
-        "domain_volume": system.domain.volume(),
         "simulated_roa_fraction": roa.converged_fraction,
         "simulated_roa_samples": ROA_SAMPLES,
-        "stall_signature": stall,
-        "vnet_structurally_positive_definite": vnet.positive_definite,
-        "vnet_structurally_single_critical_point": vnet.single_critical_point,
-        "seed": config.seed,
-    }
+    })
     if config.figures:
         from .plots import fig4
         summary["figures"] = [str(p.name) for p in fig4(system, vnet, ctrl, traj, crit, eqs, run_path,

@@ -39,6 +39,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one setting, e.g. --set loop.lr_v=1e-3 --set vnet.params.width=16")
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--no-analysis", action="store_true",
+                   help="skip the summary's analysis (equilibria, critical points, trajectories, figure)")
     p.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
                    help="import a module or .py file that registers systems, V networks, ... before names are "
                         "resolved (repeatable; also NLC_IMPORT=mod1,mod2); recorded in the run's config.json")
@@ -92,6 +94,8 @@ def config_from_args(args) -> "RunConfig":
             data["loop"][key] = getattr(args, key)
     if args.no_figures:
         data["figures"] = False
+    if args.no_analysis:
+        data["analysis"] = False
     if args.slice is not None:
         try:
             data["figure_slice"] = [int(k) for k in args.slice.split(",")]
@@ -127,14 +131,18 @@ def _print_summary(res):
     print(f"status: {s['status']}   iterations: {s['iterations']}   wall time: {s['wall_time_s']:.1f} s")
     cex = [c for c in s["counterexamples_per_iteration"] if c is not None]
     print(f"counterexamples per {'iteration' if s.get('trainer', 'cegis') == 'cegis' else 'final check'}: {cex}")
-    print(f"spurious closed-loop equilibria: {len(s['spurious_equilibria'])}   "
-          f"critical points of V away from 0: {len(s['critical_points'])}")
-    print(f"trajectories converging: {s['converged_fraction'] * s['n_trajectories']:.0f}/{s['n_trajectories']}   "
-          f"estimated RoA level: {s['roa_level_estimate']}  (area fraction {s['roa_area_fraction_estimate']:.3f})")
-    print(f"region: box volume {s['domain_volume']:.4g}; {s['simulated_roa_fraction']:.3f} of {s['simulated_roa_samples']} "
-          "uniform samples converge in simulation"
-          + (f"; certified volume {s['certified_volume']:.4g} ({s['certified_of_simulated']:.2f} of the simulated)"
-             if s.get("certified_volume") is not None and s.get("certified_of_simulated") is not None else ""))
+    certified = (f"; certified volume {s['certified_volume']:.4g}" if s.get("certified_volume") is not None else "")
+    if s.get("converged_fraction") is None:  # --no-analysis
+        print(f"analysis skipped (--no-analysis); region: box volume {s['domain_volume']:.4g}{certified}")
+    else:
+        print(f"spurious closed-loop equilibria: {len(s['spurious_equilibria'])}   "
+              f"critical points of V away from 0: {len(s['critical_points'])}")
+        print(f"trajectories converging: {s['converged_fraction'] * s['n_trajectories']:.0f}/{s['n_trajectories']}   "
+              f"estimated RoA level: {s['roa_level_estimate']}  (area fraction {s['roa_area_fraction_estimate']:.3f})")
+        print(f"region: box volume {s['domain_volume']:.4g}; {s['simulated_roa_fraction']:.3f} of "
+              f"{s['simulated_roa_samples']} uniform samples converge in simulation" + certified
+              + (f" ({s['certified_of_simulated']:.2f} of the simulated)"
+                 if s.get("certified_of_simulated") is not None else ""))
     if s.get("certificate"):
         c = s["certificate"]
         print(f"verifier: {c['status']} — {c['reason']}; {c['boxes']} boxes, {c['wall_time_s']:.1f} s"
@@ -164,7 +172,8 @@ def main(argv=None) -> int:
                                                      "verifier", "seed", "steps_per_iteration",
                                                      "device", "dtype", "out", "config", "threads", "slice")
                  if getattr(args, k) is not None] + (["--set"] if args.set else []) + \
-                (["--no-figures"] if args.no_figures else []) + (["--import"] if args.imports else [])
+                (["--no-figures"] if args.no_figures else []) + (["--no-analysis"] if args.no_analysis else []) + \
+                (["--import"] if args.imports else [])
         is_run = (Path(args.resume) / "config.json").is_file() and (Path(args.resume) / "checkpoint.pt").is_file()
         if fixed and is_run:  # (a path that is no run directory is reported as such below)
             print(f"error: --resume continues a run with the settings in its config.json; {', '.join(fixed)} "

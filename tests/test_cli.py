@@ -12,7 +12,7 @@ import pytest
 from nlc.run import main
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["--iterations", "2", "--steps", "5", "--no-figures", "--verifier", "none",
+TINY = ["--iterations", "2", "--steps", "5", "--no-figures", "--no-analysis", "--verifier", "none",
         "--set", "loop.n_initial=128", "--set", "loop.batch_size=64",
         "--set", 'falsifier={"name": "pgd", "params": {"n_starts": 64, "steps": 5}}', "--quiet"]
 
@@ -289,3 +289,11 @@ def test_the_verifier_settings_of_a_run_are_checked_before_it_starts(tmp_path, c
     assert "verify_relaxation" in err and "affine" in err and not list(tmp_path.iterdir())  # nothing written
     assert main(["--system", "paper_eq12", "--set", "verify_branching=best", "--out", str(tmp_path), *TINY]) == 2
     assert "verify_branching must be 'widest' or 'sensitivity'" in capsys.readouterr().err
+
+
+def test_no_analysis_skips_the_summary_analysis_and_says_so(tmp_path, capsys):
+    assert main(["--system", "paper_eq12", "--out", str(tmp_path), *TINY]) == 0  # TINY has --no-analysis
+    assert "analysis skipped (--no-analysis); region: box volume 4" in capsys.readouterr().out
+    s = json.loads((_run_dir(tmp_path) / "summary.json").read_text())
+    assert s["converged_fraction"] is None and s["spurious_equilibria"] is None and s["domain_volume"] == 4.0
+    assert json.loads((_run_dir(tmp_path) / "config.json").read_text())["analysis"] is False

@@ -22,6 +22,7 @@ TINY = {
     "loop": {"iterations": 4, "steps_per_iteration": 15, "n_initial": 256, "batch_size": 128},
     "falsifier": {"name": "pgd", "params": {"n_starts": 128, "steps": 10}},
     "figures": False,
+    "analysis": False,  # the summary's simulation is 5,000 RK4 steps; tests of it turn it on
     "verifier": "none",
 }
 
@@ -500,7 +501,7 @@ def test_every_summary_reports_the_region_certified_and_simulated(tmp_path, monk
     monkeypatch.setattr(loop_mod, "_certify", lambda *a: Certificate(True, "certified", "stub", LocalCertificate(True, ""),
                                                                       0.1, 0.25))
     cfg = tiny(tmp_path, verifier="interval", loop={**TINY["loop"], "iterations": 4},
-               falsifier={"name": "sampling", "params": {"n_samples": 1}})
+               falsifier={"name": "sampling", "params": {"n_samples": 1}}, analysis=True)
     s = synthesise(cfg, progress=False).summary
     assert s["status"] == "certified" and s["domain_volume"] == pytest.approx(4.0)  # paper_eq12: (-1, 1)^2
     assert s["certified_volume"] == pytest.approx(0.25 * 4.0)
