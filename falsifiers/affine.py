@@ -48,7 +48,7 @@ import math
 import torch
 
 # the float64 rounding helpers are the interval module's: one definition of "outward"
-from .interval import _EPS, _TINY, INTERVAL, Interval, Jet, JetOps, _down, _t, _up, nan_to
+from .interval import _EPS, _TINY, INTERVAL, Interval, Jet, JetOps, _down, _t, _up, nan_to, sigmoid_in
 
 __all__ = ["Affine", "AffineOps", "AFFINE", "AFFINE_JET", "dot"]
 
@@ -586,9 +586,9 @@ class AffineOps:
     def softplus(self, x):
         x = self._in(x)
         z = x.interval()
-        sig = lambda iv: INTERVAL.tanh(iv * 0.5) * 0.5 + 0.5  # softplus' = sigmoid, increasing
-        s_c = sig(Interval(x.c, x.c))
-        return x.unary(INTERVAL.softplus(Interval(x.c, x.c)), s_c.mid(), sig(z), INTERVAL.softplus(z))
+        centre = Interval(x.c, x.c)
+        s_c = sigmoid_in(INTERVAL, centre)  # softplus' = sigmoid
+        return x.unary(INTERVAL.softplus(centre), s_c.mid(), sigmoid_in(INTERVAL, z), INTERVAL.softplus(z))
 
     def sin(self, x):
         x = self._in(x)

@@ -440,6 +440,11 @@ class Jet:
         return Jet(f0, g, h)
 
 
+def sigmoid_in(ops, x):
+    """``sigmoid(x) = (1 + tanh(x / 2)) / 2`` in the namespace ``ops`` (softplus' derivative)."""
+    return ops.tanh(x * 0.5) * 0.5 + 0.5
+
+
 class JetOps:
     """The ``systems.expr`` namespace over :class:`Jet`, with values and derivatives in the
     namespace ``base`` (intervals by default; ``falsifiers.affine.AFFINE`` for linear relaxations)."""
@@ -459,7 +464,7 @@ class JetOps:
 
     def softplus(self, x):
         # softplus' = sigmoid(z) = (1 + tanh(z / 2)) / 2, softplus'' = sigmoid (1 - sigmoid)
-        s = self.I.tanh(x.v * 0.5) * 0.5 + 0.5
+        s = sigmoid_in(self.I, x.v)
         return x.unary(self.I.softplus(x.v), s, s * (1.0 - s) if x.h is not None else None)
 
     def sin(self, x):

@@ -403,8 +403,9 @@ def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
             if not len(lo):
                 continue
             d = decide(lo, hi)
-            ok, score = (d.ok, d.score) if isinstance(d, Decision) else (d, None)
-            if isinstance(d, Decision) and d.bound is not None and len(d.bound):
+            d = d if isinstance(d, Decision) else Decision(d)  # a plain (B,) bool tensor
+            ok, score = d.ok, d.score
+            if d.bound is not None and len(d.bound):
                 worst = max(worst, float(d.bound.max()))
             proved += int(ok.sum())
             lo, hi = lo[~ok], hi[~ok]

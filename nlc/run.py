@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from .cli import EXIT_INTERRUPTED, EXIT_OK, EXIT_RUNTIME, EXIT_USAGE, Parser
+from .cli import EXIT_INTERRUPTED, EXIT_OK, EXIT_RUNTIME, Parser, fail
 
 if TYPE_CHECKING:  # the CLI imports torch and the config only when it runs (a fast --help)
     from .config import RunConfig
@@ -163,8 +163,7 @@ def main(argv=None) -> int:
         try:
             import_modules(_imports(args))
         except UsageError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return EXIT_USAGE
+            return fail(str(e))
         _list(args.verbose)
         return EXIT_OK
     if args.resume:
@@ -176,10 +175,9 @@ def main(argv=None) -> int:
                 (["--import"] if args.imports else [])
         is_run = (Path(args.resume) / "config.json").is_file() and (Path(args.resume) / "checkpoint.pt").is_file()
         if fixed and is_run:  # (a path that is no run directory is reported as such below)
-            print(f"error: --resume continues a run with the settings in its config.json; {', '.join(fixed)} "
-                  "cannot be changed on a resumed run (only --iterations N, to go on further; start a new run, "
-                  "or re-verify a finished one with python -m nlc.verify RUN_DIR --max-boxes N)", file=sys.stderr)
-            return EXIT_USAGE
+            return fail(f"--resume continues a run with the settings in its config.json; {', '.join(fixed)} "
+                        "cannot be changed on a resumed run (only --iterations N, to go on further; start a new run, "
+                        "or re-verify a finished one with python -m nlc.verify RUN_DIR --max-boxes N)")
     from .allocator import retain_freed_memory
     from .loop import Interrupted, synthesise
 
@@ -194,11 +192,9 @@ def main(argv=None) -> int:
     except UsageError as e:  # bad input, found before the loop starts
         hint = (" A component defined in your own module or file: --import MODULE_OR_FILE."
                 if isinstance(e, UnknownNameError) else "")
-        print(f"error: {e}{hint}", file=sys.stderr)
-        return EXIT_USAGE
+        return fail(f"{e}{hint}")
     except (RunFailure, OSError) as e:  # the run could not go on (its checkpoint stays on disk)
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_RUNTIME
+        return fail(str(e), EXIT_RUNTIME)
     except Interrupted as e:
         print(f"\n{e}", file=sys.stderr)
         return EXIT_INTERRUPTED
