@@ -5,7 +5,8 @@
 
 Paper setting: Adam (0.9, 0.999, 1e-8), lr 5e-3 with 400 linear warm-up steps, batch 65536,
 10000 steps, uniform samples of (-1, 1)^2. For each fit: test MSE on a 201 x 201 grid, local
-minima away from the origin (dense grid, refined by L-BFGS-B: ``nlc.analysis.local_minima``)
+minima away from the origin (dense grid, refined by a batched damped Newton descent:
+``nlc.analysis.local_minima``; the committed table's runs refined them by L-BFGS-B)
 and critical points away from the origin (multi-start Newton on grad V). Writes
 ``fit_results.csv``, ``fit_table.md`` and ``fig3.png`` (rows: fields; columns: target, then
 one panel per network, seed 0).

@@ -164,7 +164,7 @@ class Affine:
 
     def __init__(self, c, a, e, h, iv=None):
         self.c, self.a, self.e, self.h, self.iv = c, a, e, h, iv
-        self._range = None
+        self._range = self._lin = None
 
     @classmethod
     def variables(cls, lo: torch.Tensor, hi: torch.Tensor) -> "Affine":
@@ -185,8 +185,15 @@ class Affine:
         return self.c.shape
 
     # -- the enclosure ---------------------------------------------------------------------------
+    def lin(self):
+        """``|a| . h`` rounded up (:func:`_lin`), computed once per model: every operation on
+        a model needs it, most of them more than once."""
+        if self._lin is None:
+            self._lin = _lin(self.a, self.h)
+        return self._lin
+
     def radius(self):
-        return (_lin(self.a, self.h) + self.e) * (1 + 2 * _EPS) + _TINY
+        return (self.lin() + self.e) * (1 + 2 * _EPS) + _TINY
 
     def _bounds(self):
         if self._range is None:
@@ -276,7 +283,7 @@ class Affine:
 
     def sum(self, dim):
         k = self.c.shape[dim]
-        lin = _lin(self.a, self.h)
+        lin = self.lin()
         err = (self.c.abs() + lin).sum(dim)
         a = None if self.a is None else self.a.sum(_value_dim(dim))
         return _make(self.c.sum(dim), a, self.e.sum(dim), self.h, err, k, self.interval().sum(dim))
@@ -313,7 +320,7 @@ class Affine:
         absW = W.abs()
         c = self.c.movedim(axis, -1)
         e = self.e.movedim(axis, -1)
-        lin = _lin(self.a, self.h)
+        lin = self.lin()
         lin = lin.movedim(axis, -1) if isinstance(lin, torch.Tensor) else torch.zeros_like(c)
         out_c = c @ W.T
         err = (c.abs() + lin) @ absW.T
@@ -342,7 +349,7 @@ class Affine:
             a = _pad(self.a, m) + _pad(o.a, m)
         else:
             a = _slopes(self.a if self.a is not None else o.a, c.shape)
-        err = self.c.abs() + o.c.abs() + _lin(self.a, h) + _lin(o.a, h)
+        err = self.c.abs() + o.c.abs() + self.lin() + o.lin()
         return _make(c, a, self.e + o.e, h, err, 2, self.interval() + o.interval())
 
     __radd__ = __add__
@@ -376,7 +383,7 @@ class Affine:
         o = self._lift(other)
         h = self.h if self.h is not None else o.h
         c1, c2 = self.c, o.c
-        l1, l2 = _lin(self.a, h), _lin(o.a, h)
+        l1, l2 = self.lin(), o.lin()
         c = c1 * c2
         m = _axes(self, o)
         terms = []
@@ -395,7 +402,7 @@ class Affine:
     __rmul__ = __mul__
 
     def _square(self):
-        rho = _lin(self.a, self.h) + self.e
+        rho = self.lin() + self.e
         q = 0.5 * rho * rho
         c = self.c * self.c + q
         a = None if self.a is None else (2.0 * self.c).unsqueeze(-1) * self.a
@@ -419,7 +426,7 @@ class Affine:
         """``f(self)`` from an enclosure of ``f`` at the centre value, a slope ``alpha`` (any
         finite value is sound; ``f'(c)`` is best) and an enclosure of ``f'`` on the range;
         ``fallback`` (an enclosure of ``f`` on the range) where the derivative is unbounded."""
-        rho = (_lin(self.a, self.h) + self.e) * (1 + 2 * _EPS)
+        rho = (self.lin() + self.e) * (1 + 2 * _EPS)
         dev = torch.maximum((deriv.hi - alpha).abs(), (alpha - deriv.lo).abs())
         mid = 0.5 * (f_c.lo + f_c.hi)
         rad = _up(torch.maximum(f_c.hi - mid, mid - f_c.lo))
@@ -481,7 +488,7 @@ def dot(xs, ys) -> Affine:
     iv = None
     for x, y in zip(xs, ys):
         ax, ay = slopes(x), slopes(y)
-        lx, ly = _lin(x.a, h), _lin(y.a, h)
+        lx, ly = x.lin(), y.lin()
         c = c + x.c * y.c
         a = a + x.c.unsqueeze(-1) * ay + y.c.unsqueeze(-1) * ax
         # the state's part of the product's quadratic term is the form M; the terms with a

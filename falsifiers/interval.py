@@ -36,15 +36,21 @@ def nan_to(x: torch.Tensor, value: float) -> torch.Tensor:
     """``x`` with its NaNs (``inf - inf``, ``0 * inf``) replaced by ``value`` and its infinities
     kept (``torch.nan_to_num`` would turn ``inf`` into the largest float: a finite upper bound
     of an unbounded quantity)."""
-    return torch.where(torch.isnan(x), torch.full_like(x, value), x)
+    return torch.where(torch.isnan(x), value, x)
+
+
+# the targets of nextafter as 0-dim tensors: they broadcast against a tensor on any device, and
+# save the full tensor of infinities that every rounding step would otherwise allocate
+_NEG_INF_T = torch.tensor(-math.inf, dtype=torch.float64)
+_POS_INF_T = torch.tensor(math.inf, dtype=torch.float64)
 
 
 def _down(x):
-    return torch.nextafter(x, torch.full_like(x, -_INF))
+    return torch.nextafter(x, _NEG_INF_T)
 
 
 def _up(x):
-    return torch.nextafter(x, torch.full_like(x, _INF))
+    return torch.nextafter(x, _POS_INF_T)
 
 
 def _widen(lo, hi, ulps: int):
@@ -55,7 +61,7 @@ def _widen(lo, hi, ulps: int):
 
 def _t(x):
     if isinstance(x, torch.Tensor):
-        return x.to(torch.float64)
+        return x if x.dtype == torch.float64 else x.to(torch.float64)
     return torch.as_tensor(x, dtype=torch.float64)
 
 
@@ -67,7 +73,9 @@ class Interval:
     def __init__(self, lo, hi=None):
         lo = _t(lo)
         hi = lo if hi is None else _t(hi)
-        self.lo, self.hi = torch.broadcast_tensors(lo, hi)
+        if lo.shape != hi.shape:
+            lo, hi = torch.broadcast_tensors(lo, hi)
+        self.lo, self.hi = lo, hi
 
     @classmethod
     def point(cls, x):

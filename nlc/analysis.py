@@ -78,29 +78,21 @@ def grid_local_minima(vnet, domain: Box, points_per_axis: int = 201, exclude_rad
 def local_minima(vnet, domain: Box, points_per_axis: int = 201, exclude_radius: float = 1e-2,
                  max_iter: int = 500) -> list[Point]:
     """Local minima of ``V`` away from the origin: grid candidates (:func:`grid_local_minima`)
-    refined by L-BFGS-B inside the domain. A narrow curved valley gives discrete grid minima
-    that are not minima of ``V``; refinement slides those down to the origin, so only points
-    that stay away from it (and off the domain boundary) count."""
-    from scipy.optimize import minimize
-
+    refined by a damped Newton descent inside the domain (:func:`_descend`, all candidates at
+    once). A narrow curved valley gives discrete grid minima that are not minima of ``V``;
+    refinement slides those down to the origin, so only points that stay away from it (and off
+    the domain boundary) count."""
     net = copy.deepcopy(vnet).double()
     cands = grid_local_minima(net, domain, points_per_axis, exclude_radius)
-    bounds = list(zip(domain.lower, domain.upper))
-    found = []
-    for c in cands:
-        def fun(z):
-            x = torch.tensor(z, dtype=torch.float64)[None]
-            v, g = net.value_and_grad(x)
-            return float(v[0]), g[0].numpy().astype(float)
-
-        res = minimize(fun, c.numpy(), jac=True, method="L-BFGS-B", bounds=bounds,
-                       options={"maxiter": max_iter, "gtol": 0.0, "ftol": 0.0})
-        x = torch.tensor(res.x, dtype=torch.float64)
-        on_edge = np.any(np.isclose(res.x, domain.lower) | np.isclose(res.x, domain.upper))
-        if x.norm() > exclude_radius and not on_edge:
-            found.append(x)
+    if not len(cands):
+        return []
+    lower = torch.tensor(domain.lower, dtype=torch.float64)
+    upper = torch.tensor(domain.upper, dtype=torch.float64)
+    x = _descend(net, cands, lower, upper, max_iter)
+    edge = (torch.isclose(x, lower) | torch.isclose(x, upper)).any(-1)
+    found = x[(x.norm(dim=-1) > exclude_radius) & ~edge]
     points = []
-    for p in _dedupe(torch.stack(found), 1e-3) if found else []:
+    for p in _dedupe(found, 1e-3):
         H = torch.autograd.functional.hessian(lambda z: net(z[None])[0], p)
         eig = np.linalg.eigvalsh(H.numpy())
         with torch.no_grad():
@@ -108,19 +100,52 @@ def local_minima(vnet, domain: Box, points_per_axis: int = 201, exclude_radius: 
     return points
 
 
+def _descend(net, x: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, iters: int) -> torch.Tensor:
+    """Levenberg-Marquardt descent of ``V`` from every row of ``x`` at once, projected onto the
+    box ``[lower, upper]``: the step ``-(H + lam I)^{-1} g`` is taken where it lowers ``V`` (then
+    ``lam`` shrinks) and refused otherwise (``lam`` grows, towards a short gradient step), so
+    ``V`` never rises at any point. Newton's curvature follows narrow curved valleys that a
+    first-order method crawls along. A point stops once ``lam`` is so large that no step moves it."""
+    n = x.shape[-1]
+    eye = torch.eye(n, dtype=torch.float64)
+    lam = torch.full((len(x),), 1e-3, dtype=torch.float64)
+    v, g, H = net.value_grad_hessian(x)
+    for _ in range(iters):
+        live = lam < 1e12
+        if not bool(live.any()):
+            break
+        scale = 1.0 + torch.diagonal(H, dim1=-2, dim2=-1).abs().amax(-1)
+        A = H + (lam * scale)[:, None, None] * eye
+        step = torch.linalg.solve(A, -g[..., None])[..., 0]
+        step = torch.nan_to_num(step, nan=0.0, posinf=0.0, neginf=0.0)
+        trial = torch.minimum(torch.maximum(x + step, lower), upper)
+        with torch.no_grad():
+            vt = net(trial)
+        better = live & (vt < v) & torch.isfinite(vt)
+        if bool(better.any()):
+            _, g_b, H_b = net.value_grad_hessian(trial[better])
+            x, v = x.clone(), v.clone()
+            x[better], v[better], g[better], H[better] = trial[better], vt[better], g_b, H_b
+        lam = torch.where(better, lam / 3.0, torch.where(live, lam * 10.0, lam))
+    return x
+
+
 _NEWTON_STEP_TOL = 1e-6
 
 
-def _newton_roots(fun, x0: torch.Tensor, domain: Box, iters: int = 60, tol: float = 1e-9):
+def _newton_roots(fun, x0: torch.Tensor, domain: Box, iters: int = 60, tol: float = 1e-9, fun_and_jac=None):
     """Damped Gauss-Newton on ``fun: (B, n) -> (B, n)`` from many starts at once. Returns the
     end points, their residual norms (``inf`` where the point is not a fixed point of the
-    undamped Newton step, so no residual tolerance accepts it) and the Jacobians there."""
-    jac = torch.func.vmap(torch.func.jacrev(lambda z: fun(z[None])[0]))
+    undamped Newton step, so no residual tolerance accepts it) and the Jacobians there.
+    ``fun_and_jac(x) -> (fun(x), dfun/dx)``: a cheaper route to both (the Jacobian is otherwise
+    taken by ``vmap(jacrev(fun))``)."""
+    if fun_and_jac is None:
+        jac = torch.func.vmap(torch.func.jacrev(lambda z: fun(z[None])[0]))
+        fun_and_jac = lambda z: (fun(z), jac(z))
     x = x0.clone()
     lam = 1e-6
     for _ in range(iters):
-        r = fun(x)
-        J = jac(x)
+        r, J = fun_and_jac(x)
         JT = J.transpose(-1, -2)
         eye = torch.eye(x.shape[-1], dtype=x.dtype)
         step, info = torch.linalg.solve_ex(JT @ J + lam * eye, JT @ r[..., None])
@@ -131,8 +156,7 @@ def _newton_roots(fun, x0: torch.Tensor, domain: Box, iters: int = 60, tol: floa
         x = domain.project(x - step)
         if r.norm(dim=-1).max() < tol:
             break
-    r = fun(x)
-    J = jac(x)
+    r, J = fun_and_jac(x)
     # a root is a fixed point of the undamped (pseudo-inverse) Newton step; a point where the
     # residual is merely small, in a flat valley, is not: the step from it is large
     newton = (torch.linalg.pinv(J, rtol=1e-10) @ r[..., None])[..., 0].norm(dim=-1)
@@ -164,9 +188,9 @@ def critical_points(vnet, domain: Box, exclude_radius: float = 1e-2, starts_per_
     """Critical points of ``V`` (roots of ``grad V``) in the domain away from the origin, each
     classified by its Hessian (``min``, ``max``, ``saddle``)."""
     net = copy.deepcopy(vnet).double()
-    grad = lambda z: net.grad(z, create_graph=True)
+    grad_hessian = lambda z: net.value_grad_hessian(z)[1:]  # forward mode where the network has it
     starts = domain.grid(starts_per_axis if domain.dim <= 3 else 6)
-    x, r, H = _newton_roots(grad, starts, domain)
+    x, r, H = _newton_roots(None, starts, domain, fun_and_jac=grad_hessian)
     x, r, H = x.detach(), r.detach(), H.detach()
     inside = domain.contains(x) & (r < tol) & (x.norm(dim=-1) > exclude_radius)
     roots, Hs = x[inside], H[inside]

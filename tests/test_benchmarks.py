@@ -37,7 +37,7 @@ def test_detectors_count_the_analytic_fields_minima(name, minima):
 def test_synthesis_quick_grid_writes_tables_and_skips_finished_cells(tmp_path, capsys):
     # one V back end through all three trainers: every row, partition and re-run rule is there
     argv = ["--quick", "--out", str(tmp_path), "--systems", "scalar_fig1", "--vnets", "polarnet",
-            "--trainers", "cegis", "wei2023", "wei2025", "--verify-time", "5"]
+            "--trainers", "cegis", "wei2023", "wei2025", "--verify-max-boxes", "3000"]
     assert synthesis.main(argv) == 0
     table = (tmp_path / "table_scalar_fig1.md").read_text()
     for trainer in ("cegis", "wei2023", "wei2025"):
@@ -127,12 +127,33 @@ def test_synthesis_on_a_dask_local_cluster(tmp_path):
     distributed = pytest.importorskip("dask.distributed", reason="dask[distributed] is in the dev extra")
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
         argv = ["--quick", "--out", str(tmp_path), "--systems", "scalar_fig1", "--vnets", "polarnet",
-                "--trainers", "cegis", "--verify-time", "5", "--scheduler", cluster.scheduler_address]
+                "--trainers", "cegis", "--verify-max-boxes", "3000", "--scheduler", cluster.scheduler_address]
         assert synthesis.main(argv) == 0
     s = json.loads(next(tmp_path.glob("cells/*/summary.json")).read_text())
     assert s["status"] in ("certified", "falsifier_clean", "unknown", "budget_exhausted", "stalled", "counterexamples")
 
 
+def test_stress_cells_pretrain_on_the_multi_minimum_field():
+    # the stress scenario's cell config, and the pre-training it asks for: V fits the field
+    from nlc.config import RunConfig
+    from nlc.risk import pretrain_v
+    import nlc.vnets
+    import systems
+    cfg = RunConfig.from_dict(synthesis.cell_config("paper_eq12", "polarnet", "cegis", 0, quick=True,
+                                                    stress="c_nine_minima"))
+    assert cfg.loop.pretrain_target == "field:c_nine_minima" and cfg.loop.pretrain_steps == 300
+    system, vnet = systems.make("paper_eq12"), nlc.vnets.make("polarnet", 2)
+    x = system.domain.sample(4096, torch.Generator().manual_seed(1), dtype=torch.float32)
+    target = FIELDS["c_nine_minima"](x)
+    with torch.no_grad():
+        before = float(((vnet(x) - target) ** 2).mean())
+    pretrain_v(system, vnet, None, cfg, torch.Generator().manual_seed(0))  # the field needs no controller
+    with torch.no_grad():
+        after = float(((vnet(x) - target) ** 2).mean())
+    assert after < 0.5 * before
+
+
+@pytest.mark.slow  # the fast test above covers the config and the pre-training; this is the whole cell
 def test_stress_scenario_starts_from_a_multi_minimum_fit(tmp_path):
     argv = ["--quick", "--stress", "--out", str(tmp_path), "--systems", "paper_eq12", "--vnets", "polarnet",
             "--trainers", "cegis", "--verify-time", "5"]
@@ -227,3 +248,15 @@ def test_verdicts_reads_a_committed_bundle(capsys):
     assert verdicts.main([str(grid)]) == 0
     assert "| paper_eq12__cegis__polarnet__s0 | certified |" in capsys.readouterr().out
     assert verdicts.main([str(grid / "nothing")]) == 2
+
+
+def test_verify_throughput_prints_a_row_per_run(capsys):
+    from benchmarks import verify_throughput
+    from pathlib import Path
+    card = str(Path(__file__).parents[1] / "benchmarks/results/grid/paper_eq12/cells/paper_eq12__cegis__polarnet__s0")
+    assert verify_throughput.main([card, "--batches", "4", "16", "--reps", "1", "--max-boxes", "300"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 3 and lines[0].count("|") == lines[2].count("|")
+    cols = [c.strip() for c in lines[2].strip("|").split("|")]
+    assert cols[0] == "paper_eq12__cegis__polarnet__s0" and cols[1] == "2"
+    assert cols[4] in ("certified", "unknown") and int(cols[5].replace(",", "")) > 0

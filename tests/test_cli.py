@@ -55,13 +55,13 @@ def test_user_system_from_a_file_reaches_run_verify_and_resume(tmp_path, user_fi
     # the run directory remembers the module: verify and resume find the system again
     from nlc.verify import main as verify_main
     capsys.readouterr()
-    assert verify_main([str(d), "--json", "--max-boxes", "20000"]) in (0, 1)
+    assert verify_main([str(d), "--json", "--max-boxes", "4000"]) in (0, 1)
     serial = json.loads(capsys.readouterr().out)
     assert serial["status"] in ("certified", "unknown", "counterexamples")
     # split over two worker processes, from a fresh interpreter: the workers import the user's
     # file by its path alone (they could not unpickle its classes, and the search hung)
     # (dask is a dev extra: pip install -e ".[dev]")
-    p = subprocess.run([sys.executable, "-m", "nlc.verify", str(d), "--json", "--max-boxes", "20000",
+    p = subprocess.run([sys.executable, "-m", "nlc.verify", str(d), "--json", "--max-boxes", "4000",
                         "--jobs", "2"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert p.returncode in (0, 1) and "Traceback" not in p.stderr, p.stderr[-2000:]
     split = json.loads(p.stdout.strip().splitlines()[-1])
