@@ -22,7 +22,10 @@ COLUMNS = ["cell", "status", "iterations", "first clean", "verifier", "verifier 
 def _stop(reason: str | None) -> str:
     if not reason:
         return "-"
-    for key, short in (("lower bound on the domain boundary", "boundary bound"),
+    for key, short in (("lower bound on the domain boundary", "boundary bound"),  # the verifier before 2026-12-17
+                       ("on the domain boundary not proved", "boundary (budget)" if "boxes" in reason else "boundary"),
+                       ("a point of the domain boundary has", "boundary refuted"),
+                       ("not positive on the domain boundary", "boundary bound"),
                        ("sublevel annulus", "decrease (budget)" if "max_boxes" in reason else "decrease"),
                        ("not Hurwitz", "linearisation not Hurwitz"), ("premise", "premise")):
         if key in reason:

@@ -9,8 +9,9 @@
    quadratic itself proves ``(x^T P x)' < 0`` on shells ``{x^T P x <= 4^k gamma}`` minus the last
    ellipsoid proved, inside the domain; each proved ellipsoid is in the region of attraction by
    the argument of step 2. (On a trained cart-pole the radius grows from 0.0004 to 0.015.)
-2. Neural: ``c2`` below a sound lower bound of ``V`` on the domain boundary, and ``V' < 0``
-   proved on every box of ``S = {x in D : V(x) <= c2}`` that does not lie wholly in ``E``
+2. Neural: ``V > c2`` proved on the domain boundary (``c2`` below a sound minimum of V there,
+   or, where the budget gives none that is positive, by branch and bound on the faces for that
+   level alone, :class:`_Boundary`), and ``V' < 0`` proved on every box of ``S = {x in D : V(x) <= c2}`` that does not lie wholly in ``E``
    (``x^T P x <= gamma`` bounded on the box, or the box inside ``E``'s inscribed ball; ``E``
    the grown ellipsoid).
    Then every trajectory from ``S`` converges to the origin: while it is outside ``E``, V
@@ -39,7 +40,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from falsifiers import Condition, Problem, Region, Status
+from falsifiers import Condition, Problem, Region, Result, Status
 from falsifiers.interval import INTERVAL, Interval, Jet, JetOps
 from falsifiers.coords import Coordinates
 from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bisect, bound_value, grid_cells
@@ -54,6 +55,8 @@ COORDINATES = ("auto", "state", "whitened")
 
 _JET = JetOps()
 _SAFETY = 1 - 1e-6
+#: the top level tried, as a fraction of V's least value sampled on the domain boundary
+_TOP = 0.995
 _UP = 1 + 1e-12  # rounds a norm computed in float64 (a few operations per entry) upwards
 _EPS = float(np.finfo(np.float64).eps)
 
@@ -190,6 +193,16 @@ def _spectral_bounds(A: np.ndarray, P: np.ndarray) -> tuple[float, float, float]
     return lam_q, float(eig_p.min()) - slack(P), float(eig_p.max()) + slack(P)
 
 
+def _face_cells(domain, splits: int = 8):
+    """The faces of the domain box as degenerate cells (``lo_i = hi_i`` on the face's axis),
+    ``splits`` per free axis (fewer above 3 states: about 1024 a face)."""
+    lo_d, hi_d = domain.tensors(torch.float64)
+    n = len(lo_d)
+    k = max(2, min(splits, int(round(1024 ** (1 / (n - 1)))))) if n > 1 else 1
+    faces = [grid_cells(lo_d, hi_d, k, fixed=(i, side)) for i in range(n) for side in (lo_d[i], hi_d[i])]
+    return torch.cat([f[0] for f in faces]), torch.cat([f[1] for f in faces])
+
+
 def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float = 0.02,
                           splits: int = 8, relaxation: str = "affine",
                           stages: tuple = (0.9, 0.5, 0.2)) -> tuple[float, int]:
@@ -205,11 +218,7 @@ def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float
     final tolerance spent a 4-state budget on cells that were nearly done and returned the
     bound of its worst, unrefined cell: 0 where V's boundary minimum is 0.125)."""
     lo_d, hi_d = problem.region.domain.tensors(torch.float64)
-    n = len(lo_d)
-    k = max(2, min(splits, int(round(1024 ** (1 / (n - 1)))))) if n > 1 else 1  # <= ~1024 cells a face
-    faces = [grid_cells(lo_d, hi_d, k, fixed=(i, side)) for i in range(n) for side in (lo_d[i], hi_d[i])]
-    cells_lo, cells_hi = [f[0] for f in faces], [f[1] for f in faces]
-    lo, hi = torch.cat(cells_lo), torch.cat(cells_hi)
+    lo, hi = _face_cells(problem.region.domain, splits)
     tolerances = [t for t in stages if t > rtol] + [rtol]
     with torch.no_grad():
         lb = bound_value(problem, lo, hi, relaxation).lo
@@ -237,6 +246,63 @@ def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float
                 lb = torch.cat([lb[keep], new_lb])
                 bound = max(bound, least(lb))  # every round's partition gives a sound bound
     return bound, used
+
+
+def sampled_boundary_minimum(system, v64, samples: int = 200_000) -> float:
+    """The least V among uniform samples of the domain box's faces (seed 0): not a bound, the
+    top level that :func:`certify` tries to prove below."""
+    x = system.domain.boundary_sample(samples, torch.Generator().manual_seed(0), dtype=torch.float64)
+    with torch.no_grad():
+        return float(v64(x).min())
+
+
+class _Boundary:
+    """``V > c`` on the boundary of the domain box, proved for the level ``c`` being certified
+    (step 2 needs nothing more of the boundary). Branch and bound on the faces: a cell whose
+    lower bound of V exceeds ``c`` is done, the others are split along their widest free side;
+    a cell centre where V is proved ``<= c`` refutes the level (``{V <= c}`` reaches the
+    boundary). A lower level needs coarser cells than a sound minimum of V over the boundary
+    would: on 5-dimensional faces that is the difference between a proof and none. What was
+    proved or refuted is kept: a proof at ``c`` holds below it, a refutation above."""
+
+    def __init__(self, problem: Problem, relaxation: str, min_width: float = 1e-7):
+        self.problem, self.relaxation, self.min_width = problem, relaxation, min_width
+        self.proved, self.refuted = -math.inf, math.inf
+
+    def above(self, c: float, max_boxes: int) -> tuple[bool | None, int, str, str | None]:
+        """``(True, boxes, "", None)`` proved, ``(False, boxes, why, None)`` refuted, ``(None,
+        boxes, why, stop)`` undecided: ``stop`` is ``"max_boxes"`` (within ``max_boxes`` boxes)
+        or ``"min_width"``."""
+        if c <= self.proved:
+            return True, 0, "", None
+        if c >= self.refuted:
+            return False, 0, f"a point of the domain boundary has V <= {self.refuted:.4g}", None
+        domain = self.problem.region.domain
+        lo_d, hi_d = domain.tensors(torch.float64)
+        lo, hi = _face_cells(domain)
+        used = 0
+        with torch.no_grad():
+            while len(lo):
+                if used + len(lo) > max_boxes:
+                    return None, used, f"V > {c:.4g} on the domain boundary not proved within {max_boxes} boxes", \
+                        "max_boxes"
+                used += len(lo)
+                open_ = ~(bound_value(self.problem, lo, hi, self.relaxation).lo > c)  # a NaN bound is open
+                lo, hi = lo[open_], hi[open_]
+                if not len(lo):
+                    break
+                centre = 0.5 * (lo + hi)
+                v_hi = self.problem.vnet.symbolic(Interval(centre, centre), INTERVAL).hi
+                if bool((v_hi <= c).any()):
+                    self.refuted = min(self.refuted, c)
+                    return False, used, f"a point of the domain boundary has V <= {c:.4g}", None
+                rel = (hi - lo) / (hi_d - lo_d)
+                if not bool((rel > self.min_width).any(-1).all()):
+                    return None, used, f"V > {c:.4g} on the domain boundary not proved at the minimum cell width", \
+                        "min_width"
+                lo, hi = bisect(lo, hi, torch.argmax(rel, dim=-1))
+        self.proved = max(self.proved, c)
+        return True, used, "", None
 
 
 def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxation: str, branching: str,
@@ -316,11 +382,15 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     """Certify asymptotic stability of the origin with region of attraction ``{V <= c2}``.
 
     The certified level ``c2``: first just below a sound lower bound of ``V`` on the domain
-    boundary, with half of the budget; if that is not proved, a ladder of ``level_steps - 1``
+    boundary (or, where none is positive, 0.995 of the least ``V`` sampled there), with half of
+    the budget; if that is not proved, a ladder of ``level_steps - 1``
     levels that doubles up from ``2^-(level_steps - 1)`` of it, each rung with all that is
     left, then one rung ``sqrt(2)`` above the highest proved, and the highest rung proved. The
     rungs are fractions of the top level, whatever counterexamples the top level's search found
-    first, so a serial and a split search (``executor``) certify the same level.
+    first, so a serial and a split search (``executor``) certify the same level. A level above
+    the sound lower bound is first proved below ``V`` on the boundary (``V > c2`` on every face,
+    with up to a fifth of the budget, and at least 50,000 boxes, for each level not yet decided
+    there).
     ``annulus_verifier``: the sound method for that step (default: interval branch and bound;
     ``falsifiers.make("dreal")`` asks dReal instead). The other steps always use intervals.
 
@@ -382,11 +452,14 @@ class CertifySettings:
 
 class _Spend:
     """The box and time budget that the phases of one certificate share, and the last verdict
-    of a level attempt (``last``, and ``stopped_by``: the budget that ended it, if one did)."""
+    of a level attempt (``last``, and ``stopped_by``: the budget that ended it, if one did).
+    ``boundary``: the :class:`_Boundary` proof that gates every level, with at most
+    ``boundary_boxes`` boxes for each level it has not decided yet."""
 
-    def __init__(self, s: CertifySettings, t0: float):
+    def __init__(self, s: CertifySettings, t0: float, boundary: "_Boundary | None" = None, boundary_boxes: int = 0):
         self.s, self.t0, self.boxes = s, t0, 0
         self.last, self.stopped_by = None, None
+        self.boundary, self.boundary_boxes = boundary, boundary_boxes
 
     def verifier(self, share: float = 1.0):
         """The verifier of the next phase, with ``share`` of the boxes left and all the time
@@ -404,8 +477,22 @@ class _Spend:
                                 relaxation=s.relaxation, branching=s.branching, executor=s.executor)
 
     def attempt(self, problem: Problem, share: float):
-        """``V' < 0`` on the problem's region (step 2) with ``share`` of the budget left; the
-        verifier's result, or ``None`` when the budget is spent."""
+        """Step 2 at the problem's level: ``V > level`` on the domain boundary, then ``V' < 0``
+        on the problem's region with ``share`` of the budget left; the verifier's result (an
+        ``unknown`` one that says so when the boundary was not proved), or ``None`` when the
+        budget is spent."""
+        if self.verifier(share) is None:
+            return None
+        if self.boundary is not None:
+            ok, used, why, stop = self.boundary.above(problem.region.level,
+                                                      max(1, min(self.boundary_boxes, self.s.max_boxes - self.boxes)))
+            self.boxes += used
+            if not ok:
+                n = problem.region.domain.dim
+                empty = torch.zeros(0, n, dtype=torch.float64)
+                self.last = Result(Status.UNKNOWN, empty, empty[:, 0], {"boxes": used, "stop_reason": stop}, why)
+                self.stopped_by = stop if stop == "max_boxes" else None
+                return self.last
         verifier = self.verifier(share)
         if verifier is None:
             return None
@@ -490,33 +577,41 @@ def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
     if not loc.ok:
         return Certificate(certified=False, status="unknown", reason=loc.reason, local=loc,
                            wall_time_s=time.perf_counter() - t0)
-    spend = _Spend(s, t0)
     transform = _whitening(v64, loc, system.domain) if s.coordinates == "whitened" else None
     base = Problem(system, v64, c64, Region(system.domain, 0.0), Condition())
+    # each level's boundary proof may take a fifth of the budget, and at least 50,000 boxes (a
+    # 4-state box has 8 three-dimensional faces)
+    spend = _Spend(s, t0, _Boundary(base, s.relaxation), max(50_000, s.max_boxes // 5))
     # E grown shell by shell on x^T P x itself (a fifth of the budget); the ball skipped around
     # 0 lies in it (p_norm r^2 < gamma)
     P_e, gamma_e, r_ball, spend.boxes = _grow_ellipsoid(system, c64, loc, max(1, s.max_boxes // 5) if s.grow else 0,
                                                         s.relaxation, s.branching, s.executor)
     loc.grown_gamma, loc.grown_P = gamma_e, np.asarray(P_e).tolist()
     ellipsoid = (tuple(map(tuple, np.asarray(P_e))), gamma_e)
-    # a fifth of the budget, and at least 50,000 boxes (a 4-state box has 8 three-dimensional faces)
-    c_boundary, used = _boundary_lower_bound(base, max_boxes=max(1, min(max(50_000, s.max_boxes // 5),
-                                                                        s.max_boxes - spend.boxes)),
+    # the top level: below a sound minimum of V on the boundary, which proves the boundary for
+    # every level under it; where none is positive within a fifth of the budget (wide cells of
+    # 5-dimensional faces), 0.995 of the least V sampled there, each level then proved on the
+    # faces on its own (_Boundary), the lower rungs with coarser cells
+    c_boundary, used = _boundary_lower_bound(base, max_boxes=max(1, min(spend.boundary_boxes, s.max_boxes - spend.boxes)),
                                              relaxation=s.relaxation)
     spend.boxes += used
-    if not c_boundary > 0:
-        return Certificate(certified=False, status="unknown",
-                           reason=f"V's sound lower bound on the domain boundary is not positive ({c_boundary:.3g}): "
-                                  "no sublevel set of V is proved to stay in the domain",
-                           local=loc, boxes=spend.boxes, wall_time_s=time.perf_counter() - t0)
-    level = c_boundary * _SAFETY
+    if c_boundary > 0:
+        level = spend.boundary.proved = c_boundary * _SAFETY
+    else:
+        sampled = sampled_boundary_minimum(system, v64)
+        if not sampled > 0:
+            return Certificate(certified=False, status="unknown",
+                               reason=f"V is not positive on the domain boundary (V = {sampled:.3g} at a sampled "
+                                      "point): no sublevel set of V stays in the domain",
+                               local=loc, boxes=spend.boxes, wall_time_s=time.perf_counter() - t0)
+        level = sampled * _TOP
 
     def problem_at(c):
         return Problem(system, v64, c64, Region(system.domain, r_ball, level=c, transform=transform,
                                                 exclude_ellipsoid=ellipsoid), Condition())
 
     # the highest level first, with half of the budget: where it is proved (most 2-D runs) that is all
-    res = spend.attempt(problem_at(level), 0.5 if s.level_steps > 1 else 1.0) if level > 0 else None
+    res = spend.attempt(problem_at(level), 0.5 if s.level_steps > 1 else 1.0)
     if res is not None and res.status == Status.VERIFIED:
         return _certified(system, v64, loc, level, level, None, spend)
     if res is not None and spend.stopped_by != "time_limit" and s.level_steps > 1:

@@ -260,3 +260,17 @@ def test_verify_throughput_prints_a_row_per_run(capsys):
     cols = [c.strip() for c in lines[2].strip("|").split("|")]
     assert cols[0] == "paper_eq12__cegis__polarnet__s0" and cols[1] == "2"
     assert cols[4] in ("certified", "unknown") and int(cols[5].replace(",", "")) > 0
+
+
+@pytest.mark.parametrize("reason,short", [
+    ("V's sound lower bound on the domain boundary is not positive (-1e-13): ...", "boundary bound"),
+    ("V' < 0 could not be proved on any sublevel annulus tried (V > 0.00242 on the domain boundary not proved "
+     "within 100000 boxes); budget spent: max_boxes", "boundary (budget)"),
+    ("V' < 0 could not be proved on any sublevel annulus tried (a point of the domain boundary has V <= 0.1)",
+     "boundary refuted"),
+    ("V' < 0 could not be proved on any sublevel annulus tried (stopped by max_boxes with 5962 unproved boxes); "
+     "budget spent: max_boxes", "decrease (budget)"),
+])
+def test_verdicts_names_where_the_verifier_stopped(reason, short):
+    from benchmarks.verdicts import _stop
+    assert _stop(reason) == short

@@ -104,6 +104,37 @@ def test_certified_region_agrees_with_simulation():
     _certified_set_converges(sys_, v, u, cert.level, samples=20000, keep=400, least=100, t_final=30.0)
 
 
+def test_without_a_positive_boundary_minimum_each_level_is_proved_on_the_faces(monkeypatch):
+    """Where the sound minimum of V on the boundary is not positive (6-state PolarNets), the
+    levels are tried below V's sampled boundary minimum, each gated by its own proof of V > c on
+    the faces. Forced here on the LQR pair: the same level is certified as from the sound
+    minimum (within its 0.5%), the boundary's boxes are counted, and the set converges."""
+    import nlc.certificate as nc
+    sys_, v, u, _ = _lqr_pair()
+    ref = certify(sys_, v, u, max_boxes=200_000)
+    monkeypatch.setattr(nc, "_boundary_lower_bound", lambda *a, **k: (-1e-12, 7))
+    seen = []
+    above = nc._Boundary.above
+    monkeypatch.setattr(nc._Boundary, "above", lambda self, c, m: seen.append(c) or above(self, c, m))
+    cert = certify(sys_, v, u, max_boxes=200_000)
+    assert ref.certified and cert.certified, cert.reason
+    top = nc.sampled_boundary_minimum(sys_, v.double()) * nc._TOP
+    assert seen[0] == cert.level == top and abs(cert.level - ref.level) <= 0.006 * ref.level
+    assert cert.boxes > ref.boxes - 7  # the faces' boxes in the count
+    _certified_set_converges(sys_, v, u, cert.level, samples=20000, keep=400, least=100, t_final=30.0)
+
+
+def test_a_level_refuted_on_the_boundary_is_not_certified(monkeypatch):
+    """A boundary proof that fails sends the ladder down, and the reason names the boundary."""
+    import nlc.certificate as nc
+    sys_, v, u, _ = _lqr_pair()
+    monkeypatch.setattr(nc, "_boundary_lower_bound", lambda *a, **k: (0.0, 1))
+    monkeypatch.setattr(nc, "_TOP", 1.5)  # above V's boundary minimum: refuted there
+    cert = certify(sys_, v, u, max_boxes=200_000, level_steps=1)
+    assert not cert.certified and cert.status == "unknown"
+    assert "a point of the domain boundary has V <=" in cert.reason
+
+
 def _saved_lqr_run(d):
     """A run directory holding the LQR pair (what nlc.verify loads)."""
     sys_, v, u, P = _lqr_pair()

@@ -19,7 +19,9 @@ from nlc.run import main
 
 TINY = {
     "system": "paper_eq12",
-    "loop": {"iterations": 4, "steps_per_iteration": 15, "n_initial": 256, "batch_size": 128},
+    # 50 pre-training steps, not 500: no test here needs a well pre-trained V, and 500 took a
+    # third of each run
+    "loop": {"iterations": 4, "steps_per_iteration": 15, "n_initial": 256, "batch_size": 128, "pretrain_steps": 50},
     "falsifier": {"name": "pgd", "params": {"n_starts": 128, "steps": 10}},
     "figures": False,
     "analysis": False,  # the summary's simulation is 5,000 RK4 steps; tests of it turn it on
@@ -218,7 +220,7 @@ sys.exit(main(sys.argv[1:]))
 
 def test_cli_sigkill_then_resume(tmp_path):
     cfg = dict(TINY, out=str(tmp_path / "killed"))
-    cfg["loop"] = dict(cfg["loop"], iterations=8)
+    cfg["loop"] = dict(cfg["loop"], iterations=4)  # killed after 2, resumed for the other 2
     cfg_file = tmp_path / "cfg.json"
     cfg_file.write_text(json.dumps(cfg))
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
@@ -259,7 +261,7 @@ def test_cli_end_to_end_with_figures(tmp_path, capsys):
     rc = main(["--system", "paper_eq12", "--vnet", "polarnet", "--falsifier", "pgd", "--iterations", "2",
                "--steps", "10", "--out", str(tmp_path), "--quiet",
                "--set", "falsifier.params.n_starts=128", "--set", "falsifier.params.steps=5",
-               "--set", "loop.n_initial=256"])
+               "--set", "loop.n_initial=256", "--set", "loop.pretrain_steps=50"])
     assert rc == 0
     out = capsys.readouterr().out
     assert "status:" in out and "run directory:" in out
