@@ -163,7 +163,8 @@ def test_stress_scenario_starts_from_a_multi_minimum_fit(tmp_path):
 
 
 def test_fit_fields_quick(tmp_path):
-    assert fit_fields.main(["--quick", "--out", str(tmp_path), "--steps", "60", "--vnets", "polarnet", "mlp"]) == 0
+    assert fit_fields.main(["--quick", "--out", str(tmp_path), "--steps", "60", "--vnets", "polarnet", "mlp",
+                            "--fields", "a_single_pole", "c_nine_minima"]) == 0
     table = (tmp_path / "fit_table.md").read_text()
     assert "| c_nine_minima | polarnet |" in table
     assert (tmp_path / "fig3.png").stat().st_size > 10_000

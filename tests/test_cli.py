@@ -13,7 +13,7 @@ from nlc.run import main
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--iterations", "2", "--steps", "5", "--no-figures", "--no-analysis", "--verifier", "none",
-        "--set", "loop.n_initial=128", "--set", "loop.batch_size=64",
+        "--set", "loop.n_initial=128", "--set", "loop.batch_size=64", "--set", "loop.pretrain_steps=50",
         "--set", 'falsifier={"name": "pgd", "params": {"n_starts": 64, "steps": 5}}', "--quiet"]
 
 USER_SYSTEM = textwrap.dedent('''
