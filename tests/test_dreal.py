@@ -55,7 +55,7 @@ def test_missing_dreal_is_reported_with_what_to_install():
     assert res.status == Status.UNAVAILABLE and "libibex" in res.message
 
 
-def test_cli_dreal_without_solver_exits_3(tmp_path, capsys):
+def test_cli_dreal_without_solver_exits_2(tmp_path, capsys):
     try:
         import_dreal()
         pytest.skip("dReal imports here")
@@ -65,10 +65,11 @@ def test_cli_dreal_without_solver_exits_3(tmp_path, capsys):
     rc = main(["--falsifier", "dreal", "--iterations", "1", "--steps", "2", "--out", str(tmp_path), "--quiet",
                "--no-figures", "--set", "loop.n_initial=64", "--set", "loop.pretrain_steps=1"])
     err = capsys.readouterr().err
-    assert rc == 3 and "ibex 2.7.4" in err and "Traceback" not in err
+    # a missing optional solver is a usage error (nlc.errors.SolverUnavailable): exit 2, what to install
+    assert rc == 2 and "ibex 2.7.4" in err and "Traceback" not in err
 
 
-def test_cli_verifier_dreal_without_solver_exits_3(tmp_path, capsys):
+def test_cli_verifier_dreal_without_solver_exits_2(tmp_path, capsys):
     try:
         import_dreal()
         pytest.skip("dReal imports here")
@@ -77,7 +78,7 @@ def test_cli_verifier_dreal_without_solver_exits_3(tmp_path, capsys):
     from nlc.run import main
     rc = main(["--verifier", "dreal", "--iterations", "1", "--out", str(tmp_path), "--quiet", "--no-figures"])
     err = capsys.readouterr().err
-    assert rc == 3 and "verifier 'dreal' is unavailable" in err and "ibex 2.7.4" in err
+    assert rc == 2 and "verifier 'dreal' is unavailable" in err and "ibex 2.7.4" in err
     assert not any(tmp_path.iterdir())  # refused before anything was written
 
 
