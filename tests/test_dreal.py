@@ -12,7 +12,7 @@ from falsifiers import Condition, Problem, Region, Status
 from falsifiers.dreal import build_formula, import_dreal
 from systems.expr import sympy_ops
 
-CASES = [("paper_eq12", "polarnet", {"layers": 2, "width": 3}, "lqr_mlp"),
+CASES = [("paper_eq12", "polarnet", {"layers": 2, "width": 2}, "lqr_mlp"),  # width 3: 26,000 sympy ops, 11 s to lambdify
          ("paper_appendix", "quadratic_form", {"width": 3, "depth": 1, "out_features": 3}, "mlp"),
          ("path_following", "lyapunov_net", {"width": 3, "depth": 1}, "linear"),
          ("rigid_body", "sos_eth", {"widths": (3, 4)}, "linear"),
