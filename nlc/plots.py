@@ -22,7 +22,7 @@ def _settled(t, nrm, ok):
 
 def fig4(system, vnet, ctrl, traj, critical, equilibria, out_dir, exclude_radius: float = 0.1,
          name: str = "fig4.png", title: str | None = None, certified_level: float | None = None,
-         estimated_level: float | None = None, plane: tuple[int, int] = (0, 1)) -> list[Path]:
+         estimated_level: float | None = None, plane: tuple[int, int] = (0, 1), region=None) -> list[Path]:
     """Write the Fig. 4 panels for a run; returns the written paths.
 
     (1) contours of V with its critical points (x), spurious equilibria (o), the certified level
@@ -31,7 +31,9 @@ def fig4(system, vnet, ctrl, traj, critical, equilibria, out_dir, exclude_radius
     falsifier's excluded ball dashed; (3) V(x(t)) and ||x(t)|| over the transient. One-state
     systems get V and the closed-loop vector field on a line; for ``n >= 3`` panels (1)-(2) are
     the slice of the ``plane`` states ``(i, j)`` through the origin (the other states 0), with the
-    trajectories projected onto it.
+    trajectories projected onto it. ``region``: ``(x0, converged)``, the summary's uniform samples
+    of the box and whether each one's simulated trajectory converged, drawn under the phase
+    portrait of a 2-state system: the simulated region of attraction beside the certified set.
     """
     import matplotlib
     matplotlib.use("Agg")
@@ -54,7 +56,7 @@ def fig4(system, vnet, ctrl, traj, critical, equilibria, out_dir, exclude_radius
     names = system.state_names or tuple(f"x{k + 1}" for k in range(system.n_states))
     if system.n_states >= 2:
         _plane_panels(fig, ax, system, vnet, ctrl, dtype, states, alive, ok, critical, equilibria, exclude_radius,
-                      certified_level, estimated_level, plane, names)
+                      certified_level, estimated_level, plane, names, region if system.n_states == 2 else None)
     else:
         _line_panels(ax, system, vnet, ctrl, dtype, critical, equilibria, certified_level, names)
     _time_panels(ax, t, v_t, nrm, ok)
@@ -67,7 +69,7 @@ def fig4(system, vnet, ctrl, traj, critical, equilibria, out_dir, exclude_radius
 
 
 def _plane_panels(fig, ax, system, vnet, ctrl, dtype, states, alive, ok, critical, equilibria, exclude_radius,
-                  certified_level, estimated_level, plane, names):
+                  certified_level, estimated_level, plane, names, region=None):
     """Panels (1) and (2) on the plane of the states ``plane`` through the origin."""
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
@@ -107,6 +109,14 @@ def _plane_panels(fig, ax, system, vnet, ctrl, dtype, states, alive, ok, critica
     sliced = "" if system.n_states == 2 else "; slice: other states 0"
     ax[0].set_title("(1) V(x)" + sliced, fontsize=10)
     ax[1].streamplot(X, Y, F[:, i].reshape(g, g), F[:, j].reshape(g, g), color="0.6", density=1.1, linewidth=0.6)
+    sampled = []
+    if region is not None:  # the simulated region of attraction: uniform samples, by their fate
+        r0, conv = region[0].double().numpy(), region[1].numpy().astype(bool)
+        ax[1].plot(r0[conv, i], r0[conv, j], "o", color="tab:green", ms=2.5, alpha=0.6)
+        ax[1].plot(r0[~conv, i], r0[~conv, j], "x", color="0.45", ms=3, alpha=0.6)
+        sampled = [Line2D([], [], marker="o", color="tab:green", ls="", ms=3,
+                          label=f"sample that converges ({int(conv.sum())}/{len(conv)})"),
+                   Line2D([], [], marker="x", color="0.45", ls="", ms=3, label="sample that does not")]
     s = states.double().numpy()
     for k in range(s.shape[1]):
         m = alive[:, k]
@@ -117,7 +127,8 @@ def _plane_panels(fig, ax, system, vnet, ctrl, dtype, states, alive, ok, critica
     ax[1].legend(handles=[Line2D([], [], color="tab:blue", label="converges"),
                           Line2D([], [], color="red", label="does not converge"),
                           Line2D([], [], color="k", ls="--", label=f"excluded ball r = {exclude_radius:g}")]
-                 + ([Line2D([], [], color="green", label="certified level set")] if certified_level is not None else []),
+                 + ([Line2D([], [], color="green", label="certified level set")] if certified_level is not None else [])
+                 + sampled,
                  loc="lower left", fontsize=7, framealpha=0.8)
     ax[1].set_title(f"(2) phase portrait: {int(ok.sum())}/{len(ok)} converge"
                     + ("" if system.n_states == 2 else " (projected)"), fontsize=10)

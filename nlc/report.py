@@ -116,7 +116,8 @@ def summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall
                                                       exclude_radius=config.loop.exclude_radius,
                                                       certified_level=certified_level,
                                                       estimated_level=summary["roa_level_estimate"],
-                                                      plane=tuple(config.figure_slice))]
+                                                      plane=tuple(config.figure_slice),
+                                                      region=(roa_x0, roa.converged))]
     return summary
 
 

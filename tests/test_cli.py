@@ -191,6 +191,29 @@ def test_three_state_figure_is_a_slice(tmp_path):
     assert path.is_file() and path.stat().st_size > 20_000
 
 
+def test_the_figure_draws_the_simulated_region_on_a_2_state_system_only(tmp_path):
+    # the summary's region samples go under the phase portrait in 2-D; a slice of a 3-state
+    # system has no place for them (they are samples of the whole box), so it ignores them
+    import numpy as np
+    import torch
+    import nlc.controllers as controllers
+    import nlc.vnets as vnets
+    import systems
+    from nlc.analysis import simulate
+    from nlc.plots import fig4
+    from nlc.report import initial_states
+    for name, K in (("paper_eq12", None), ("rigid_body", np.eye(3).tolist())):
+        sys_ = systems.make(name)
+        u = controllers.make("linear", sys_, **({} if K is None else {"K": K}))
+        v = vnets.make("polarnet", sys_.n_states)
+        tr = simulate(sys_, u, initial_states(sys_).float(), t_final=1.0, dt=0.01)
+        x0 = sys_.domain.sample(64, torch.Generator().manual_seed(0), dtype=torch.float32)
+        region = (x0, torch.arange(64) % 2 == 0)
+        (a,) = fig4(sys_, v, u, tr, [], [], tmp_path, name="without.png")
+        (b,) = fig4(sys_, v, u, tr, [], [], tmp_path, name="with.png", region=region)
+        assert (a.read_bytes() != b.read_bytes()) == (sys_.n_states == 2), name
+
+
 def test_autonomous_system_end_to_end(tmp_path, capsys):
     out = tmp_path / "runs"
     assert main(["--system", "nonpoly0", "--vnet", "quadratic", "--out", str(out), "--quiet", "--no-figures"]) == 0
