@@ -73,6 +73,11 @@ def detect(config, system, vnet, ctrl):
     return eqs, crit
 
 
+#: the summary's keys that its analysis fills (``None`` each with ``--no-analysis``)
+ANALYSIS_KEYS = ("spurious_equilibria", "critical_points", "converged_fraction", "n_trajectories", "roa_level_estimate",
+                 "roa_area_fraction_estimate", "simulated_roa_fraction", "simulated_roa_samples")
+
+
 def summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall, certified_level=None) -> dict:
     summary = {
         "status": status, "iterations": len(history), "wall_time_s": wall,
@@ -86,9 +91,7 @@ def summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall
         "domain_volume": system.domain.volume(),
     }
     if not config.analysis:  # --no-analysis: the same keys, nothing computed
-        summary.update(dict.fromkeys(("spurious_equilibria", "critical_points", "converged_fraction", "n_trajectories",
-                                      "roa_level_estimate", "roa_area_fraction_estimate", "simulated_roa_fraction",
-                                      "simulated_roa_samples")))
+        summary.update(dict.fromkeys(ANALYSIS_KEYS))
         return summary
     eqs, crit = detect(config, system, vnet, ctrl)
     dtype = next(vnet.parameters()).dtype

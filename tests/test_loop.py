@@ -511,6 +511,12 @@ def test_every_summary_reports_the_region_certified_and_simulated(tmp_path, monk
     assert 0 <= s["simulated_roa_fraction"] <= 1 and s["simulated_roa_samples"] == ROA_SAMPLES == 256
     sim = s["simulated_roa_fraction"]  # a barely trained pair: few samples, if any, converge
     assert s["certified_of_simulated"] == (None if sim == 0 else pytest.approx(0.25 / sim))
+    # --no-analysis gives the same keys, those of the analysis None
+    from nlc.report import ANALYSIS_KEYS
+    bare = synthesise(tiny(tmp_path / "bare", verifier="interval", loop={**TINY["loop"], "iterations": 4},
+                           falsifier={"name": "sampling", "params": {"n_samples": 1}}), progress=False).summary
+    assert bare["status"] == "certified" and set(bare) == set(s) and all(bare[k] is None for k in ANALYSIS_KEYS)
+    assert all(s[k] is not None for k in ANALYSIS_KEYS if k != "roa_level_estimate")
 
 
 def test_the_region_samples_ride_with_the_36_without_changing_them():
