@@ -109,6 +109,7 @@ def _descend(net, x: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, ite
     n = x.shape[-1]
     eye = torch.eye(n, dtype=torch.float64)
     lam = torch.full((len(x),), 1e-3, dtype=torch.float64)
+    x = x.clone()  # updated in place below, row by row
     v, g, H = net.value_grad_hessian(x)
     for _ in range(iters):
         live = lam < 1e12
@@ -124,7 +125,6 @@ def _descend(net, x: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, ite
         better = live & (vt < v) & torch.isfinite(vt)
         if bool(better.any()):
             _, g_b, H_b = net.value_grad_hessian(trial[better])
-            x, v = x.clone(), v.clone()
             x[better], v[better], g[better], H[better] = trial[better], vt[better], g_b, H_b
         lam = torch.where(better, lam / 3.0, torch.where(live, lam * 10.0, lam))
     return x

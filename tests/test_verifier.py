@@ -246,20 +246,28 @@ def test_exclude_ellipsoid_skips_the_proved_inner_set_and_reports_no_point_insid
         Region(prob.region.domain, 1e-6, exclude_ellipsoid=(((1.0, 2.0), (0.0, 1.0)), 1.0))
 
 
+def _edge_points(k: int = 4001):
+    t = torch.linspace(-1, 1, k, dtype=torch.float64)
+    one = torch.ones_like(t)
+    return torch.cat([torch.stack([t, one], -1), torch.stack([t, -one], -1),
+                      torch.stack([one, t], -1), torch.stack([-one, t], -1)])
+
+
+def _random_v(vnet, system="paper_eq12"):
+    """A randomly initialised V of the family ``vnet`` (seed 1) and its problem on the system's box."""
+    torch.manual_seed(1)
+    sys_ = systems.make(system)
+    v = vnets.make(vnet, sys_.n_states).double()
+    return v, Problem(sys_, v, controllers.make("linear", sys_).double(), Region(sys_.domain, 0.0), Condition())
+
+
 @pytest.mark.parametrize("vnet", ["quadratic", "polarnet", "sos_eth"])
 def test_boundary_lower_bound_is_below_and_close_to_the_sampled_minimum(vnet):
     from nlc.certificate import _boundary_lower_bound
-    torch.manual_seed(1)
-    sys_ = systems.make("paper_eq12")
-    v = vnets.make(vnet, 2).double()
-    prob = Problem(sys_, v, controllers.make("linear", sys_).double(), Region(sys_.domain, 0.0), Condition())
+    v, prob = _random_v(vnet)
     bound, used = _boundary_lower_bound(prob, rtol=0.02)
-    t = torch.linspace(-1, 1, 4001, dtype=torch.float64)
-    one = torch.ones_like(t)
-    edge = torch.cat([torch.stack([t, one], -1), torch.stack([t, -one], -1),
-                      torch.stack([one, t], -1), torch.stack([-one, t], -1)])
     with torch.no_grad():
-        sampled = float(v(edge).min())
+        sampled = float(v(_edge_points()).min())
     assert bound <= sampled
     assert bound >= 0.97 * sampled - 1e-9  # refined until within rtol of the best centre value
     assert 0 < used <= 50_000
@@ -271,10 +279,8 @@ def test_boundary_lower_bound_on_a_4_state_box_is_useful_when_the_budget_ends_ea
     PolarNet, whose boundary minimum is 0.6 (and 0 for a trained cart-pole V at 50,000). The
     staged search refines the cells far below first and keeps the best finished round's bound."""
     from nlc.certificate import _boundary_lower_bound
-    torch.manual_seed(1)
-    sys_ = systems.make("cartpole")
-    v = vnets.make("polarnet", 4).double()
-    prob = Problem(sys_, v, controllers.make("linear", sys_).double(), Region(sys_.domain, 0.0), Condition())
+    v, prob = _random_v("polarnet", "cartpole")
+    sys_ = prob.system
     bound, used = _boundary_lower_bound(prob, max_boxes=20_000)
     with torch.no_grad():
         sampled = float(v(sys_.domain.boundary_sample(100_000, torch.Generator().manual_seed(0),
@@ -283,20 +289,10 @@ def test_boundary_lower_bound_on_a_4_state_box_is_useful_when_the_budget_ends_ea
     assert 0.1 * sampled <= bound <= sampled
 
 
-def _edge_points(k: int = 4001):
-    t = torch.linspace(-1, 1, k, dtype=torch.float64)
-    one = torch.ones_like(t)
-    return torch.cat([torch.stack([t, one], -1), torch.stack([t, -one], -1),
-                      torch.stack([one, t], -1), torch.stack([-one, t], -1)])
-
-
 @pytest.mark.parametrize("vnet", ["quadratic", "polarnet", "sos_eth"])
 def test_the_boundary_proof_holds_below_the_boundary_minimum_and_is_refuted_above(vnet):
     from nlc.certificate import _Boundary
-    torch.manual_seed(1)
-    sys_ = systems.make("paper_eq12")
-    v = vnets.make(vnet, 2).double()
-    prob = Problem(sys_, v, controllers.make("linear", sys_).double(), Region(sys_.domain, 0.0), Condition())
+    v, prob = _random_v(vnet)
     with torch.no_grad():
         sampled = float(v(_edge_points()).min())  # the boundary's minimum to a few 1e-7
     below = _Boundary(prob, "affine")
@@ -349,11 +345,8 @@ def test_the_boundary_proof_on_a_4_state_box_at_a_tenth_of_the_sampled_minimum()
     three-dimensional faces within 20,000 boxes (the staged sound minimum this replaced
     reached the same bound with that budget)."""
     from nlc.certificate import _Boundary, sampled_boundary_minimum
-    torch.manual_seed(1)
-    sys_ = systems.make("cartpole")
-    v = vnets.make("polarnet", 4).double()
-    prob = Problem(sys_, v, controllers.make("linear", sys_).double(), Region(sys_.domain, 0.0), Condition())
-    sampled = sampled_boundary_minimum(sys_, v)
+    v, prob = _random_v("polarnet", "cartpole")
+    sampled = sampled_boundary_minimum(prob.system, v)
     ok, used, why, _ = _Boundary(prob, "affine").above(0.1 * sampled, 20_000)
     assert ok is True and used <= 20_000, why
 
