@@ -116,14 +116,18 @@ def check_sympy(n, seed, count):
     xs = sympy.symbols(f"x0:{n}", real=True)
     ops = sympy_ops()
     _, _, pts = _boxes(n, seed)
-    pts = pts[::N_POINTS][:8]
+    # off the kinks at 0 (|x| there: torch's derivative is 0, the dual numbers' sign is +1, and
+    # neither is the derivative, which does not exist); a kink elsewhere has measure zero
+    pts = pts[::N_POINTS][:8] + 1.2345e-3
     direction = torch.linspace(-1.0, 1.0, n, dtype=torch.float64) + 0.3
     for k, tree in enumerate(_trees(n, seed, count, depth=3)):
         v, g, _ = _torch_reference(tree, pts)
         X = np.array(xs, dtype=object)
         expr = evaluate(tree, X, ops)
         dual = evaluate(tree, Dual(X, np.array([float(d) for d in direction], dtype=object)), DualOps(ops))
-        fn = sympy.lambdify(xs, [expr, dual.v, dual.d], modules="numpy")
+        # the math printer: one point at a time, and a Piecewise inside a condition prints as nested
+        # conditional expressions (numpy.select rejects a condition list that holds a select)
+        fn = sympy.lambdify(xs, [expr, dual.v, dual.d], modules="math")
         for i, p in enumerate(pts.tolist()):
             got = np.array(fn(*p), dtype=float)
             want = [float(v[i]), float(v[i]), float(g[i] @ direction)]
