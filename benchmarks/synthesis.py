@@ -32,6 +32,9 @@ RECIPE = {
     "cegis": {},
     "wei2023": {"controller": {"name": "lqr_mlp", "params": {}}},
     "wei2025": {"controller": {"name": "mlp", "params": {"hidden": [16, 16], "bias": False}}},
+    # the first stage's V is of order 1: no margin in a large box's absolute units, and the
+    # controller the first stage labelled with is kept (docs/guide.md, "Trainers")
+    "zubov": {"loss": {"margin_rate": 0.0}, "loop": {"lr_u": 0.0}},
 }
 QUICK = {
     "cegis": {"loop": {"iterations": 4, "steps_per_iteration": 50, "n_initial": 1024, "pretrain_steps": 100},
@@ -40,6 +43,9 @@ QUICK = {
                 "falsifier": {"name": "pgd", "params": {"n_starts": 512, "steps": 20}}},
     "wei2025": {"trainer": {"name": "wei2025", "params": {"epochs": 4, "warmup_epochs": 1}},
                 "falsifier": {"name": "pgd", "params": {"n_starts": 512, "steps": 20}}},
+    "zubov": {"trainer": {"name": "zubov", "params": {"rounds": 2, "steps": 50, "samples": 256, "border_samples": 64}},
+              "loop": {"iterations": 4, "steps_per_iteration": 50, "n_initial": 1024, "lr_u": 0.0},
+              "falsifier": {"name": "pgd", "params": {"n_starts": 512, "steps": 20}}},
 }
 
 

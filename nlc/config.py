@@ -92,8 +92,9 @@ class LoopConfig:
         allowed = ["lqr", "norm", *(f"field:{k}" for k in FIELDS)]
         if self.pretrain_target not in allowed:
             raise ConfigError(f"loop.pretrain_target must be one of {allowed}, got {self.pretrain_target!r}")
-        for k in ("lr_v", "lr_u", "grad_clip"):
+        for k in ("lr_v", "grad_clip"):
             _number(f"loop.{k}", getattr(self, k), minimum=0.0, strict=True)
+        _number("loop.lr_u", self.lr_u, minimum=0.0)  # 0 keeps the controller
         _number("loop.exclude_radius", self.exclude_radius, minimum=0.0)
         if self.region not in ("box", "sublevel"):
             raise ConfigError(f"loop.region must be 'box' or 'sublevel', got {self.region!r}")

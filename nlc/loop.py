@@ -15,6 +15,7 @@ A checkpoint is written atomically after every iteration, so ``resume`` continue
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import logging
@@ -37,7 +38,7 @@ from .config import ConfigError, RunConfig
 from .errors import Interrupted, TrainingDiverged
 from .report import at_counterexamples, detect, initial_states, provenance, stall_signature, summarise
 from .risk import lyapunov_risk, pretrain_v
-from .trainers import TRAINERS, check_name
+from .trainers import REFINED, TRAINERS, check_name
 from .rundir import (FORMAT_VERSION, RUN_FILES, atomic_save, atomic_write_text, load_run, new_run_dir,
                      write_history)
 
@@ -244,6 +245,13 @@ def _checked_components(config, resume):
     if config.trainer.name != "cegis":
         if resume is not None:
             raise ConfigError("--resume continues cegis runs only; re-run the recipe instead")
+        if config.trainer.name in REFINED:
+            from .zubov import check_settings
+            try:
+                TRAINERS.parameters(config.trainer.name)  # the name is known; unknown keys fail in make
+                check_settings(**config.trainer.params)
+            except ParameterError as e:
+                raise ConfigError(str(e)) from None
     elif config.trainer.params:
         raise ConfigError(f"trainer 'cegis' takes its settings from loop.*, got trainer.params {config.trainer.params}")
     config = resolve_controller(config)  # the name it resolves to is what config.json keeps
@@ -287,7 +295,11 @@ def _synthesise(config, ckpt, resume, run_dir, progress, stop_after) -> RunResul
             pretrain_v(system, vnet, ctrl, config, loop.gen)
         # drawn for a recipe too, which gets the generator after it (its runs' numbers depend on that)
         state = LoopState(loop.region.sample(config.loop.n_initial, loop.gen, dtype=loop.dtype))
-        if config.trainer.name != "cegis":
+        if config.trainer.name in REFINED:
+            t0 = time.perf_counter()
+            loop.first_stage()
+            state.wall_time_s = time.perf_counter() - t0  # the run's wall time counts the first stage
+        elif config.trainer.name != "cegis":
             return _run_recipe(config, system, vnet, ctrl, falsifier, loop.region, loop.condition, loop.gen,
                                loop.run_path, loop.bar, started)
     else:
@@ -313,7 +325,7 @@ class _Cegis:
         self.gen = torch.Generator().manual_seed(config.seed)
         lo, hi = system.domain.tensors(self.dtype)
         self.width = hi - lo
-        self.bar = _Progress(config.loop.iterations if config.trainer.name == "cegis" else
+        self.bar = _Progress(config.loop.iterations if config.trainer.name in ("cegis", *REFINED) else
                              config.trainer.params.get("outer", config.trainer.params.get("epochs", 200)), progress)
         self.run_path = None
         # loop.region = "sublevel": V must decrease only inside {V <= level}, level a fraction of
@@ -321,8 +333,10 @@ class _Cegis:
         # the same), but never below V's maximum on the sphere of 3x the excluded radius: a V
         # whose sublevel sets shrank into the excluded ball would leave the falsifier nothing to
         # search (an unstable linearisation then passed as falsifier clean)
-        self.boundary = self.ring = None
-        if config.loop.region == "sublevel":
+        # a refined recipe's first stage adds ``outside``: simulated states that do not converge,
+        # which the level keeps out of {V <= level} in the same way
+        self.boundary = self.ring = self.outside = self.floor = None
+        if config.loop.region == "sublevel" or config.trainer.name in REFINED:
             g = torch.Generator().manual_seed(config.seed + 7)
             self.boundary = system.domain.boundary_sample(8192, g, dtype=self.dtype)
             d = torch.randn(1024, system.n_states, generator=g, dtype=self.dtype)
@@ -332,8 +346,30 @@ class _Cegis:
         if self.boundary is None:
             return None
         with torch.no_grad():
-            return max(self.config.loop.level_fraction * float(self.vnet(self.boundary.to(self.device)).min()),
+            above = self.boundary if self.outside is None else torch.cat([self.boundary, self.outside])
+            return max(self.config.loop.level_fraction * float(self.vnet(above.to(self.device)).min()),
                        float(self.vnet(self.ring.to(self.device)).max()))
+
+    def first_stage(self):
+        """A refined recipe (``zubov``) trains V and the controller before the loop; its history
+        goes to ``<recipe>_history.csv``, the states whose simulated trajectories do not converge
+        under the trained controller bound the loop's level from above, and the risk's lower
+        bound keeps V above ``lower_bound_rate`` times the first stage's V (frozen) instead of
+        ``lower_bound_rate ||x||^2``: the decrease term alone is smaller for a smaller V (it is
+        positively homogeneous in V), and ``||x||^2`` in a large box's units would set V's shape
+        instead of the first stage."""
+        from .zubov import outside_points
+        name = self.config.trainer.name
+        self.bar.phase(f"first stage: {name}")
+        history = TRAINERS.make(name, self.system, self.vnet, self.ctrl, self.gen, **self.config.trainer.params)
+        write_history(history, self.run_path / f"{name}_history.csv")
+        first = copy.deepcopy(self.vnet).requires_grad_(False)
+        self.floor = lambda x: first(x)
+        params = {**TRAINERS.parameters(name), **self.config.trainer.params}
+        sim = dict(mu=params["mu"], t_final=params["sim_time"], dt=params["dt"], converge_tol=params["converge_tol"])
+        self.outside = outside_points(self.system, self.ctrl, torch.Generator().manual_seed(self.config.seed + 11),
+                                      dtype=self.dtype, **sim)
+        self.bar.phase(f"first stage: {len(self.outside)} of 8192 sampled states do not converge")
 
     def checkpoint(self, state: LoopState):
         atomic_save(state.to_checkpoint(self.vnet, self.ctrl, self.opt, self.gen), self.run_path / "checkpoint.pt")
@@ -409,7 +445,7 @@ class _Cegis:
         for _ in range(config.loop.steps_per_iteration):
             idx = torch.randint(0, len(state.data), (min(config.loop.batch_size, len(state.data)),), generator=self.gen)
             x = state.data[idx].to(self.device)
-            loss = lyapunov_risk(self.system, self.vnet, self.ctrl, x, config, self.canonical, level)
+            loss = lyapunov_risk(self.system, self.vnet, self.ctrl, x, config, self.canonical, level, self.floor)
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
             gv.append(_grad_norm(self.vnet.parameters()))

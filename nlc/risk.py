@@ -10,13 +10,16 @@ from .config import ConfigError, RunConfig
 __all__ = ["lyapunov_risk", "pretrain_v"]
 
 
-def lyapunov_risk(system, vnet, ctrl, x, config: RunConfig, canonical: bool, level: float | None = None):
+def lyapunov_risk(system, vnet, ctrl, x, config: RunConfig, canonical: bool, level: float | None = None,
+                  floor=None):
     """The empirical Lyapunov risk on ``x: (N, n)``.
 
     Reduced (eq. 5, with margin and decay rate): ``mean relu(V' + margin + rate ||x||^2 + decay V)``.
     Canonical (eq. 2): adds ``mean relu(-V) + V(0)^2`` for V not positive definite by construction.
     ``level``: the decrease term counts only the points with ``V <= level`` (``loop.region =
     "sublevel"``); the other terms count every point.
+    ``floor``: the function the lower-bound term keeps V above, ``mean relu(lower_bound_rate
+    floor(x) - V)`` (``None``: ``||x||^2``; ``--trainer zubov``: its first stage's V, frozen).
     """
     fx = system.f(x, ctrl(x))
     v, vdot = vnet.value_and_lie(x, fx)
@@ -26,7 +29,8 @@ def lyapunov_risk(system, vnet, ctrl, x, config: RunConfig, canonical: bool, lev
         decrease = decrease * (v.detach() <= level).to(decrease.dtype)
     risk = decrease.mean()
     if c.lower_bound_rate:
-        risk = risk + torch.relu(c.lower_bound_rate * (x * x).sum(-1) - v).mean()
+        below = (x * x).sum(-1) if floor is None else floor(x)
+        risk = risk + torch.relu(c.lower_bound_rate * below - v).mean()
     if canonical:
         v0 = vnet(torch.zeros(1, system.n_states, dtype=x.dtype, device=x.device))
         risk = risk + torch.relu(-v).mean() + (v0 * v0).sum()

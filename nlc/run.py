@@ -26,7 +26,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--vnet", help="registered V network")
     p.add_argument("--controller", help="registered controller")
     p.add_argument("--falsifier", help="registered falsifier")
-    p.add_argument("--trainer", help="training recipe: cegis (default), wei2023, wei2025")
+    p.add_argument("--trainer", help="training recipe: cegis (default), wei2023, wei2025, zubov (large regions: "
+                   "Zubov-guided first stage, then cegis on a sublevel set)")
     p.add_argument("--verifier", choices=["interval", "dreal", "none"],
                    help="verifier run when the falsifier is clean (interval; dreal needs dReal)")
     p.add_argument("--seed", type=int)
@@ -127,10 +128,11 @@ def _list(verbose: bool = False):
 
 
 def _print_summary(res):
+    from .trainers import REFINED
     s = res.summary
     print(f"status: {s['status']}   iterations: {s['iterations']}   wall time: {s['wall_time_s']:.1f} s")
     cex = [c for c in s["counterexamples_per_iteration"] if c is not None]
-    print(f"counterexamples per {'iteration' if s.get('trainer', 'cegis') == 'cegis' else 'final check'}: {cex}")
+    print(f"counterexamples per {'iteration' if s.get('trainer', 'cegis') in ('cegis', *REFINED) else 'final check'}: {cex}")
     certified = (f"; certified volume {s['certified_volume']:.4g}" if s.get("certified_volume") is not None else "")
     if s.get("converged_fraction") is None:  # --no-analysis
         print(f"analysis skipped (--no-analysis); region: box volume {s['domain_volume']:.4g}{certified}")

@@ -4,7 +4,8 @@ by the PolarNet paper (Section 4.3 and Appendix D; what each changes is in each 
 Each recipe trains the given V network and controller in place and returns its history (one
 row per outer iteration). ``nlc.loop.synthesise`` then runs the same final falsifier check,
 verifier and analysis as for the ``cegis`` trainer, so the comparison tables measure every
-recipe the same way.
+recipe the same way. The recipes in ``REFINED`` are a first stage instead: the cegis loop
+refines what they trained (``zubov``: Zubov-guided training for large regions, ``nlc.zubov``).
 """
 from __future__ import annotations
 
@@ -16,10 +17,14 @@ import torch
 from nlc_registry import Registry, UnknownNameError
 from .analysis import lie_derivative
 from .errors import TrainingDiverged
+from .zubov import zubov
 
-__all__ = ["TRAINERS", "wei2023", "wei2025", "names", "check_name"]
+__all__ = ["TRAINERS", "REFINED", "wei2023", "wei2025", "zubov", "names", "check_name"]
 
 TRAINERS: Registry = Registry("trainer")
+TRAINERS.register("zubov")(zubov)
+#: recipes that are the first stage of a cegis run: the loop, on a sublevel set, refines them
+REFINED = ("zubov",)
 
 
 def names() -> list[str]:

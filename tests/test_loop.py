@@ -142,6 +142,11 @@ def test_lower_bound_term_is_added_by_default():
     gap = lyapunov_risk(sys_, v, u, x, RunConfig(), canonical=False) - lyapunov_risk(sys_, v, u, x, off, canonical=False)
     torch.testing.assert_close(gap, torch.relu(0.1 * (x * x).sum(-1) - v(x)).mean())
     assert RunConfig().loss.lower_bound_rate == 0.1 and float(gap) > 0
+    # a floor function in place of |x|^2 (--trainer zubov: its first stage's V)
+    floor = lambda z: 3.0 * (z[:, 0] ** 2)
+    gap = (lyapunov_risk(sys_, v, u, x, RunConfig(), canonical=False, floor=floor)
+           - lyapunov_risk(sys_, v, u, x, off, canonical=False, floor=floor))
+    torch.testing.assert_close(gap, torch.relu(0.1 * floor(x) - v(x)).mean())
 
 
 def test_canonical_risk_adds_positivity():
@@ -282,6 +287,7 @@ def test_cli_list(capsys):
     (["--falsifier", "pgdd"], "Did you mean 'pgd'"),
     (["--iterations", "0"], "loop.iterations must be >= 1, got 0"),
     (["--set", "loop.exclude_radius=-0.1"], "loop.exclude_radius must be >= 0.0, got -0.1"),
+    (["--set", "loop.lr_u=-0.1"], "loop.lr_u must be >= 0.0, got -0.1"),  # 0 is allowed: the controller is kept
     (["--set", "loop.lr_vv=0.1"], "unknown config key 'loop.lr_vv'. Did you mean 'loop.lr_v'"),
     (["--set", "vnet.params.widht=3"], "has no parameter 'widht'. Did you mean 'width'"),
     (["--set", "seed=\"a\""], "seed must be of type int"),
