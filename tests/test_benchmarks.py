@@ -275,3 +275,19 @@ def test_verify_throughput_prints_a_row_per_run(capsys):
 def test_verdicts_names_where_the_verifier_stopped(reason, short):
     from benchmarks.verdicts import _stop
     assert _stop(reason) == short
+
+
+def test_regions_table_reads_the_cells_and_counts_those_reaching_a_reference(tmp_path, capsys):
+    from benchmarks import regions
+    cells = [{"cell": "cells/b__s1", "summary": {"status": "unknown", "wall_time_s": 3.0, "certified_volume": None,
+                                                 "simulated_roa_fraction": 0.5}},
+             {"cell": "cells/a__s0", "summary": {"status": "certified", "wall_time_s": 12.4, "certified_volume": 30.0,
+                                                 "certified_area_fraction": 0.3, "simulated_roa_fraction": 0.6,
+                                                 "certificate": {"boxes": 12345}}}]
+    (tmp_path / "cells.jsonl").write_text("\n".join(json.dumps(c) for c in cells) + "\n")
+    assert regions.main([str(tmp_path), "--reference", "25"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[2] == "| a__s0 | certified | 30 | 0.300 | 0.600 | 0.50 | 12,345 | 12 |"
+    assert out[3] == "| b__s1 | unknown | - | - | 0.500 | - | - | 3 |"
+    assert out[-1] == "1 of 2 cells certify a volume >= 25."
+    assert regions.main([str(tmp_path / "missing")]) == 2
