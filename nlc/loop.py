@@ -358,7 +358,7 @@ class _Cegis:
         ``lower_bound_rate ||x||^2``: the decrease term alone is smaller for a smaller V (it is
         positively homogeneous in V), and ``||x||^2`` in a large box's units would set V's shape
         instead of the first stage."""
-        from .zubov import outside_points
+        from .zubov import OUTSIDE_SAMPLES, outside_points
         name = self.config.trainer.name
         self.bar.phase(f"first stage: {name}")
         history = TRAINERS.make(name, self.system, self.vnet, self.ctrl, self.gen, **self.config.trainer.params)
@@ -366,10 +366,11 @@ class _Cegis:
         first = copy.deepcopy(self.vnet).requires_grad_(False)
         self.floor = lambda x: first(x)
         params = {**TRAINERS.parameters(name), **self.config.trainer.params}
-        sim = dict(mu=params["mu"], t_final=params["sim_time"], dt=params["dt"], converge_tol=params["converge_tol"])
+        sim = dict(mu=params["mu"], t_final=params["sim_time"], dt=params["dt"], converge_tol=params["converge_tol"],
+                   phi=params["phi"])
         self.outside = outside_points(self.system, self.ctrl, torch.Generator().manual_seed(self.config.seed + 11),
                                       dtype=self.dtype, **sim)
-        self.bar.phase(f"first stage: {len(self.outside)} of 8192 sampled states do not converge")
+        self.bar.phase(f"first stage: {len(self.outside)} of {OUTSIDE_SAMPLES} sampled states do not converge")
 
     def checkpoint(self, state: LoopState):
         atomic_save(state.to_checkpoint(self.vnet, self.ctrl, self.opt, self.gen), self.run_path / "checkpoint.pt")

@@ -6,7 +6,11 @@ positive ``phi``, the solution ``W`` of ``grad W . f = -phi (1 - W)`` with ``W(0
 ``V' = -phi``: along a trajectory ``x(t)`` from ``x0``, ``V(x0) = integral_0^inf phi(x(t)) dt``,
 the trajectory's cost to go, finite on R and infinite off it. Here ``phi(x) = mu sum_i
 (x_i / h_i)^2`` with ``h`` the half-widths of the system's box, so the recipe's numbers do not
-depend on the box's units.
+depend on the box's units, divided by default (``phi="box"``) by ``1 - max_i (x_i / h_i)^2``: the
+cost grows without bound towards the box's faces, and V's level sets, which a certificate needs
+inside the box, keep away from them. On the Van der Pol oscillator in Li et al.'s box (seeds 1
+and 4) it certified 54.7 and 106.4 area units where the plain quadratic cost certified 51.3 and
+40.9 (``benchmarks/README.md``, "Large regions").
 
 Each round of :func:`zubov` samples states in a training box, simulates the closed loop from
 them (the batched RK4 of ``nlc.analysis.simulate``, trajectories that leave the system's box
@@ -44,22 +48,35 @@ from systems import Box
 from .analysis import simulate
 from .errors import TrainingDiverged
 
-__all__ = ["cost_to_go", "training_box", "outside_points", "check_settings", "zubov"]
+__all__ = ["OUTSIDE_SAMPLES", "cost_to_go", "training_box", "outside_points", "check_settings", "zubov"]
+
+#: uniform samples of the box simulated after the first stage (:func:`outside_points`)
+OUTSIDE_SAMPLES = 8192
 
 
-def _phi(x, half_widths, mu):
-    return mu * ((x / half_widths) ** 2).sum(-1)
+PHIS = ("quadratic", "box")
+
+
+def _phi(x, half_widths, mu, kind: str = "quadratic"):
+    """``mu sum_i (x_i / h_i)^2``, divided for ``kind="box"`` by ``1 - max_i (x_i / h_i)^2``
+    (floored at 1e-3): a cost that grows without bound towards the box's faces, so that the
+    cost to go, and V's level sets, keep away from them."""
+    z = (x / half_widths) ** 2
+    q = mu * z.sum(-1)
+    if kind == "box":
+        q = q / (1 - z.max(-1).values).clamp_min(1e-3)
+    return q
 
 
 def cost_to_go(system, ctrl, x0, *, mu: float = 1.0, t_final: float = 20.0, dt: float = 0.01,
-               converge_tol: float = 1e-2):
+               converge_tol: float = 1e-2, phi: str = "box"):
     """``(J, converged)`` for the states ``x0: (B, n)``: ``J = integral_0^T phi(x(t)) dt`` by the
     trapezoidal rule on the RK4 trajectory (``phi = mu sum (x_i / h_i)^2``), and whether the
     trajectory converged (stayed in the system's box and ended within ``converge_tol`` of 0).
     ``J`` of a trajectory that did not converge is meaningless (its label is ``W* = 1``)."""
     traj = simulate(system, ctrl, x0, t_final=t_final, dt=dt, converge_tol=converge_tol)
     _, hi = system.domain.tensors(x0.dtype)
-    s = _phi(traj.states, hi, mu)  # (steps + 1, B)
+    s = _phi(traj.states, hi, mu, phi)  # (steps + 1, B)
     J = dt * (0.5 * s[0] + s[1:-1].sum(0) + 0.5 * s[-1])
     return J, traj.converged
 
@@ -71,7 +88,7 @@ def training_box(system, fraction: float) -> Box:
     return Box(tuple((f * lo).tolist()), tuple((f * hi).tolist()))
 
 
-def outside_points(system, ctrl, gen, n: int = 8192, dtype=torch.float64, **simulation) -> torch.Tensor:
+def outside_points(system, ctrl, gen, n: int = OUTSIDE_SAMPLES, dtype=torch.float64, **simulation) -> torch.Tensor:
     """States of ``n`` uniform samples of the system's box whose simulated trajectory does not
     converge (``(K, n_states)``): a set that no sublevel set of a Lyapunov function of this
     controller may reach."""
@@ -81,7 +98,7 @@ def outside_points(system, ctrl, gen, n: int = 8192, dtype=torch.float64, **simu
 
 
 def check_settings(*, rounds=1, steps=1, samples=1, batch=1, initial_fraction=0.25, growth=1.5, touch=0.05,
-                   sim_time=20.0, dt=0.01, **_):
+                   sim_time=20.0, dt=0.01, phi="box", **_):
     """Raise ``ParameterError`` naming the first of :func:`zubov`'s settings that is out of range."""
     for k, v in (("rounds", rounds), ("steps", steps), ("samples", samples), ("batch", batch)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -94,6 +111,8 @@ def check_settings(*, rounds=1, steps=1, samples=1, batch=1, initial_fraction=0.
     ranges = (("initial_fraction", initial_fraction, 0 < initial_fraction <= 1, "in (0, 1]"),
               ("growth", growth, growth >= 1, ">= 1"), ("touch", touch, 0 <= touch < 1, "in [0, 1)"),
               ("sim_time", sim_time, sim_time > 0, "> 0"), ("dt", dt, 0 < dt <= sim_time, "in (0, sim_time]"))
+    if phi not in PHIS:
+        raise ParameterError(f"trainer zubov: phi must be one of {', '.join(PHIS)}, got {phi!r}")
     for k, v, ok, want in ranges:
         if not ok:
             raise ParameterError(f"trainer zubov: {k} must be {want}, got {v!r}")
@@ -102,7 +121,8 @@ def check_settings(*, rounds=1, steps=1, samples=1, batch=1, initial_fraction=0.
 def zubov(system, vnet, ctrl, gen, *, rounds: int = 6, steps: int = 300, samples: int = 2048,
           border_samples: int = 1024, batch: int = 512, lr_v: float = 3e-3, lr_u: float = 0.0, mu: float = 1.0,
           decrease_weight: float = 1.0, rate: float = 0.5, initial_fraction: float = 0.25, growth: float = 1.5, touch: float = 0.05,
-          sim_time: float = 20.0, dt: float = 0.02, converge_tol: float = 1e-2, progress=None) -> list[dict]:
+          sim_time: float = 20.0, dt: float = 0.02, converge_tol: float = 1e-2, phi: str = "box",
+          progress=None) -> list[dict]:
     """Fit V (and train the controller) to Zubov's equation on simulated labels, growing the
     training box while the labelled region reaches its border (module docstring).
 
@@ -114,19 +134,21 @@ def zubov(system, vnet, ctrl, gen, *, rounds: int = 6, steps: int = 300, samples
         mu: the scale of ``phi``; decrease_weight, rate: the decrease term's weight and fraction.
         initial_fraction, growth, touch: the training box's schedule.
         sim_time, dt, converge_tol: the simulation that labels the states.
+        phi: ``"quadratic"`` or ``"box"`` (:func:`_phi`: the cost grows without bound towards
+            the box's faces).
 
     Returns one history row per round: the training box's fraction, the converged fraction of its
-    samples and of its border, the losses and the gradient norms.
+    samples and of its border, the mean and last loss, and the round's wall time.
     """
     check_settings(rounds=rounds, steps=steps, samples=samples, batch=batch, initial_fraction=initial_fraction,
-                   growth=growth, touch=touch, sim_time=sim_time, dt=dt)
+                   growth=growth, touch=touch, sim_time=sim_time, dt=dt, phi=phi)
     dtype = next(vnet.parameters()).dtype
     _, hi = system.domain.tensors(dtype)
     params = [{"params": [p for p in vnet.parameters() if p.requires_grad], "lr": lr_v}]
     if lr_u > 0:
         params.append({"params": [p for p in ctrl.parameters() if p.requires_grad], "lr": lr_u})
     opt = torch.optim.Adam(params)
-    simulation = dict(mu=mu, t_final=sim_time, dt=dt, converge_tol=converge_tol)
+    simulation = dict(mu=mu, t_final=sim_time, dt=dt, converge_tol=converge_tol, phi=phi)
     fraction, history = float(initial_fraction), []
     for r in range(rounds):
         t0 = time.perf_counter()
@@ -140,7 +162,7 @@ def zubov(system, vnet, ctrl, gen, *, rounds: int = 6, steps: int = 300, samples
             xb, tb, cb = x[idx], target[idx], conv[idx]
             vb, vdot = vnet.value_and_lie(xb, system.f(xb, ctrl(xb)))
             keep = torch.exp(-vb)
-            decrease = (cb * keep * torch.relu(vdot + rate * _phi(xb, hi, mu))).mean()
+            decrease = (cb * keep * torch.relu(vdot + rate * _phi(xb, hi, mu, phi))).mean()
             loss = ((1 - keep - tb) ** 2).mean() + decrease_weight * decrease
             opt.zero_grad(set_to_none=True)
             loss.backward()

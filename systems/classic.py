@@ -109,7 +109,8 @@ class PendulumSmallTorque(InvertedPendulum):
 class VanDerPol(System):
     r"""Van der Pol oscillator with a force input on the velocity.
 
-    State ``x = (x1, x2)`` in ``X = (-2, 2)^2``; input ``u`` in ``R``::
+    State ``x = (x1, x2)`` in ``X = (-2, 2)^2``; input ``u`` in ``R``, or in ``|u| <= u_limit``
+    when a limit is given::
 
         x1' = x2
         x2' = -x1 + mu (1 - x1^2) x2 + u
@@ -118,12 +119,16 @@ class VanDerPol(System):
 
     Arguments:
         mu: damping parameter (1.0).
+        u_limit: a force limit ``|u| <= u_limit`` (``None``: unbounded, v1's model). Li et al.
+            2025 use ``u_limit=1`` with ``domain=(4.8, 10.8)``.
 
     References:
         B. van der Pol. On relaxation-oscillations. Phil. Mag. 2(11), 1926; H. K. Khalil,
-        Nonlinear Systems, 3rd ed., Example 2.6.
+        Nonlinear Systems, 3rd ed., Example 2.6; H. Li, X. Zhong, B. Hu, H. Zhang. Two-Stage
+        Learning of Stabilizing Neural Controllers via Zubov Sampling and Iterative Domain
+        Expansion. NeurIPS 2025.
 
-    Version history: v1.
+    Version history: v1; v2 adds ``u_limit`` (the default is v1's model).
     """
 
     n_states = 2
@@ -132,9 +137,10 @@ class VanDerPol(System):
     state_names = ("x1", "x2")
     input_names = ("u",)
 
-    def __init__(self, mu: float = 1.0):
+    def __init__(self, mu: float = 1.0, u_limit=None):
         self.mu = float(mu)
-        self._params = {"mu": self.mu}
+        self.input_bounds = input_limit(self.name, u_limit, 1)
+        self._params = {"mu": self.mu, "u_limit": u_limit}
 
     def f(self, x, u):
         x1, x2 = x[..., 0], x[..., 1]

@@ -58,21 +58,23 @@ def _open_loop(system):
     return controllers.make("none", system).double()
 
 
-def test_cost_to_go_is_the_integral_along_the_flow_of_the_scalar_field():
+@pytest.mark.parametrize("phi,cost", [("quadratic", lambda r: r * r), ("box", lambda r: r * r / (1 - r * r))])
+def test_cost_to_go_is_the_integral_along_the_flow_of_the_scalar_field(phi, cost):
     """On ``x' = -x (x - P)(x - Q)`` (u = 0) the origin attracts exactly ``[-1.2, P)`` of the box,
-    and the cost to go ``integral (x(t)/1.2)^2 dt`` is ``integral_x0^0 (x/1.2)^2 / f(x) dx`` (a
-    change of variables), computed here by scipy's quad."""
+    and the cost to go ``integral phi(x(t)) dt`` is ``integral_x0^0 phi(x) / f(x) dx`` (a change
+    of variables), computed here by scipy's quad; ``phi = mu r^2`` with ``r = x / 1.2``, divided
+    by ``1 - r^2`` for the box's barrier (the start at the face, where it is infinite, is left out)."""
     from scipy.integrate import quad
     from nlc.zubov import cost_to_go
     s = systems.make("scalar_fig1")
-    x0 = torch.tensor([-1.2, -0.7, -0.2, 0.05, 0.3, 0.5, 0.62, 0.8, 1.0, 1.15], dtype=torch.float64)[:, None]
-    J, conv = cost_to_go(s, _open_loop(s), x0, mu=2.0, t_final=40.0, dt=0.002)
+    x0 = torch.tensor([-1.1, -0.7, -0.2, 0.05, 0.3, 0.5, 0.62, 0.8, 1.0, 1.15], dtype=torch.float64)[:, None]
+    J, conv = cost_to_go(s, _open_loop(s), x0, mu=2.0, t_final=40.0, dt=0.002, phi=phi)
     f = lambda x: -x * (x - s.P) * (x - s.Q)
     assert conv.tolist() == [float(x) < s.P for x in x0[:, 0]]
     for x, j, c in zip(x0[:, 0].tolist(), J.tolist(), conv.tolist()):
         if c:
-            exact = 2.0 * quad(lambda z: (z / 1.2) ** 2 / f(z), x, 0.0, limit=200)[0]
-            assert j == pytest.approx(exact, rel=1e-4, abs=1e-9), x
+            exact = 2.0 * quad(lambda z: cost(z / 1.2) / f(z), x, 0.0, limit=200)[0]
+            assert j == pytest.approx(exact, rel=5e-4, abs=1e-9), x  # the trapezoidal rule at dt 0.002
 
 
 def test_training_box_grows_while_the_border_converges_and_stops_at_the_system_box():
@@ -122,7 +124,8 @@ def test_zubov_fits_w_to_its_labels_and_keeps_the_controller_when_lr_u_is_0():
 @pytest.mark.parametrize("key,bad,match", [("rounds", 0, "rounds must be an integer >= 1"),
                                            ("growth", 0.5, "growth must be >= 1"),
                                            ("initial_fraction", 1.5, r"initial_fraction must be in \(0, 1\]"),
-                                           ("touch", "a", "must be numbers")])
+                                           ("touch", "a", "must be numbers"),
+                                           ("phi", "cubic", "phi must be one of quadratic, box")])
 def test_zubov_bad_settings_exit_2_before_a_run_directory(key, bad, match, tmp_path, capsys):
     import re
     from nlc.run import main
