@@ -232,6 +232,24 @@ def after_verification(status: str, certified: bool, has_points: bool, again: bo
     return ("counterexamples" if status == "counterexamples" else "unknown"), None
 
 
+def _check_recipe_settings(trainer):
+    """A recipe's unknown settings (and, for ``zubov``, values out of range) as one ConfigError,
+    before a run directory is written."""
+    import difflib
+    allowed = [k for k in TRAINERS.parameters(trainer.name) if k not in ("system", "vnet", "ctrl", "gen", "progress")]
+    for key in trainer.params:
+        if key not in allowed:
+            close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.5)
+            raise ConfigError(f"trainer {trainer.name!r} has no parameter {key!r}."
+                              + (f" Did you mean {close[0]!r}?" if close else "") + f" Its parameters: {', '.join(allowed)}.")
+    if trainer.name == "zubov":
+        from .zubov import check_settings
+        try:
+            check_settings(**trainer.params)
+        except ParameterError as e:
+            raise ConfigError(str(e)) from None
+
+
 def _checked_components(config, resume):
     """The config with its controller resolved, and the built components, after every check
     that needs no training: bad input fails here, before a run directory is written."""
@@ -245,13 +263,7 @@ def _checked_components(config, resume):
     if config.trainer.name != "cegis":
         if resume is not None:
             raise ConfigError("--resume continues cegis runs only; re-run the recipe instead")
-        if config.trainer.name in REFINED:
-            from .zubov import check_settings
-            try:
-                TRAINERS.parameters(config.trainer.name)  # the name is known; unknown keys fail in make
-                check_settings(**config.trainer.params)
-            except ParameterError as e:
-                raise ConfigError(str(e)) from None
+        _check_recipe_settings(config.trainer)
     elif config.trainer.params:
         raise ConfigError(f"trainer 'cegis' takes its settings from loop.*, got trainer.params {config.trainer.params}")
     config = resolve_controller(config)  # the name it resolves to is what config.json keeps
@@ -363,13 +375,9 @@ class _Cegis:
         self.bar.phase(f"first stage: {name}")
         history = TRAINERS.make(name, self.system, self.vnet, self.ctrl, self.gen, **self.config.trainer.params)
         write_history(history, self.run_path / f"{name}_history.csv")
-        first = copy.deepcopy(self.vnet).requires_grad_(False)
-        self.floor = lambda x: first(x)
-        params = {**TRAINERS.parameters(name), **self.config.trainer.params}
-        sim = dict(mu=params["mu"], t_final=params["sim_time"], dt=params["dt"], converge_tol=params["converge_tol"],
-                   phi=params["phi"])
+        self.floor = copy.deepcopy(self.vnet).requires_grad_(False)
         self.outside = outside_points(self.system, self.ctrl, torch.Generator().manual_seed(self.config.seed + 11),
-                                      dtype=self.dtype, **sim)
+                                      dtype=self.dtype, **self.config.trainer.params)
         self.bar.phase(f"first stage: {len(self.outside)} of {OUTSIDE_SAMPLES} sampled states do not converge")
 
     def checkpoint(self, state: LoopState):

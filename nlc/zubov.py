@@ -88,13 +88,21 @@ def training_box(system, fraction: float) -> Box:
     return Box(tuple((f * lo).tolist()), tuple((f * hi).tolist()))
 
 
-def outside_points(system, ctrl, gen, n: int = OUTSIDE_SAMPLES, dtype=torch.float64, **simulation) -> torch.Tensor:
+def outside_points(system, ctrl, gen, n: int = OUTSIDE_SAMPLES, dtype=torch.float64, **settings) -> torch.Tensor:
     """States of ``n`` uniform samples of the system's box whose simulated trajectory does not
     converge (``(K, n_states)``): a set that no sublevel set of a Lyapunov function of this
-    controller may reach."""
+    controller may reach. ``settings``: :func:`zubov`'s (its simulation's are used, the rest
+    ignored), so the states are labelled as the first stage labelled its own."""
+    own = {**_defaults(), **settings}
     x = system.domain.sample(n, gen, dtype=dtype)
-    _, converged = cost_to_go(system, ctrl, x, **simulation)
+    _, converged = cost_to_go(system, ctrl, x, mu=own["mu"], t_final=own["sim_time"], dt=own["dt"],
+                              converge_tol=own["converge_tol"], phi=own["phi"])
     return x[~converged]
+
+
+def _defaults() -> dict:
+    import inspect
+    return {k: p.default for k, p in inspect.signature(zubov).parameters.items() if p.default is not p.empty}
 
 
 def check_settings(*, rounds=1, steps=1, samples=1, batch=1, initial_fraction=0.25, growth=1.5, touch=0.05,

@@ -315,6 +315,7 @@ def test_an_unshifted_equilibrium_input_is_named_in_the_error():
     ("acrobot", {"I2": 0.1}, "the mass matrix must be positive definite"),
     ("acrobot", {"b": -0.1}, "acrobot b \\(joint damping\\) must be >= 0"),
     ("cartpole", {"u_limit": 0}, "u_limit must be a finite number > 0"),
+    ("van_der_pol", {"u_limit": -1.0}, "van_der_pol u_limit must be a finite number > 0"),
     ("quadrotor2d", {"domain": (1.0, 1.0)}, "needs 6 half-widths"),
     ("pvtol", {"inertia": 0.0}, "pvtol inertia must be a finite number > 0"),
     ("ducted_fan", {"m": -11.2}, "ducted_fan m must be a finite number > 0"),
@@ -325,11 +326,12 @@ def test_robotics_parameters_out_of_range(name, params, match):
         systems.make(name, **params)
 
 
-def test_input_limit_is_the_systems_input_bounds_and_saturates_the_controller():
+@pytest.mark.parametrize("name", ["cartpole", "van_der_pol"])
+def test_input_limit_is_the_systems_input_bounds_and_saturates_the_controller(name):
     import nlc.controllers as controllers
-    cp = systems.make("cartpole", u_limit=5.0)
+    cp = systems.make(name, u_limit=5.0)
     u = controllers.make("linear", cp).double()
-    x = torch.full((1, 4), 0.9, dtype=torch.float64)
+    x = torch.full((1, cp.n_states), 0.9, dtype=torch.float64)
     assert float(u(x * 100).abs().max()) == 5.0
     from systems.expr import TORCH
     assert float(u.symbolic(x * 100, TORCH).abs().max()) == 5.0

@@ -109,11 +109,11 @@ def test_zubov_fits_w_to_its_labels_and_keeps_the_controller_when_lr_u_is_0():
         for p in u.parameters():
             p.zero_()  # u = 0 by construction: the open loop, whose labels are known
     zubov(s, v, u, torch.Generator().manual_seed(1), rounds=2, steps=250, samples=256, border_samples=16,
-          lr_u=0.0, initial_fraction=1.0, sim_time=40.0, dt=0.05)
+          lr_u=0.0, initial_fraction=1.0, sim_time=40.0, dt=0.05, phi="quadratic")
     assert all((p == 0).all() for p in u.parameters()) and len(before) > 0
     x = torch.linspace(-1.2, 1.2, 97, dtype=torch.float64)[:, None]
     x = x[(x[:, 0] - s.P).abs() > 0.1]
-    J, conv = cost_to_go(s, u, x, t_final=40.0, dt=0.05)
+    J, conv = cost_to_go(s, u, x, t_final=40.0, dt=0.05, phi="quadratic")
     with torch.no_grad():
         w = 1 - torch.exp(-v(x))
     label = torch.where(conv, -torch.expm1(-J), torch.ones_like(J))
@@ -125,7 +125,8 @@ def test_zubov_fits_w_to_its_labels_and_keeps_the_controller_when_lr_u_is_0():
                                            ("growth", 0.5, "growth must be >= 1"),
                                            ("initial_fraction", 1.5, r"initial_fraction must be in \(0, 1\]"),
                                            ("touch", "a", "must be numbers"),
-                                           ("phi", "cubic", "phi must be one of quadratic, box")])
+                                           ("phi", "cubic", "phi must be one of quadratic, box"),
+                                           ("round", 3, "has no parameter 'round'. Did you mean 'rounds'")])
 def test_zubov_bad_settings_exit_2_before_a_run_directory(key, bad, match, tmp_path, capsys):
     import re
     from nlc.run import main
@@ -153,7 +154,7 @@ def test_zubov_run_keeps_the_level_below_the_states_that_do_not_converge(tmp_pat
     res = synthesise(cfg, progress=False)
     assert (res.run_dir / "zubov_history.csv").read_text().count("\n") == 3
     outside = outside_points(res.system, res.controller, torch.Generator().manual_seed(11), dtype=torch.float32,
-                             t_final=40.0)
+                             **cfg.trainer.params)
     assert len(outside) > 1000 and bool((outside[:, 0] > res.system.P - 0.05).all())
     g = torch.Generator().manual_seed(7)
     boundary = res.system.domain.boundary_sample(8192, g, dtype=torch.float32)
