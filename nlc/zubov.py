@@ -6,11 +6,12 @@ positive ``phi``, the solution ``W`` of ``grad W . f = -phi (1 - W)`` with ``W(0
 ``V' = -phi``: along a trajectory ``x(t)`` from ``x0``, ``V(x0) = integral_0^inf phi(x(t)) dt``,
 the trajectory's cost to go, finite on R and infinite off it. Here ``phi(x) = mu sum_i
 (x_i / h_i)^2`` with ``h`` the half-widths of the system's box, so the recipe's numbers do not
-depend on the box's units, divided by default (``phi="box"``) by ``1 - max_i (x_i / h_i)^2``: the
-cost grows without bound towards the box's faces, and V's level sets, which a certificate needs
-inside the box, keep away from them. On the Van der Pol oscillator in Li et al.'s box (seeds 1
-and 4) it certified 54.7 and 106.4 area units where the plain quadratic cost certified 51.3 and
-40.9 (``benchmarks/README.md``, "Large regions").
+depend on the box's units. ``phi="box"`` divides it by ``1 - max_i (x_i / h_i)^2``: the cost grows
+without bound towards the box's faces, so that V's level sets, which a certificate needs inside
+the box, keep away from them. Measured on the Van der Pol oscillator in Li et al.'s box, seeds
+0-4, it is not the better default: certified areas 41.8, 54.7, 8.5, 24.0 and 106.4 units against
+87.9, 51.3, 47.9, 64.0 and 40.9 with the quadratic cost (``benchmarks/README.md``, "Large
+regions").
 
 Each round of :func:`zubov` samples states in a training box, simulates the closed loop from
 them (the batched RK4 of ``nlc.analysis.simulate``, trajectories that leave the system's box
@@ -69,7 +70,7 @@ def _phi(x, half_widths, mu, kind: str = "quadratic"):
 
 
 def cost_to_go(system, ctrl, x0, *, mu: float = 1.0, t_final: float = 20.0, dt: float = 0.01,
-               converge_tol: float = 1e-2, phi: str = "box"):
+               converge_tol: float = 1e-2, phi: str = "quadratic"):
     """``(J, converged)`` for the states ``x0: (B, n)``: ``J = integral_0^T phi(x(t)) dt`` by the
     trapezoidal rule on the RK4 trajectory (``phi = mu sum (x_i / h_i)^2``), and whether the
     trajectory converged (stayed in the system's box and ended within ``converge_tol`` of 0).
@@ -106,7 +107,7 @@ def _defaults() -> dict:
 
 
 def check_settings(*, rounds=1, steps=1, samples=1, batch=1, initial_fraction=0.25, growth=1.5, touch=0.05,
-                   sim_time=20.0, dt=0.01, phi="box", **_):
+                   sim_time=20.0, dt=0.01, phi="quadratic", **_):
     """Raise ``ParameterError`` naming the first of :func:`zubov`'s settings that is out of range."""
     for k, v in (("rounds", rounds), ("steps", steps), ("samples", samples), ("batch", batch)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -129,7 +130,7 @@ def check_settings(*, rounds=1, steps=1, samples=1, batch=1, initial_fraction=0.
 def zubov(system, vnet, ctrl, gen, *, rounds: int = 6, steps: int = 300, samples: int = 2048,
           border_samples: int = 1024, batch: int = 512, lr_v: float = 3e-3, lr_u: float = 0.0, mu: float = 1.0,
           decrease_weight: float = 1.0, rate: float = 0.5, initial_fraction: float = 0.25, growth: float = 1.5, touch: float = 0.05,
-          sim_time: float = 20.0, dt: float = 0.02, converge_tol: float = 1e-2, phi: str = "box",
+          sim_time: float = 20.0, dt: float = 0.02, converge_tol: float = 1e-2, phi: str = "quadratic",
           progress=None) -> list[dict]:
     """Fit V (and train the controller) to Zubov's equation on simulated labels, growing the
     training box while the labelled region reaches its border (module docstring).
