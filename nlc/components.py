@@ -20,11 +20,16 @@ def lqr_start_is_clean(system) -> bool:
     ``paper_eq12`` and ``paper_appendix`` (roots at x1 = +-0.54 and +-0.6) the cegis loop
     started from LQR certified 0 of 5 seeds each, against 9 and 10 of 10 from a random MLP."""
     from .analysis import closed_loop_equilibria
+    lqr = _lqr(system)
+    return lqr is not None and not closed_loop_equilibria(system, lqr)
+
+
+def _lqr(system):
+    """LQR on the linearisation (``Q = R = I``), or ``None`` where it does not exist."""
     try:
-        lqr = controllers.make("linear", system).double()
+        return controllers.make("linear", system).double()
     except (ValueError, np.linalg.LinAlgError):  # not stabilisable: scipy's ARE solver fails
-        return False
-    return not closed_loop_equilibria(system, lqr)
+        return None
 
 
 def controller_name(config: RunConfig, system) -> str:
@@ -32,11 +37,19 @@ def controller_name(config: RunConfig, system) -> str:
     (LQR plus a trained correction) where :func:`lqr_start_is_clean`; ``mlp`` otherwise. The
     choice is the ablation's (``benchmarks/README.md``): from LQR, ``inverted_pendulum`` was
     certified in 9 of 10 seeds instead of 3 (a random MLP often starts with the wrong sign of
-    gain and never recovers)."""
+    gain and never recovers).
+
+    A recipe of ``nlc.trainers.REFINED`` (``zubov``) gets ``lqr_mlp`` wherever LQR exists: it
+    certifies a sublevel set, so other equilibria in the box do not matter, and it keeps the
+    controller it starts with. On ``path_tracking_small_torque`` in the box (-10, 10)^2 the
+    rule above gave a random MLP, from which no sampled state converged (seeds 0 and 1)."""
+    from .trainers import REFINED
     if config.controller.name != "auto":
         return config.controller.name
     if system.n_inputs == 0:
         return "none"
+    if config.trainer.name in REFINED:
+        return "lqr_mlp" if _lqr(system) is not None else "mlp"
     return "lqr_mlp" if lqr_start_is_clean(system) else "mlp"
 
 

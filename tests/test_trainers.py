@@ -163,3 +163,14 @@ def test_zubov_run_keeps_the_level_below_the_states_that_do_not_converge(tmp_pat
         with_outside = 0.9 * float(res.vnet(torch.cat([boundary, outside])).min())
         assert res.history[-1]["level"] == pytest.approx(max(with_outside, float(res.vnet(ring).max())), rel=1e-6)
         assert with_outside < 0.5 * 0.9 * float(res.vnet(boundary).min())
+
+
+def test_zubov_starts_from_lqr_where_the_box_holds_other_equilibria():
+    """``controller: auto`` gives cegis a random MLP where the LQR closed loop has another
+    equilibrium in the box (the heading wraps in (-10, 10)^2), and zubov LQR, which it keeps."""
+    from nlc.components import resolve_controller
+    from nlc.config import RunConfig
+    system = {"name": "path_tracking_small_torque", "params": {"domain": [10, 10]}}
+    names = {t: resolve_controller(RunConfig.from_dict({"system": system, "trainer": {"name": t}})).controller.name
+             for t in ("cegis", "zubov")}
+    assert names == {"cegis": "mlp", "zubov": "lqr_mlp"}
