@@ -235,19 +235,13 @@ def after_verification(status: str, certified: bool, has_points: bool, again: bo
 def _check_recipe_settings(trainer):
     """A recipe's unknown settings (and, for ``zubov``, values out of range) as one ConfigError,
     before a run directory is written."""
-    import difflib
-    allowed = [k for k in TRAINERS.parameters(trainer.name) if k not in ("system", "vnet", "ctrl", "gen", "progress")]
-    for key in trainer.params:
-        if key not in allowed:
-            close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.5)
-            raise ConfigError(f"trainer {trainer.name!r} has no parameter {key!r}."
-                              + (f" Did you mean {close[0]!r}?" if close else "") + f" Its parameters: {', '.join(allowed)}.")
-    if trainer.name == "zubov":
-        from .zubov import check_settings
-        try:
+    try:
+        TRAINERS.check_params(trainer.name, trainer.params, positional=4)  # system, vnet, ctrl, gen
+        if trainer.name == "zubov":
+            from .zubov import check_settings
             check_settings(**trainer.params)
-        except ParameterError as e:
-            raise ConfigError(str(e)) from None
+    except ParameterError as e:
+        raise ConfigError(str(e)) from None
 
 
 def _checked_components(config, resume):

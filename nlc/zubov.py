@@ -84,9 +84,8 @@ def cost_to_go(system, ctrl, x0, *, mu: float = 1.0, t_final: float = 20.0, dt: 
 
 def training_box(system, fraction: float) -> Box:
     """``fraction`` (at most 1) of the system's box, about the origin."""
-    lo, hi = (torch.tensor(b, dtype=torch.float64) for b in (system.domain.lower, system.domain.upper))
     f = min(float(fraction), 1.0)
-    return Box(tuple((f * lo).tolist()), tuple((f * hi).tolist()))
+    return Box(tuple(f * a for a in system.domain.lower), tuple(f * b for b in system.domain.upper))
 
 
 def outside_points(system, ctrl, gen, n: int = OUTSIDE_SAMPLES, dtype=torch.float64, **settings) -> torch.Tensor:
@@ -106,9 +105,14 @@ def _defaults() -> dict:
     return {k: p.default for k, p in inspect.signature(zubov).parameters.items() if p.default is not p.empty}
 
 
-def check_settings(*, rounds=1, steps=1, samples=1, batch=1, initial_fraction=0.25, growth=1.5, touch=0.05,
-                   sim_time=20.0, dt=0.01, phi="quadratic", **_):
-    """Raise ``ParameterError`` naming the first of :func:`zubov`'s settings that is out of range."""
+def check_settings(**settings):
+    """Raise ``ParameterError`` naming the first of :func:`zubov`'s settings (the given ones over
+    its defaults) that is out of range."""
+    own = {**_defaults(), **settings}
+    rounds, steps, samples, batch = own["rounds"], own["steps"], own["samples"], own["batch"]
+    initial_fraction, growth, touch, sim_time, dt = (own[k] for k in ("initial_fraction", "growth", "touch",
+                                                                       "sim_time", "dt"))
+    phi = own["phi"]
     for k, v in (("rounds", rounds), ("steps", steps), ("samples", samples), ("batch", batch)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ParameterError(f"trainer zubov: {k} must be an integer >= 1, got {v!r}")
@@ -182,10 +186,10 @@ def zubov(system, vnet, ctrl, gen, *, rounds: int = 6, steps: int = 300, samples
         on_border = conv[samples:]
         border_converged = float(on_border.double().mean()) if len(on_border) else 0.0
         history.append({"iteration": r, "loss": sum(losses) / len(losses), "final_loss": losses[-1],
-                        "train_box_fraction": min(fraction, 1.0), "converged_fraction": float(conv[:samples].double().mean()),
+                        "train_box_fraction": fraction, "converged_fraction": float(conv[:samples].double().mean()),
                         "border_converged_fraction": border_converged, "wall_time_s": time.perf_counter() - t0})
         if progress:
-            progress(r + 1, f"box {min(fraction, 1.0):.2f} converged {history[-1]['converged_fraction']:.2f}")
+            progress(r + 1, f"box {fraction:.2f} converged {history[-1]['converged_fraction']:.2f}")
         if border_converged > touch and fraction < 1:
             fraction = min(1.0, fraction * growth)
     return history

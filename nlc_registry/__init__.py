@@ -87,22 +87,26 @@ class Registry(Generic[T]):
         return {k: p.default for k, p in sig.parameters.items()
                 if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)}
 
+    def check_params(self, name: str, params: dict, positional: int = 0) -> None:
+        """Raise ``ParameterError`` (with a did-you-mean) for a key of ``params`` that the factory
+        does not take; its first ``positional`` parameters are given positionally."""
+        sig = inspect.signature(self.get(name))
+        if any(p.kind == p.VAR_KEYWORD for p in sig.parameters.values()):
+            return
+        allowed = [k for k, p in sig.parameters.items()
+                   if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)][positional:]
+        for key in params:
+            if key not in allowed:
+                close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.5)
+                hint = f" Did you mean {close[0]!r}?" if close else ""
+                raise ParameterError(
+                    f"{self.kind} {name!r} has no parameter {key!r}.{hint} "
+                    f"Its parameters: {', '.join(allowed) or '(none)'}."
+                )
+
     def make(self, name: str, *args, **params) -> T:
-        factory = self.get(name)
-        sig = inspect.signature(factory)
-        accepts_any = any(p.kind == p.VAR_KEYWORD for p in sig.parameters.values())
-        if not accepts_any:
-            allowed = [k for k, p in sig.parameters.items()
-                       if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)][len(args):]  # positional ones are given
-            for key in params:
-                if key not in allowed:
-                    close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.5)
-                    hint = f" Did you mean {close[0]!r}?" if close else ""
-                    raise ParameterError(
-                        f"{self.kind} {name!r} has no parameter {key!r}.{hint} "
-                        f"Its parameters: {', '.join(allowed) or '(none)'}."
-                    )
-        return factory(*args, **params)
+        self.check_params(name, params, positional=len(args))
+        return self.get(name)(*args, **params)
 
 
 def positive_int(name: str, value) -> int:
