@@ -10,8 +10,10 @@
    ellipsoid proved, inside the domain; each proved ellipsoid is in the region of attraction by
    the argument of step 2. (On a trained cart-pole the radius grows from 0.0004 to 0.015.)
 2. Neural: ``V > c2`` proved on the domain boundary (``c2`` below a sound minimum of V there,
-   or, where the budget gives none that is positive, by branch and bound on the faces for that
-   level alone, :class:`_Boundary`), and ``V' < 0`` proved on every box of ``S = {x in D : V(x) <= c2}`` that does not lie wholly in ``E``
+   or, where the budget gives none that is positive, for that level alone: for a PolarNet as
+   ``{V <= c2} = Psi^{-1}(ball)`` enclosed inside the domain's interior (:class:`_SublevelHull`,
+   whose hull then bounds the search below), else by branch and bound on the faces,
+   :class:`_Boundary`), and ``V' < 0`` proved on every box of ``S = {x in D : V(x) <= c2}`` that does not lie wholly in ``E``
    (``x^T P x <= gamma`` bounded on the box, or the box inside ``E``'s inscribed ball; ``E``
    the grown ellipsoid).
    Then every trajectory from ``S`` converges to the origin: while it is outside ``E``, V
@@ -35,16 +37,18 @@ from __future__ import annotations
 import copy
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
 
 from falsifiers import Condition, Problem, Region, Result, Status
-from falsifiers.interval import INTERVAL, Interval, Jet, JetOps
+from falsifiers.affine import AFFINE, Affine
+from falsifiers.interval import INTERVAL, Interval, Jet, JetOps, nan_to
 from falsifiers.coords import Coordinates
 from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bisect, bound_value, grid_cells
 from nlc_registry import ParameterError
+from systems import Box
 from .lqr import LMIError, lyapunov_lmi
 from .premises import check_premises
 
@@ -268,19 +272,33 @@ class _Boundary:
     def __init__(self, problem: Problem, relaxation: str, min_width: float = 1e-7):
         self.problem, self.relaxation, self.min_width = problem, relaxation, min_width
         self.proved, self.refuted = -math.inf, math.inf
+        self.sublevel = None  # a _SublevelHull, tried before the faces where it is set
+
+    def hull(self, c: float):
+        """A box holding every state of the domain with ``V <= c`` (``None``: the domain)."""
+        return None if self.sublevel is None else self.sublevel.hull(c)
 
     def above(self, c: float, max_boxes: int) -> tuple[bool | None, int, str, str | None]:
         """``(True, boxes, "", None)`` proved, ``(False, boxes, why, None)`` refuted, ``(None,
         boxes, why, stop)`` undecided: ``stop`` is ``"max_boxes"`` (within ``max_boxes`` boxes)
         or ``"min_width"``."""
+        used = 0
+        if self.sublevel is not None and c not in self.sublevel.hulls and c < self.refuted:
+            # the image of a ball: a proof here is also a hull for the search of V' < 0
+            ok, used, why, stop = self.sublevel.inside(c, max_boxes)
+            if ok:
+                self.proved = max(self.proved, c)
+                return True, used, "", None
+            if ok is False:
+                self.refuted = min(self.refuted, c)
+                return False, used, why, None
         if c <= self.proved:
-            return True, 0, "", None
+            return True, used, "", None
         if c >= self.refuted:
-            return False, 0, f"a point of the domain boundary has V <= {self.refuted:.4g}", None
+            return False, used, f"a point of the domain boundary has V <= {self.refuted:.4g}", None
         domain = self.problem.region.domain
         lo_d, hi_d = domain.tensors(torch.float64)
         lo, hi = _face_cells(domain)
-        used = 0
         with torch.no_grad():
             while len(lo):
                 if used + len(lo) > max_boxes:
@@ -303,6 +321,93 @@ class _Boundary:
                 lo, hi = bisect(lo, hi, torch.argmax(rel, dim=-1))
         self.proved = max(self.proved, c)
         return True, used, "", None
+
+
+class _SublevelHull:
+    """``{V <= c}`` proved inside the open domain box where ``V(x) = ||Psi(x)||^2`` for a
+    bijection ``Psi`` of ``R^n`` (``VNet.norm_of_flow``: PolarNet). The set is ``Psi^{-1}`` of the
+    ball ``||z||^2 <= c``, so it lies in the union of ``Psi^{-1}(cell)`` over the cells of a cover
+    of the cube ``[-r, r]^n`` (``r >= sqrt(c)``) that meet the ball, each enclosed by the linear
+    relaxation of the inverse flow (``VNet.preimage_symbolic``). A cell whose enclosure lies in
+    the domain's interior is done, a cell wholly outside the ball is dropped, the others are
+    split along their widest side. A cell centre in the ball whose preimage is proved outside
+    the domain refutes the level: the set is connected and holds 0, so it meets the boundary.
+
+    Proved at ``c``: ``V > c`` on the boundary, and the box hull of the cells' enclosures holds
+    every state with ``V <= c``, so the proof of ``V' < 0`` needs no box outside it. Near 0 the
+    inverse flow is nearly linear and the cube is small: on 6-state PolarNets, where a face
+    cell's bound of V is positive only at 1-3% of each side (``benchmarks/README.md``), a low
+    level needs a handful of cells here."""
+
+    def __init__(self, vnet, domain, min_width: float = 1e-7, batch: int = 8192, sphere_points: int = 4096):
+        self.vnet, self.domain, self.min_width, self.batch = vnet, domain, min_width, batch
+        self.sphere_points = sphere_points
+        self.hulls = {}  # level -> (lo, hi) of the proved hull
+
+    def inside(self, c: float, max_boxes: int) -> tuple[bool | None, int, str, str | None]:
+        """Like :meth:`_Boundary.above`; when proved, the hull is kept (:meth:`hull`)."""
+        lo_d, hi_d = self.domain.tensors(torch.float64)
+        n = len(lo_d)
+        r = math.nextafter(math.sqrt(c), math.inf)  # sqrt is correctly rounded: r >= sqrt(c)
+        lo, hi = torch.full((1, n), -r, dtype=torch.float64), torch.full((1, n), r, dtype=torch.float64)
+        h_lo, h_hi = torch.full((n,), math.inf, dtype=torch.float64), torch.full((n,), -math.inf, dtype=torch.float64)
+        used = 0
+        with torch.no_grad():
+            # points just inside the sphere first: a level well above V's boundary minimum is
+            # refuted at once instead of after the cells have shrunk to the sphere's scale
+            z = torch.randn(self.sphere_points, n, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+            z = z / z.norm(dim=-1, keepdim=True) * (math.sqrt(c) * (1 - 1e-6))
+            if self._refutes(z, c, lo_d, hi_d):
+                return False, used, f"a state outside the domain has V <= {c:.4g}", None
+            while len(lo):
+                if used + len(lo) > max_boxes:
+                    return None, used, f"{{V <= {c:.4g}}} not proved inside the domain within {max_boxes} boxes", \
+                        "max_boxes"
+                used += len(lo)
+                meets = ~(INTERVAL.sum(INTERVAL.square(Interval(lo, hi))).lo > c)  # NaN: kept
+                lo, hi = lo[meets], hi[meets]
+                if not len(lo):
+                    break
+                xl, xh = self._enclose(lo, hi)
+                done = ((xl > lo_d) & (xh < hi_d)).all(-1)
+                h_lo = torch.minimum(h_lo, xl[done].min(0).values) if done.any() else h_lo
+                h_hi = torch.maximum(h_hi, xh[done].max(0).values) if done.any() else h_hi
+                lo, hi = lo[~done], hi[~done]
+                if not len(lo):
+                    break
+                if self._refutes(0.5 * (lo + hi), c, lo_d, hi_d):
+                    return False, used, f"a state outside the domain has V <= {c:.4g}", None
+                width = hi - lo
+                if not bool((width > self.min_width * 2 * r).any(-1).all()):
+                    return None, used, f"{{V <= {c:.4g}}} not proved inside the domain at the minimum cell width", \
+                        "min_width"
+                lo, hi = bisect(lo, hi, torch.argmax(width, dim=-1))
+        self.hulls[c] = (torch.maximum(h_lo, lo_d), torch.minimum(h_hi, hi_d))
+        return True, used, "", None
+
+    def _refutes(self, z, c, lo_d, hi_d) -> bool:
+        """Whether a point of ``z`` (``(B, n)``) is proved in the ball ``||z||^2 <= c`` with its
+        preimage proved outside the domain."""
+        in_ball = INTERVAL.sum(INTERVAL.square(Interval(z, z))).hi <= c
+        x = self.vnet.preimage_symbolic(Interval(z, z), INTERVAL)  # at points as tight as the relaxation
+        pl, ph = nan_to(x.lo, -math.inf), nan_to(x.hi, math.inf)
+        return bool((in_ball & ((pl > hi_d) | (ph < lo_d)).any(-1)).any())
+
+    def _enclose(self, lo, hi):
+        """Enclosures ``(lo, hi)`` of ``Psi^{-1}`` on the cells of ``z``, ``(B, n)`` each (``inf``
+        where nothing is known), a batch at a time."""
+        out_lo, out_hi = [], []
+        for a, b in zip(torch.split(lo, self.batch), torch.split(hi, self.batch)):
+            x = self.vnet.preimage_symbolic(Affine.variables(a, b), AFFINE)
+            out_lo.append(nan_to(x.lo, -math.inf))
+            out_hi.append(nan_to(x.hi, math.inf))
+        return torch.cat(out_lo), torch.cat(out_hi)
+
+    def hull(self, c: float):
+        """A box holding every state with ``V <= c``, inside the domain, or ``None`` where no
+        level at or above ``c`` was proved here (the hull of a higher level holds the lower set)."""
+        above = [k for k in self.hulls if k >= c]
+        return self.hulls[min(above)] if above else None
 
 
 def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxation: str, branching: str,
@@ -460,6 +565,8 @@ class _Spend:
         self.s, self.t0, self.boxes = s, t0, 0
         self.last, self.stopped_by = None, None
         self.boundary, self.boundary_boxes = boundary, boundary_boxes
+        #: ``narrow(problem, box) -> problem``: the problem on a box that holds its sublevel set
+        self.narrow = None
 
     def verifier(self, share: float = 1.0):
         """The verifier of the next phase, with ``share`` of the boxes left and all the time
@@ -496,6 +603,9 @@ class _Spend:
         verifier = self.verifier(share)
         if verifier is None:
             return None
+        hull = None if self.boundary is None else self.boundary.hull(problem.region.level)
+        if hull is not None and self.narrow is not None:
+            problem = self.narrow(problem, hull)
         res = (self.s.annulus_verifier or verifier)(problem)
         self.boxes += res.stats.get("boxes", 0)
         self.last = res
@@ -566,6 +676,20 @@ def _not_certified(loc, spend: _Spend) -> Certificate:
                        unproved=None if last is None or status != "unknown" else last.unproved)
 
 
+def _narrowed(problem: Problem, box, v64, loc) -> Problem:
+    """The problem on the box ``(lo, hi)`` that holds its sublevel set (``_SublevelHull``), in
+    whitened coordinates of that box where the problem had them. A region's box must hold its
+    excluded ball: where the hull is narrower, the ball shrinks (less is excluded; the local
+    ellipsoid, which holds the ball, still spares the boxes inside it)."""
+    region = problem.region
+    lo, hi = box
+    room = float(torch.minimum(-lo, hi).min())  # > 0: {V <= c} holds a neighbourhood of 0
+    dom = Box(tuple(lo.tolist()), tuple(hi.tolist()))
+    transform = None if region.transform is None else _whitening(v64, loc, dom)
+    return replace(problem, region=replace(region, domain=dom, transform=transform,
+                                           exclude_radius=min(region.exclude_radius, 0.5 * room)))
+
+
 def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
     t0 = time.perf_counter()
     v64, c64 = copy.deepcopy(vnet).cpu().double(), copy.deepcopy(ctrl).cpu().double()
@@ -598,6 +722,9 @@ def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
     if c_boundary > 0:
         level = spend.boundary.proved = c_boundary * _SAFETY
     else:
+        if v64.norm_of_flow:  # each level's sublevel set proved inside the domain as the image of a ball
+            spend.boundary.sublevel = _SublevelHull(v64, system.domain)
+            spend.narrow = lambda problem, box: _narrowed(problem, box, v64, loc)
         sampled = sampled_boundary_minimum(system, v64)
         if not sampled > 0:
             return Certificate(certified=False, status="unknown",

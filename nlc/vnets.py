@@ -54,6 +54,9 @@ class VNet(nn.Module):
 
     positive_definite: bool = False
     single_critical_point: bool = False
+    #: whether ``V(x) = ||Psi(x)||^2`` for a bijection ``Psi`` of ``R^n`` whose inverse has a
+    #: symbolic form (:meth:`preimage_symbolic`): then ``{V <= c}`` is the image of a ball
+    norm_of_flow: bool = False
     #: whether :meth:`value_grad_hessian` is cheaper than a reverse pass over the Lie derivative
     #: (then PGD's inner step uses it, see ``falsifiers.Problem.violation_and_grad``)
     cheap_hessian: bool = False
@@ -84,6 +87,12 @@ class VNet(nn.Module):
     def symbolic(self, x, ops):
         raise NotImplementedError(f"{type(self).__name__} has no symbolic form: the interval verifier and dReal "
                                   "need symbolic(x, ops) written against systems.expr")
+
+    def preimage_symbolic(self, z, ops):
+        """``x = Psi^{-1}(z)`` in the namespace ``ops`` where :attr:`norm_of_flow` (so ``V(x) =
+        ||z||^2`` and ``{V <= c}`` is the image of the ball ``||z||^2 <= c``, which
+        ``nlc.certificate`` encloses to prove a sublevel set inside the domain)."""
+        raise NotImplementedError(f"{type(self).__name__} is not the norm of a flow (norm_of_flow is False)")
 
     def grad(self, x: torch.Tensor, create_graph: bool = False) -> torch.Tensor:
         """``dV/dx``, ``(*, n) -> (*, n)``."""
@@ -176,6 +185,12 @@ class _Coupling(nn.Module):
         a, b = self._split(y, ops)
         return self._join(a, ops.exp(self.f_s.symbolic(a, ops)) * b + self.f_t.symbolic(a, ops), ops)
 
+    def inverse_symbolic(self, z, ops):
+        """:meth:`inverse` in the namespace ``ops``: in real arithmetic the exact inverse of
+        :meth:`symbolic` (the kept half is unchanged, so ``f_s`` and ``f_t`` see the same input)."""
+        a, b = self._split(z, ops)
+        return self._join(a, (b - self.f_t.symbolic(a, ops)) * ops.exp(-self.f_s.symbolic(a, ops)), ops)
+
 
 def _compose(outer, x1, x2):
     """Chain rule for second-order jets. ``outer = (f, Df, D2f)`` is ``f(a)`` with derivatives in
@@ -255,6 +270,7 @@ class PolarNet(VNet):
         # for n = 2 every coupling keeps one coordinate, so each f_s/f_t jet is 3 channels
         # (MLP.jet2) against 4 for reverse-over-forward plus autograd's graph
         self.cheap_hessian = n_states == 2
+        self.norm_of_flow = n_states >= 2  # coupling layers invert in closed form (MonotoneMap does not)
         if n_states == 1:
             self.flow = nn.ModuleList([MonotoneMap(width)])
         else:
@@ -315,6 +331,13 @@ class PolarNet(VNet):
         for layer in self.flow:
             x = ops.track(layer.symbolic(x, ops))
         return ops.sum(x * x)
+
+    def preimage_symbolic(self, z, ops):
+        if not self.norm_of_flow:
+            return super().preimage_symbolic(z, ops)
+        for layer in reversed(self.flow):
+            z = ops.track(layer.inverse_symbolic(z, ops))
+        return z
 
 
 # -- baselines --------------------------------------------------------------------------------

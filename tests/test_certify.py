@@ -124,6 +124,88 @@ def test_without_a_positive_boundary_minimum_each_level_is_proved_on_the_faces(m
     _certified_set_converges(sys_, v, u, cert.level, samples=20000, keep=400, least=100, t_final=30.0)
 
 
+@pytest.mark.parametrize("n", [2, 3, 6])
+def test_the_sublevel_hull_holds_every_sampled_state_below_the_level(n):
+    """A random PolarNet on (-1, 1)^n, levels as fractions of V's least sampled boundary value
+    m: a level proved inside the domain has every sampled state of ``{V <= c}`` in its hull,
+    one above m is never proved, a quarter of m is proved and twice m refuted."""
+    import nlc.certificate as nc
+    torch.manual_seed(n)
+    v = vnets.make("polarnet", n).double()
+    dom = systems.Box((-1.0,) * n, (1.0,) * n)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        m = float(v(dom.boundary_sample(100_000, g, dtype=torch.float64)).min())
+        x = dom.sample(200_000, g, dtype=torch.float64)
+        vx = v(x)
+    hull = nc._SublevelHull(v, dom)
+    verdicts = {}
+    for f in (0.25, 0.5, 1.05, 2.0):
+        c = f * m
+        ok, used, why, _ = hull.inside(c, 5_000)
+        verdicts[f] = ok
+        if ok:
+            lo, hi = hull.hull(c)
+            # states of {V <= c}: sampled in the box, and Psi^{-1} of points of the ball and of its sphere
+            z = torch.randn(20_000, n, generator=g, dtype=torch.float64)
+            z = z / z.norm(dim=-1, keepdim=True) * c ** 0.5 * torch.rand(20_000, 1, generator=g, dtype=torch.float64) \
+                .pow(1 / n).clamp(min=0.999 * (torch.arange(20_000) % 2)[:, None])  # every other one on the sphere
+            with torch.no_grad():
+                inside = torch.cat([x[vx <= c], v.psi_inverse(z)])
+            assert ((inside >= lo) & (inside <= hi)).all()
+            d_lo, d_hi = dom.tensors(torch.float64)
+            assert (lo >= d_lo).all() and (hi <= d_hi).all()
+        assert not (f > 1 and ok), (f, why)
+    assert verdicts[0.25] is True and verdicts[2.0] is False
+    assert hull.hull(0.2 * m) is not None and hull.hull(3 * m) is None  # a proof holds below its level
+
+
+class _Rotation(systems.System):
+    """x' = -x + 0.5 (x1, -x0) on (-1, 1)^2: |x|^2 decreases everywhere but at 0."""
+
+    n_states, n_inputs = 2, 0
+    domain = systems.Box((-1.0, -1.0), (1.0, 1.0))
+
+    def f(self, x, u):
+        return torch.stack([-x[..., 0] + 0.5 * x[..., 1], -x[..., 1] - 0.5 * x[..., 0]], -1)
+
+    def f_symbolic(self, x, u, ops):
+        return [-x[0] + 0.5 * x[1], -x[1] - 0.5 * x[0]]
+
+
+def test_a_polarnet_level_is_proved_inside_the_domain_and_its_search_narrowed(monkeypatch):
+    """Where the faces give no positive bound (6-state PolarNets), a PolarNet's level is proved
+    as the image of a ball (_SublevelHull) and V' < 0 is searched on the hull alone. Forced on a
+    near-identity PolarNet (V close to |x|^2): certified at the level the faces certify, every
+    search ran on a box inside the domain that holds its sampled sublevel set, and the set
+    converges."""
+    import nlc.certificate as nc
+    sys_ = _Rotation()
+    torch.manual_seed(0)
+    v = vnets.make("polarnet", 2).double()
+    with torch.no_grad():
+        for layer in v.flow:
+            for net in (layer.f_s, layer.f_t):
+                net.layers[-1].weight.mul_(0.3)
+    u = controllers.make("none", sys_).double()
+    monkeypatch.setattr(nc, "_boundary_lower_bound", lambda *a, **k: (-1e-12, 7))
+    monkeypatch.setattr(nc, "_TOP", 0.3)  # a level well inside: its hull is a small box
+    narrowed = []
+    real = nc._narrowed
+    monkeypatch.setattr(nc, "_narrowed", lambda *a: narrowed.append(real(*a)) or narrowed[-1])
+    cert = certify(sys_, v, u, max_boxes=100_000)
+    assert cert.certified, cert.reason
+    assert cert.level == nc.sampled_boundary_minimum(sys_, v) * nc._TOP and len(narrowed) == 1
+    dom = narrowed[0].region.domain
+    lo, hi = (torch.tensor(b, dtype=torch.float64) for b in (dom.lower, dom.upper))
+    assert (lo > -0.9).all() and (hi < 0.9).all() and narrowed[0].region.level == cert.level
+    x = sys_.domain.sample(100_000, torch.Generator().manual_seed(1), dtype=torch.float64)
+    with torch.no_grad():
+        inside = x[v(x) <= cert.level]
+    assert len(inside) > 500 and ((inside >= lo) & (inside <= hi)).all()
+    _certified_set_converges(sys_, v, u, cert.level, samples=20000, keep=300, least=100, t_final=20.0)
+
+
 def test_a_level_refuted_on_the_boundary_is_not_certified(monkeypatch):
     """A boundary proof that fails sends the ladder down, and the reason names the boundary."""
     import nlc.certificate as nc

@@ -160,6 +160,34 @@ def test_polarnet_inverse_round_trip(n):
     torch.testing.assert_close(v.psi_inverse(v.psi(x)), x, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("ns", ["affine", "interval"])
+@pytest.mark.parametrize("n", [2, 3, 6])
+def test_polarnet_preimage_encloses_the_inverse_flow(n, ns):
+    # nlc.certificate encloses {V <= c} as Psi^{-1} of a ball through preimage_symbolic: every
+    # sampled point of a cell of z must map into its enclosure, and V there must be ||z||^2
+    from falsifiers.affine import AFFINE, Affine
+    from falsifiers.interval import INTERVAL, Interval
+    v = build("polarnet", n)
+    assert v.norm_of_flow and not build("polarnet", 1).norm_of_flow and not build("mlp", n).norm_of_flow
+    g = torch.Generator().manual_seed(n)
+    lo = 3 * torch.rand(40, n, generator=g, dtype=torch.float64) - 1.5
+    hi = lo + 0.2 * torch.rand(40, n, generator=g, dtype=torch.float64)
+    X = v.preimage_symbolic(Affine.variables(lo, hi), AFFINE) if ns == "affine" else \
+        v.preimage_symbolic(Interval(lo, hi), INTERVAL)
+    z = lo[:, None] + (hi - lo)[:, None] * torch.rand(40, 3000, n, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        x = v.psi_inverse(z)
+        torch.testing.assert_close(v(x), (z * z).sum(-1), rtol=1e-12, atol=1e-12)
+    assert ((x >= X.lo[:, None]) & (x <= X.hi[:, None])).all()
+    if ns == "affine":  # and useful: near the sampled spread, and far narrower than the interval form
+        spread = x.max(1).values - x.min(1).values
+        assert float(((X.hi - X.lo) / spread).mean()) < 3
+        XI = v.preimage_symbolic(Interval(lo, hi), INTERVAL)
+        assert float((X.hi - X.lo).mean()) < 0.5 * float((XI.hi - XI.lo).mean())
+    with pytest.raises(NotImplementedError, match="not the norm of a flow"):
+        build("mlp", n).preimage_symbolic(Interval(lo, hi), INTERVAL)
+
+
 def test_polarnet_paper_architecture():
     v = vnets.make("polarnet", 2)
     assert len(v.flow) == 4
