@@ -35,12 +35,13 @@ def test_detectors_count_the_analytic_fields_minima(name, minima):
 
 
 def test_synthesis_quick_grid_writes_tables_and_skips_finished_cells(tmp_path, capsys):
-    # one V back end through all three trainers: every row, partition and re-run rule is there
+    # one V back end through the cegis loop and a recipe (wei2023 takes the recipes' path too,
+    # tests/test_trainers.py runs it): every row, partition and re-run rule is there
     argv = ["--quick", "--out", str(tmp_path), "--systems", "scalar_fig1", "--vnets", "polarnet",
-            "--trainers", "cegis", "wei2023", "wei2025", "--verify-max-boxes", "3000"]
+            "--trainers", "cegis", "wei2025", "--verify-max-boxes", "3000"]
     assert synthesis.main(argv) == 0
     table = (tmp_path / "table_scalar_fig1.md").read_text()
-    for trainer in ("cegis", "wei2023", "wei2025"):
+    for trainer in ("cegis", "wei2025"):
         assert f"| polarnet | {trainer} |" in table
     for line in table.splitlines():  # falsifier clean, stalled, counterexamples, diverged/error partition the runs
         if line.startswith("| polarnet"):
@@ -48,11 +49,11 @@ def test_synthesis_quick_grid_writes_tables_and_skips_finished_cells(tmp_path, c
             parts = [tuple(map(int, c.split("/"))) for c in cols[3:7]]
             assert sum(k for k, _ in parts) == parts[0][1] == 1, line
     rows = (tmp_path / "results.csv").read_text().strip().splitlines()
-    assert len(rows) == 1 + 3
+    assert len(rows) == 1 + 2
     assert list((tmp_path / "figures").glob("*.png"))
     capsys.readouterr()
     assert synthesis.main(argv) == 0
-    assert "0 cells to run (3 already finished)" in capsys.readouterr().out
+    assert "0 cells to run (2 already finished)" in capsys.readouterr().out
 
     # --reanalyse recomputes the detectors' entries from the saved networks: a corrupted
     # summary gets back what the run itself found, and the change is reported
@@ -74,11 +75,11 @@ def test_synthesis_quick_grid_writes_tables_and_skips_finished_cells(tmp_path, c
     # a fresh clone has the bundle and no cell folders: the same tables, and nothing re-runs
     tables = {p.name: p.read_text() for p in tmp_path.glob("*.md")}
     csv_before = (tmp_path / "results.csv").read_text()
-    assert len((tmp_path / cells.BUNDLE).read_text().splitlines()) == 3
+    assert len((tmp_path / cells.BUNDLE).read_text().splitlines()) == 2
     (tmp_path / "cells").rename(tmp_path.parent / f"{tmp_path.name}-folders")
     capsys.readouterr()
     assert synthesis.main(argv) == 0
-    assert "0 cells to run (3 already finished)" in capsys.readouterr().out
+    assert "0 cells to run (2 already finished)" in capsys.readouterr().out
     assert {p.name: p.read_text() for p in tmp_path.glob("*.md")} == tables
     assert (tmp_path / "results.csv").read_text() == csv_before
     # a second command on the same folder (a partial re-run) is named beside the first
