@@ -25,6 +25,7 @@ def _stop(reason: str | None) -> str:
     for key, short in (("lower bound on the domain boundary", "boundary bound"),  # the verifier before 2026-12-17
                        ("on the domain boundary not proved", "boundary (budget)" if "boxes" in reason else "boundary"),
                        ("a point of the domain boundary has", "boundary refuted"),
+                       ("a state outside the domain has", "boundary refuted"),  # PolarNet's sublevel hull
                        ("not positive on the domain boundary", "boundary bound"),
                        ("sublevel annulus", "decrease (budget)" if "max_boxes" in reason else "decrease"),
                        ("not Hurwitz", "linearisation not Hurwitz"), ("premise", "premise")):

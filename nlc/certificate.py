@@ -11,7 +11,7 @@
    the argument of step 2. (On a trained cart-pole the radius grows from 0.0004 to 0.015.)
 2. Neural: ``V > c2`` proved on the domain boundary (``c2`` below a sound minimum of V there,
    or, where the budget gives none that is positive, for that level alone: for a PolarNet as
-   ``{V <= c2} = Psi^{-1}(ball)`` enclosed inside the domain's interior (:class:`_SublevelHull`,
+   ``{V <= c2} = Psi^{-1}(ball)`` enclosed inside the domain's interior (:class:`SublevelHull`,
    whose hull then bounds the search below), else by branch and bound on the faces,
    :class:`_Boundary`), and ``V' < 0`` proved on every box of ``S = {x in D : V(x) <= c2}`` that does not lie wholly in ``E``
    (``x^T P x <= gamma`` bounded on the box, or the box inside ``E``'s inscribed ball; ``E``
@@ -52,7 +52,7 @@ from systems import Box
 from .lqr import LMIError, lyapunov_lmi
 from .premises import check_premises
 
-__all__ = ["LocalCertificate", "Certificate", "CertifySettings", "COORDINATES", "local_certificate", "certify"]
+__all__ = ["LocalCertificate", "Certificate", "CertifySettings", "COORDINATES", "SublevelHull", "local_certificate", "certify"]
 
 #: what :func:`certify` splits boxes of: ``auto`` is ``state`` up to 3 states, ``whitened`` above
 COORDINATES = ("auto", "state", "whitened")
@@ -272,7 +272,7 @@ class _Boundary:
     def __init__(self, problem: Problem, relaxation: str, min_width: float = 1e-7):
         self.problem, self.relaxation, self.min_width = problem, relaxation, min_width
         self.proved, self.refuted = -math.inf, math.inf
-        self.sublevel = None  # a _SublevelHull, tried before the faces where it is set
+        self.sublevel = None  # a SublevelHull, tried before the faces where it is set
 
     def hull(self, c: float):
         """A box holding every state of the domain with ``V <= c`` (``None``: the domain)."""
@@ -323,7 +323,7 @@ class _Boundary:
         return True, used, "", None
 
 
-class _SublevelHull:
+class SublevelHull:
     """``{V <= c}`` proved inside the open domain box where ``V(x) = ||Psi(x)||^2`` for a
     bijection ``Psi`` of ``R^n`` (``VNet.norm_of_flow``: PolarNet). The set is ``Psi^{-1}`` of the
     ball ``||z||^2 <= c``, so it lies in the union of ``Psi^{-1}(cell)`` over the cells of a cover
@@ -677,7 +677,7 @@ def _not_certified(loc, spend: _Spend) -> Certificate:
 
 
 def _narrowed(problem: Problem, box, v64, loc) -> Problem:
-    """The problem on the box ``(lo, hi)`` that holds its sublevel set (``_SublevelHull``), in
+    """The problem on the box ``(lo, hi)`` that holds its sublevel set (``SublevelHull``), in
     whitened coordinates of that box where the problem had them. A region's box must hold its
     excluded ball: where the hull is narrower, the ball shrinks (less is excluded; the local
     ellipsoid, which holds the ball, still spares the boxes inside it)."""
@@ -723,7 +723,7 @@ def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
         level = spend.boundary.proved = c_boundary * _SAFETY
     else:
         if v64.norm_of_flow:  # each level's sublevel set proved inside the domain as the image of a ball
-            spend.boundary.sublevel = _SublevelHull(v64, system.domain)
+            spend.boundary.sublevel = SublevelHull(v64, system.domain)
             spend.narrow = lambda problem, box: _narrowed(problem, box, v64, loc)
         sampled = sampled_boundary_minimum(system, v64)
         if not sampled > 0:

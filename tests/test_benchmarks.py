@@ -264,6 +264,28 @@ def test_verify_throughput_prints_a_row_per_run(capsys):
     assert cols[4] in ("certified", "unknown") and int(cols[5].replace(",", "")) > 0
 
 
+def test_sublevel_hull_prints_a_row_per_level(tmp_path, capsys):
+    # a saved 3-state PolarNet run: every level gets a verdict, the proved ones a hull inside the box
+    import nlc.controllers as controllers
+    import nlc.vnets as vnets
+    import systems
+    from benchmarks import sublevel_hull
+    torch.manual_seed(0)
+    v = vnets.make("polarnet", 3)
+    u = controllers.make("linear", systems.make("rigid_body"), K=[[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]])
+    (tmp_path / "config.json").write_text(json.dumps({"system": "rigid_body", "vnet": "polarnet", "controller": {
+        "name": "linear", "params": {"K": [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]}}}))
+    torch.save(v.state_dict(), tmp_path / "vnet.pt")
+    torch.save(u.state_dict(), tmp_path / "controller.pt")
+    assert sublevel_hull.main([str(tmp_path), "--fractions", "4", "0.5", "--cells", "2000", "--samples", "2000",
+                               "--faces"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 4 and all(line.count("|") == lines[0].count("|") for line in lines)
+    quarter, double = ([c.strip() for c in line.strip("|").split("|")] for line in lines[2:])
+    assert quarter[3] == "proved" and 0 < float(quarter[6]) < 1 and quarter[7] in ("proved", "undecided")
+    assert double[3] == "refuted" and double[6] == "-" and double[7] == "refuted"
+
+
 @pytest.mark.parametrize("reason,short", [
     ("V's sound lower bound on the domain boundary is not positive (-1e-13): ...", "boundary bound"),
     ("V' < 0 could not be proved on any sublevel annulus tried (V > 0.00242 on the domain boundary not proved "
@@ -272,6 +294,8 @@ def test_verify_throughput_prints_a_row_per_run(capsys):
      "boundary refuted"),
     ("V' < 0 could not be proved on any sublevel annulus tried (stopped by max_boxes with 5962 unproved boxes); "
      "budget spent: max_boxes", "decrease (budget)"),
+    ("V' < 0 could not be proved on any sublevel annulus tried (a state outside the domain has V <= 0.07742)",
+     "boundary refuted"),
 ])
 def test_verdicts_names_where_the_verifier_stopped(reason, short):
     from benchmarks.verdicts import _stop

@@ -138,7 +138,7 @@ def test_the_sublevel_hull_holds_every_sampled_state_below_the_level(n):
         m = float(v(dom.boundary_sample(100_000, g, dtype=torch.float64)).min())
         x = dom.sample(200_000, g, dtype=torch.float64)
         vx = v(x)
-    hull = nc._SublevelHull(v, dom)
+    hull = nc.SublevelHull(v, dom)
     verdicts = {}
     for f in (0.25, 0.5, 1.05, 2.0):
         c = f * m
@@ -175,7 +175,7 @@ class _Rotation(systems.System):
 
 def test_a_polarnet_level_is_proved_inside_the_domain_and_its_search_narrowed(monkeypatch):
     """Where the faces give no positive bound (6-state PolarNets), a PolarNet's level is proved
-    as the image of a ball (_SublevelHull) and V' < 0 is searched on the hull alone. Forced on a
+    as the image of a ball (SublevelHull) and V' < 0 is searched on the hull alone. Forced on a
     near-identity PolarNet (V close to |x|^2): certified at the level the faces certify, every
     search ran on a box inside the domain that holds its sampled sublevel set, and the set
     converges."""
