@@ -50,7 +50,7 @@ from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bisect, bound
 from nlc_registry import ParameterError
 from systems import Box
 from .lqr import LMIError, lyapunov_lmi
-from .premises import check_premises
+from .premises import check_preimage, check_premises
 
 __all__ = ["LocalCertificate", "Certificate", "CertifySettings", "COORDINATES", "SublevelHull", "local_certificate", "certify"]
 
@@ -722,7 +722,9 @@ def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
     if c_boundary > 0:
         level = spend.boundary.proved = c_boundary * _SAFETY
     else:
-        if v64.norm_of_flow:  # each level's sublevel set proved inside the domain as the image of a ball
+        # each level's sublevel set proved inside the domain as the image of a ball, where the
+        # inverse flow is seen to invert V's on samples (else the faces alone, as for any V)
+        if v64.norm_of_flow and check_preimage(v64, system.domain) is None:
             spend.boundary.sublevel = SublevelHull(v64, system.domain)
             spend.narrow = lambda problem, box: _narrowed(problem, box, v64, loc)
         sampled = sampled_boundary_minimum(system, v64)

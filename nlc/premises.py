@@ -20,6 +20,8 @@ the symbolic ``V``; the statements mean what they say only when
 5. ``V(0) = 0``, proved the same way.
 
 1-3 are sampled tests, 4-5 proofs. :func:`check_premises` returns the first that fails.
+:func:`check_preimage` is the sampled test of one more premise, which only the boundary proof of
+a flow's norm (``nlc.certificate.SublevelHull``) rests on, checked where that proof is used.
 
 What is proved is a statement about the symbolic forms (``f_symbolic``, ``symbolic``); 1 is
 what ties it to the torch functions, and a torch form that differs from the symbolic one only
@@ -36,7 +38,7 @@ from falsifiers.exact import EXACT, ExactInterval, is_exact_zero
 from falsifiers.interval import INTERVAL, Interval, Jet, JetOps
 from systems.expr import TORCH, check_where_continuity
 
-__all__ = ["check_premises", "sample_points"]
+__all__ = ["check_premises", "check_preimage", "sample_points"]
 
 #: points of the torch == symbolic premise, and how many are evaluated at once
 N_POINTS, CHUNK = 100_000, 16_384
@@ -124,6 +126,32 @@ def _namespaces_agree(system, vnet, ctrl, x, rtol):
                     f"{float(t[tuple(idx)])}: the namespaces compute different functions, and a certificate "
                     "that reads V or F from several of them would prove nothing (check every op of the "
                     "symbolic form in that namespace; tests/test_namespaces.py fuzzes them)")
+    return None
+
+
+def check_preimage(vnet, domain, n_points: int = 16_384, seed: int = 0, rtol: float = 1e-6) -> str | None:
+    """``None`` when ``vnet.preimage_symbolic`` inverts V's flow on sampled points, else why not:
+    for quasi-random ``z`` in the ball of radius ``sqrt(max V)`` over the domain's sample points,
+    ``x = preimage_symbolic(z)`` (torch namespace) is finite and V(x), by ``forward``, is
+    ``||z||^2`` to ``rtol`` (relative, plus ``rtol``). ``nlc.certificate.SublevelHull`` rests on
+    that identity (``VNet.norm_of_flow``); the tolerance is looser than the symbolic premise's,
+    since a nearly singular flow loses digits in the round trip, and a wrong inverse is off by
+    far more."""
+    with torch.no_grad():
+        R = float(vnet(sample_points(domain, 4096, seed)).max()) ** 0.5
+        n = domain.dim
+        u = 2 * torch.quasirandom.SobolEngine(n, scramble=True, seed=seed + 1).draw(n_points, dtype=torch.float64) - 1
+        z = u * (R / n ** 0.5)  # in the cube of half-width R / sqrt(n), hence in the ball of radius R
+        x = vnet.preimage_symbolic(z, TORCH)
+        if not torch.isfinite(x).all():
+            i = int((~torch.isfinite(x).all(-1)).nonzero()[0])
+            return f"the inverse flow is not finite at z={z[i].tolist()}"
+        v, zz = vnet(x), (z * z).sum(-1)
+        bad = (v - zz).abs() > rtol * (1 + zz)
+        if bad.any():
+            i = int(bad.nonzero()[0])
+            return (f"V(preimage_symbolic(z)) = {float(v[i])} but ||z||^2 = {float(zz[i])} at z={z[i].tolist()}: "
+                    "preimage_symbolic must invert the flow whose squared norm is V")
     return None
 
 

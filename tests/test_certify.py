@@ -206,6 +206,25 @@ def test_a_polarnet_level_is_proved_inside_the_domain_and_its_search_narrowed(mo
     _certified_set_converges(sys_, v, u, cert.level, samples=20000, keep=300, least=100, t_final=20.0)
 
 
+def test_a_wrong_inverse_flow_is_caught_and_the_faces_prove_the_level_instead(monkeypatch):
+    """The image-of-a-ball proof rests on preimage_symbolic inverting V's flow; that is checked
+    on samples (nlc.premises.check_preimage) before it is used, and a network whose inverse is
+    wrong (here the first layer's inverse is the identity) is proved on the faces alone."""
+    import nlc.certificate as nc
+    from nlc.premises import check_preimage
+    sys_ = _Rotation()
+    torch.manual_seed(0)
+    v = vnets.make("polarnet", 2).double()
+    assert check_preimage(v, sys_.domain) is None
+    monkeypatch.setattr(v.flow[0], "inverse_symbolic", lambda z, ops: z)
+    assert "preimage_symbolic must invert the flow" in check_preimage(v, sys_.domain)
+    made = []
+    monkeypatch.setattr(nc, "_boundary_lower_bound", lambda *a, **k: (-1e-12, 7))
+    monkeypatch.setattr(nc.SublevelHull, "__init__", lambda self, *a, **k: made.append(1) or None)
+    nc.certify(sys_, v, controllers.make("none", sys_).double(), max_boxes=5_000)
+    assert made == []
+
+
 def test_a_level_refuted_on_the_boundary_is_not_certified(monkeypatch):
     """A boundary proof that fails sends the ladder down, and the reason names the boundary."""
     import nlc.certificate as nc
