@@ -323,6 +323,11 @@ class _Boundary:
         return True, used, "", None
 
 
+def _norm2(lo, hi) -> Interval:
+    """An enclosure of ``||z||^2`` on the boxes ``[lo, hi]`` (``(B, n)``), rounded outwards."""
+    return INTERVAL.sum(INTERVAL.square(Interval(lo, hi)))
+
+
 class SublevelHull:
     """``{V <= c}`` proved inside the open domain box where ``V(x) = ||Psi(x)||^2`` for a
     bijection ``Psi`` of ``R^n`` (``VNet.norm_of_flow``: PolarNet). The set is ``Psi^{-1}`` of the
@@ -364,14 +369,15 @@ class SublevelHull:
                     return None, used, f"{{V <= {c:.4g}}} not proved inside the domain within {max_boxes} boxes", \
                         "max_boxes"
                 used += len(lo)
-                meets = ~(INTERVAL.sum(INTERVAL.square(Interval(lo, hi))).lo > c)  # NaN: kept
+                meets = ~(_norm2(lo, hi).lo > c)  # NaN: kept
                 lo, hi = lo[meets], hi[meets]
                 if not len(lo):
                     break
                 xl, xh = self._enclose(lo, hi)
                 done = ((xl > lo_d) & (xh < hi_d)).all(-1)
-                h_lo = torch.minimum(h_lo, xl[done].min(0).values) if done.any() else h_lo
-                h_hi = torch.maximum(h_hi, xh[done].max(0).values) if done.any() else h_hi
+                if done.any():
+                    h_lo = torch.minimum(h_lo, xl[done].min(0).values)
+                    h_hi = torch.maximum(h_hi, xh[done].max(0).values)
                 lo, hi = lo[~done], hi[~done]
                 if not len(lo):
                     break
@@ -388,7 +394,7 @@ class SublevelHull:
     def _refutes(self, z, c, lo_d, hi_d) -> bool:
         """Whether a point of ``z`` (``(B, n)``) is proved in the ball ``||z||^2 <= c`` with its
         preimage proved outside the domain."""
-        in_ball = INTERVAL.sum(INTERVAL.square(Interval(z, z))).hi <= c
+        in_ball = _norm2(z, z).hi <= c
         x = self.vnet.preimage_symbolic(Interval(z, z), INTERVAL)  # at points as tight as the relaxation
         pl, ph = nan_to(x.lo, -math.inf), nan_to(x.hi, math.inf)
         return bool((in_ball & ((pl > hi_d) | (ph < lo_d)).any(-1)).any())
@@ -468,16 +474,16 @@ def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxati
     return P, gamma, math.sqrt(gamma / p_norm) * (1 - 1e-9), used
 
 
-def _whitening(v64, loc: LocalCertificate, domain) -> Coordinates:
-    """``z = L^T x`` for ``H = L L^T`` the Hessian of V at 0 (where it is positive definite; the
-    local certificate's ``P`` otherwise): V's small sublevel sets are then nearly balls. Any
-    non-singular choice is sound; this one only decides how many boxes the search takes."""
-    n = domain.dim
+def _whitening_form(v64, loc: LocalCertificate, n: int) -> np.ndarray:
+    """The form ``H = L L^T`` whose ``z = L^T x`` the whitened search splits: the Hessian of V at
+    0 where it is positive definite, the local certificate's ``P`` otherwise (V's small sublevel
+    sets are then nearly balls). Any non-singular choice is sound; this one only decides how many
+    boxes the search takes. ``Coordinates.whitening(form, box)`` covers a box with them."""
     H = torch.autograd.functional.hessian(lambda x: v64(x[None])[0], torch.zeros(n, dtype=torch.float64)).numpy()
     H = 0.5 * (H + H.T)
     if np.isfinite(H).all() and np.linalg.eigvalsh(H).min() > 1e-9 * max(1.0, float(np.abs(H).max())):
-        return Coordinates.whitening(H, domain)
-    return Coordinates.whitening(loc.P, domain)
+        return H
+    return np.asarray(loc.P)
 
 
 def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int = DEFAULT_MAX_BOXES,
@@ -604,7 +610,7 @@ class _Spend:
         if verifier is None:
             return None
         hull = None if self.boundary is None else self.boundary.hull(problem.region.level)
-        if hull is not None and self.narrow is not None:
+        if hull is not None:  # set with the boundary's SublevelHull, and so is narrow
             problem = self.narrow(problem, hull)
         res = (self.s.annulus_verifier or verifier)(problem)
         self.boxes += res.stats.get("boxes", 0)
@@ -676,16 +682,17 @@ def _not_certified(loc, spend: _Spend) -> Certificate:
                        unproved=None if last is None or status != "unknown" else last.unproved)
 
 
-def _narrowed(problem: Problem, box, v64, loc) -> Problem:
+def _narrowed(problem: Problem, box, form) -> Problem:
     """The problem on the box ``(lo, hi)`` that holds its sublevel set (``SublevelHull``), in
-    whitened coordinates of that box where the problem had them. A region's box must hold its
+    whitened coordinates of that box (``form``, :func:`_whitening_form`) where the problem had
+    them. A region's box must hold its
     excluded ball: where the hull is narrower, the ball shrinks (less is excluded; the local
     ellipsoid, which holds the ball, still spares the boxes inside it)."""
     region = problem.region
     lo, hi = box
     room = float(torch.minimum(-lo, hi).min())  # > 0: {V <= c} holds a neighbourhood of 0
     dom = Box(tuple(lo.tolist()), tuple(hi.tolist()))
-    transform = None if region.transform is None else _whitening(v64, loc, dom)
+    transform = None if region.transform is None else Coordinates.whitening(form, dom)
     return replace(problem, region=replace(region, domain=dom, transform=transform,
                                            exclude_radius=min(region.exclude_radius, 0.5 * room)))
 
@@ -701,7 +708,8 @@ def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
     if not loc.ok:
         return Certificate(certified=False, status="unknown", reason=loc.reason, local=loc,
                            wall_time_s=time.perf_counter() - t0)
-    transform = _whitening(v64, loc, system.domain) if s.coordinates == "whitened" else None
+    form = _whitening_form(v64, loc, system.n_states) if s.coordinates == "whitened" else None
+    transform = None if form is None else Coordinates.whitening(form, system.domain)
     base = Problem(system, v64, c64, Region(system.domain, 0.0), Condition())
     # each level's boundary proof may take a fifth of the budget, and at least 50,000 boxes (a
     # 4-state box has 8 three-dimensional faces)
@@ -726,7 +734,7 @@ def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
         # inverse flow is seen to invert V's on samples (else the faces alone, as for any V)
         if v64.norm_of_flow and check_preimage(v64, system.domain) is None:
             spend.boundary.sublevel = SublevelHull(v64, system.domain)
-            spend.narrow = lambda problem, box: _narrowed(problem, box, v64, loc)
+            spend.narrow = lambda problem, box: _narrowed(problem, box, form)
         sampled = sampled_boundary_minimum(system, v64)
         if not sampled > 0:
             return Certificate(certified=False, status="unknown",

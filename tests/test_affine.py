@@ -256,12 +256,13 @@ def test_tracking_polarnet_layers_tightens_a_4_state_lyapunov_derivative():
 
     from falsifiers.base import Condition, Problem, Region
     from falsifiers.verify import _affine_violation
-    from nlc.certificate import _whitening, local_certificate
+    from falsifiers.coords import Coordinates
+    from nlc.certificate import _whitening_form, local_certificate
     from nlc.rundir import load_run
 
     _, sys_, v, u = load_run("benchmarks/results/examples/cartpole__cegis__polarnet__s0")
     v, u = copy.deepcopy(v).double(), copy.deepcopy(u).double()
-    T = _whitening(v, local_certificate(sys_, u), sys_.domain)
+    T = Coordinates.whitening(_whitening_form(v, local_certificate(sys_, u), sys_.n_states), sys_.domain)
     prob = Problem(sys_, v, u, Region(sys_.domain, 0.0, transform=T), Condition())
     g = _gen(0)
     d = torch.randn(32, 4, generator=g, dtype=torch.float64)
