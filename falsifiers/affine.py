@@ -48,7 +48,7 @@ import math
 import torch
 
 # the float64 rounding helpers are the interval module's: one definition of "outward"
-from .interval import _EPS, _TINY, INTERVAL, Interval, Jet, JetOps, _down, _t, _up, nan_to, sigmoid_in
+from .interval import _EPS, _TINY, INTERVAL, Interval, Jet, JetOps, _down, _t, _up, _weights, nan_to, sigmoid_in
 
 __all__ = ["Affine", "AffineOps", "AFFINE", "AFFINE_JET", "dot"]
 
@@ -72,7 +72,7 @@ class _Frame:
         if m <= n:
             return h
         if m not in self._ones:
-            self._ones[m] = torch.ones(h.shape[0], m - n, dtype=h.dtype)
+            self._ones[m] = torch.ones(h.shape[0], m - n, dtype=h.dtype, device=h.device)
         return torch.cat([h, self._ones[m]], -1)
 
 
@@ -111,7 +111,7 @@ def _pad(a, m: int):
     """The slopes ``a`` with zeros appended up to ``m`` axes (the symbols ``a`` does not depend on)."""
     if a is None or a.shape[-1] >= m:
         return a
-    return torch.cat([a, torch.zeros(*a.shape[:-1], m - a.shape[-1], dtype=a.dtype)], -1)
+    return torch.cat([a, torch.zeros(*a.shape[:-1], m - a.shape[-1], dtype=a.dtype, device=a.device)], -1)
 
 
 def _axes(*models) -> int:
@@ -173,7 +173,7 @@ class Affine:
         x0 = 0.5 * (lo + hi)
         h = _up(torch.maximum(hi - x0, x0 - lo))  # covers the box although x0 is rounded
         B, n = lo.shape
-        a = torch.eye(n, dtype=torch.float64).expand(B, n, n)
+        a = torch.eye(n, dtype=torch.float64, device=lo.device).expand(B, n, n)
         return cls(x0, a, torch.zeros_like(x0), h, Interval(lo, hi))
 
     @property
@@ -183,6 +183,10 @@ class Affine:
     @property
     def shape(self):
         return self.c.shape
+
+    @property
+    def device(self):
+        return self.c.device
 
     # -- the enclosure ---------------------------------------------------------------------------
     def lin(self):
@@ -224,7 +228,7 @@ class Affine:
         """``|a_j| h_j``: how much of the enclosure's width each state axis carries (the
         symbols' share is not the state's: splitting a box does not remove it)."""
         if self.a is None:
-            return torch.zeros(*self.c.shape, self.n, dtype=torch.float64)
+            return torch.zeros(*self.c.shape, self.n, dtype=torch.float64, device=self.c.device)
         a = self.a[..., : self.n]
         return a.abs() * _hb(a, self.h)
 
@@ -251,12 +255,13 @@ class Affine:
             start = frame.size
             frame.size += k
             B = shape[0]
-            block = torch.zeros(B, k, frame.size, dtype=torch.float64)
+            block = torch.zeros(B, k, frame.size, dtype=torch.float64, device=h.device)
             if mdl.a is not None:
                 a = torch.broadcast_to(mdl.a, (*shape, mdl.a.shape[-1])).reshape(B, k, -1)
                 block[..., : a.shape[-1]] = a
             e = torch.broadcast_to(mdl.e, shape).reshape(B, k)
-            block[:, torch.arange(k), start + torch.arange(k)] = e
+            diag = torch.arange(k, device=h.device)
+            block[:, diag, start + diag] = e
             out.append(Affine(mdl.c, block.reshape(*shape, frame.size), torch.zeros_like(mdl.c), mdl.h, mdl.iv))
         return out
 
@@ -265,7 +270,7 @@ class Affine:
 
     # -- lifting ---------------------------------------------------------------------------------
     def _lift(self, other) -> "Affine":
-        return lift(other, self.h)
+        return lift(other, self.h, self.c)
 
     # -- shape -----------------------------------------------------------------------------------
     def __getitem__(self, idx):
@@ -289,7 +294,7 @@ class Affine:
         return _make(self.c.sum(dim), a, self.e.sum(dim), self.h, err, k, self.interval().sum(dim))
 
     def const(self, value):
-        value = _t(value)
+        value = _t(value, self.c)
         return Affine(value, None, torch.zeros_like(value), self.h)
 
     def zeros_like(self):
@@ -308,7 +313,7 @@ class Affine:
         return _join(items, axis, torch.stack)
 
     def take_along(self, indices, axis):
-        idx = torch.as_tensor(list(indices), dtype=torch.long)
+        idx = torch.as_tensor(list(indices), dtype=torch.long, device=self.c.device)
         a = None if self.a is None else self.a.index_select(_value_dim(axis) % self.a.dim(), idx)
         d = axis % self.c.dim()
         iv = None if self.iv is None else self.iv.take_along(indices, axis)
@@ -316,7 +321,7 @@ class Affine:
 
     def linear_along(self, weight, bias=None, axis=-1):
         """``W v + b`` along the value axis ``axis``."""
-        W = _t(weight)
+        W = _weights(weight, self.c)
         absW = W.abs()
         c = self.c.movedim(axis, -1)
         e = self.e.movedim(axis, -1)
@@ -325,7 +330,7 @@ class Affine:
         out_c = c @ W.T
         err = (c.abs() + lin) @ absW.T
         if bias is not None:
-            b = _t(bias)
+            b = _weights(bias, self.c)
             err = err + out_c.abs() + b.abs()
             out_c = out_c + b
         out_e = e @ absW.T
@@ -366,7 +371,7 @@ class Affine:
         return self._lift(other) - self
 
     def _scale(self, k):
-        k = _t(k)
+        k = _t(k, self.c)
         c = self.c * k
         a = None if self.a is None else self.a * (k.unsqueeze(-1) if k.dim() else k)
         e = self.e * k.abs()
@@ -441,8 +446,9 @@ class Affine:
         return _select(worse, fb, out) if bool(worse.any()) else out
 
 
-def lift(x, h) -> Affine:
-    """An interval or a constant as a model without slopes (centre and radius)."""
+def lift(x, h, like=None) -> Affine:
+    """An interval or a constant as a model without slopes (centre and radius); a constant is
+    made on the device of ``h`` (or of the tensor ``like`` where ``h`` is ``None``)."""
     if isinstance(x, Affine):
         return x
     if isinstance(x, Jet):
@@ -452,7 +458,7 @@ def lift(x, h) -> Affine:
         rad = _up(torch.maximum(x.hi - mid, mid - x.lo))
         rad = torch.where(torch.isnan(rad), torch.full_like(rad, _INF), rad)
         return Affine(nan_to(mid, 0.0), None, rad, h, x)  # an unbounded enclosure: e = inf
-    c = _t(x)
+    c = _t(x, h if h is not None else like)
     return Affine(c, None, torch.zeros_like(c), h)
 
 
@@ -476,15 +482,16 @@ def dot(xs, ys) -> Affine:
 
     def slopes(z):
         if z.a is None:
-            return torch.zeros(*shape, mm, dtype=torch.float64)
+            return torch.zeros(*shape, mm, dtype=torch.float64, device=dev)
         return torch.broadcast_to(_pad(z.a, mm), (*shape, mm))
 
-    c = torch.zeros(shape, dtype=torch.float64)
-    a = torch.zeros(*shape, mm, dtype=torch.float64)
-    m = torch.zeros(*shape, n, n, dtype=torch.float64)
-    e = torch.zeros(shape, dtype=torch.float64)
-    err = torch.zeros(shape, dtype=torch.float64)
-    quad = torch.zeros(shape, dtype=torch.float64)
+    dev = h.device
+    c = torch.zeros(shape, dtype=torch.float64, device=dev)
+    a = torch.zeros(*shape, mm, dtype=torch.float64, device=dev)
+    m = torch.zeros(*shape, n, n, dtype=torch.float64, device=dev)
+    e = torch.zeros(shape, dtype=torch.float64, device=dev)
+    err = torch.zeros(shape, dtype=torch.float64, device=dev)
+    quad = torch.zeros(shape, dtype=torch.float64, device=dev)
     iv = None
     for x, y in zip(xs, ys):
         ax, ay = slopes(x), slopes(y)
@@ -506,7 +513,7 @@ def dot(xs, ys) -> Affine:
     hb = _hb(a[..., :n], h)
     hh = hb.unsqueeze(-1) * hb.unsqueeze(-2)
     diag = torch.diagonal(m, dim1=-2, dim2=-1) * hb * hb
-    upper = torch.triu(torch.ones(n, n, dtype=torch.float64), diagonal=1)
+    upper = torch.triu(torch.ones(n, n, dtype=torch.float64, device=dev), diagonal=1)
     off = ((m + m.transpose(-1, -2)).abs() * hh * upper).sum((-1, -2))  # sum over j < k of |M_jk + M_kj| h_j h_k
     q_lo = diag.clamp(max=0.0).sum(-1) - off
     q_hi = diag.clamp(min=0.0).sum(-1) + off
@@ -530,8 +537,8 @@ def _select(mask, a: Affine, b: Affine) -> Affine:
         s = None
     else:
         m = _axes(a, b)
-        za = _pad(a.a, m) if a.a is not None else torch.zeros(1, dtype=torch.float64)
-        zb = _pad(b.a, m) if b.a is not None else torch.zeros(1, dtype=torch.float64)
+        za = _pad(a.a, m) if a.a is not None else torch.zeros(1, dtype=torch.float64, device=c.device)
+        zb = _pad(b.a, m) if b.a is not None else torch.zeros(1, dtype=torch.float64, device=c.device)
         s = torch.where(mask.unsqueeze(-1), za, zb)
         s = torch.broadcast_to(s, (*c.shape, m))
     return Affine(c, s, e, h, iv)
@@ -558,7 +565,7 @@ def _join(items, axis, fn):
         return Affine(c, None, e, ref.h, iv)
     m = _axes(*items)
     slopes = [torch.broadcast_to(_pad(i.a, m), (*ci.shape, m)) if i.a is not None
-              else torch.zeros(*ci.shape, m, dtype=torch.float64) for i, ci in zip(items, cs)]
+              else torch.zeros(*ci.shape, m, dtype=torch.float64, device=ci.device) for i, ci in zip(items, cs)]
     ad = _value_dim(axis) if axis < 0 else axis
     return Affine(c, fn(slopes, ad), e, h, iv)
 
@@ -679,7 +686,8 @@ class AffineOps:
 
     def centred(self, fn, v):
         # the constant fn(0) is evaluated on the point 0 by interval arithmetic
-        return fn(v, self) - fn(Interval.point(torch.zeros(1, v.shape[-1], dtype=torch.float64)), INTERVAL)
+        return fn(v, self) - fn(Interval.point(torch.zeros(1, v.shape[-1], dtype=torch.float64, device=v.device)),
+                                INTERVAL)
 
     def stack(self, items):
         return Affine.stack_along(items, -1)

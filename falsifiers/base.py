@@ -19,7 +19,7 @@ from systems import Box
 from nlc_registry import ParameterError, Registry
 
 __all__ = ["Status", "Region", "Condition", "Problem", "Result", "Falsifier", "register", "make", "names",
-           "dedupe"]
+           "dedupe", "search_device"]
 
 
 class Status(str, enum.Enum):
@@ -78,12 +78,12 @@ class Region:
                 raise ParameterError(f"exclude_ellipsoid needs a symmetric ({n}, {n}) P and gamma > 0, "
                                      f"got P of shape {P.shape} and gamma {gamma!r}")
 
-    def ellipsoid(self):
-        """``(P as a float64 tensor, gamma)`` of ``exclude_ellipsoid``, or ``None``."""
+    def ellipsoid(self, device=None):
+        """``(P as a float64 tensor on device, gamma)`` of ``exclude_ellipsoid``, or ``None``."""
         if self.exclude_ellipsoid is None:
             return None
         P, gamma = self.exclude_ellipsoid
-        return torch.as_tensor(np.asarray(P, dtype=float), dtype=torch.float64), float(gamma)
+        return torch.as_tensor(np.asarray(P, dtype=float), dtype=torch.float64, device=device), float(gamma)
 
     def project(self, x: torch.Tensor) -> torch.Tensor:
         """Onto the box, then radially out of the ball."""
@@ -109,11 +109,29 @@ class Region:
 
     def contains(self, x: torch.Tensor) -> torch.Tensor:
         inside = self.domain.contains(x) & (x.norm(dim=-1) >= self.exclude_radius)
-        e = self.ellipsoid()
+        e = self.ellipsoid(x.device)
         if e is not None:
             P, gamma = e
             inside = inside & ~(((x.double() @ P) * x.double()).sum(-1) < gamma)
         return inside
+
+
+def search_device(value) -> torch.device:
+    """``value`` (``"cpu"``, ``"cuda"``, ``"cuda:1"``, a ``torch.device``) as the device a search
+    runs on; a ``ParameterError`` that says what to do where it is not one or is not available."""
+    try:
+        device = torch.device(value)
+    except (RuntimeError, TypeError):
+        raise ParameterError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {value!r}") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ParameterError(f"device {value!r}: this torch has no CUDA device (torch.cuda.is_available() is "
+                                 "False); install a CUDA build of torch on a machine with a GPU, or use device 'cpu'")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ParameterError(f"device {value!r}: only {torch.cuda.device_count()} CUDA device(s) here")
+    elif device.type != "cpu":
+        raise ParameterError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {value!r}")
+    return device
 
 
 @dataclass(frozen=True)
@@ -151,6 +169,18 @@ class Problem:
     @property
     def dtype(self):
         return next(self.vnet.parameters()).dtype
+
+    @property
+    def device(self) -> torch.device:
+        """The device of the networks' tensors (the CPU for networks without any), where a
+        search makes and bounds its boxes. A ``ParameterError`` when V and the controller are
+        on different devices."""
+        nets = [net for net in (self.vnet, self.controller) if hasattr(net, "parameters")]
+        found = {t.device for net in nets for t in (*net.parameters(), *net.buffers())}
+        if len(found) > 1:
+            raise ParameterError(f"the V network and the controller must be on one device, found "
+                                 f"{', '.join(sorted(map(str, found)))}: move both with .to(device)")
+        return found.pop() if found else torch.device("cpu")
 
     def violation(self, x: torch.Tensor, create_graph: bool = False) -> torch.Tensor:
         """``(*, n) -> (*,)``: ``>= 0`` exactly where the condition is violated. Differentiable

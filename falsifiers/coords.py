@@ -71,4 +71,4 @@ class Coordinates:
 
     def points(self, z: torch.Tensor) -> torch.Tensor:
         """``T z`` in float64 (points, not enclosures: what a counterexample is evaluated at)."""
-        return z @ torch.as_tensor(self.T).T
+        return z @ torch.as_tensor(self.T, device=z.device).T

@@ -59,10 +59,14 @@ def _widen(lo, hi, ulps: int):
     return lo - pad_lo, hi + pad_hi
 
 
-def _t(x):
+def _t(x, like=None):
+    """``x`` as a float64 tensor; a number or an array is made on the device of ``like`` (a
+    tensor) where one is given, so that constants meet the boxes on the boxes' device."""
     if isinstance(x, torch.Tensor):
+        if like is not None and x.device != like.device:
+            x = x.to(like.device)
         return x if x.dtype == torch.float64 else x.to(torch.float64)
-    return torch.as_tensor(x, dtype=torch.float64)
+    return torch.as_tensor(x, dtype=torch.float64, device=None if like is None else like.device)
 
 
 class Interval:
@@ -86,6 +90,10 @@ class Interval:
     @property
     def shape(self):
         return self.lo.shape
+
+    @property
+    def device(self):
+        return self.lo.device
 
     def __getitem__(self, idx):
         return Interval(self.lo[idx], self.hi[idx])
@@ -122,8 +130,9 @@ class Interval:
 
     # -- arithmetic ------------------------------------------------------------------------------
     @staticmethod
-    def _lift(other):
-        return other if isinstance(other, Interval) else Interval.point(other)
+    def _lift(other, like=None):
+        """``other`` as an interval (a number: a point, on the device of the tensor ``like``)."""
+        return other if isinstance(other, Interval) else Interval.point(_t(other, like))
 
     def const(self, value):
         """The exact constant ``value`` (a float64 tensor) as an enclosure of this kind."""
@@ -144,7 +153,7 @@ class Interval:
         return _stack_axis(items, axis)
 
     def take_along(self, indices, axis):
-        idx = torch.as_tensor(list(indices), dtype=torch.long)
+        idx = torch.as_tensor(list(indices), dtype=torch.long, device=self.lo.device)
         return Interval(self.lo.index_select(axis % self.lo.dim(), idx), self.hi.index_select(axis % self.hi.dim(), idx))
 
     def linear_along(self, weight, bias=None, axis=-1):
@@ -153,7 +162,7 @@ class Interval:
     def __add__(self, other):
         if getattr(other, "_outranks_interval", False):
             return NotImplemented  # an affine model: its own operator encloses the result
-        o = self._lift(other)
+        o = self._lift(other, self.lo)
         return Interval(_down(self.lo + o.lo), _up(self.hi + o.hi))
 
     __radd__ = __add__
@@ -164,17 +173,17 @@ class Interval:
     def __sub__(self, other):
         if getattr(other, "_outranks_interval", False):
             return NotImplemented
-        o = self._lift(other)
+        o = self._lift(other, self.lo)
         return Interval(_down(self.lo - o.hi), _up(self.hi - o.lo))
 
     def __rsub__(self, other):
-        return self._lift(other) - self
+        return self._lift(other, self.lo) - self
 
     def __mul__(self, other):
         if getattr(other, "_outranks_interval", False):
             return NotImplemented
         if not isinstance(other, Interval):
-            c = _t(other)
+            c = _t(other, self.lo)
             a, b = self.lo * c, self.hi * c
             return Interval(_down(torch.minimum(a, b)), _up(torch.maximum(a, b)))
         p = torch.stack(torch.broadcast_tensors(self.lo * other.lo, self.lo * other.hi,
@@ -277,14 +286,16 @@ class IntervalOps:
     @staticmethod
     def lt(a, b):
         """Three-valued ``a < b``: a pair of masks ``(surely, possibly)``."""
-        a = Interval._lift(a)
-        b = Interval._lift(b)
+        like = _like(a, b)
+        a = Interval._lift(a, like)
+        b = Interval._lift(b, like)
         return (a.hi < b.lo, a.lo < b.hi)
 
     @staticmethod
     def where(cond, a, b, c1=False):
         surely, possibly = cond
-        a, b = Interval._lift(a), Interval._lift(b)
+        like = _like(a, b)
+        a, b = Interval._lift(a, like), Interval._lift(b, like)
         h = a.hull(b)
         lo = torch.where(surely, a.lo, torch.where(possibly, h.lo, b.lo))
         hi = torch.where(surely, a.hi, torch.where(possibly, h.hi, b.hi))
@@ -300,7 +311,7 @@ class IntervalOps:
 
     def centred(self, fn, v):
         n = v.shape[-1]
-        return fn(v, self) - fn(Interval.point(torch.zeros(1, n, dtype=torch.float64)), self)
+        return fn(v, self) - fn(Interval.point(torch.zeros(1, n, dtype=torch.float64, device=v.lo.device)), self)
 
     @staticmethod
     def stack(items):
@@ -332,13 +343,25 @@ class IntervalOps:
         return v.sum(-1)
 
 
+def _like(*items):
+    """The ``lo`` tensor of the first interval among ``items`` (the device constants are made on)."""
+    return next((i.lo for i in items if isinstance(i, Interval)), None)
+
+
+def _weights(w, like: torch.Tensor) -> torch.Tensor:
+    """A layer's weights (a tensor, an array or nested lists) as float64 on the device of ``like``."""
+    if isinstance(w, torch.Tensor):
+        return w.detach().to(dtype=torch.float64, device=like.device)
+    return torch.as_tensor(np.asarray(w, dtype=np.float64), device=like.device)
+
+
 def linear_along(v: Interval, weight, bias=None, axis: int = -1) -> Interval:
     """``W v + b`` applied along ``axis`` of an interval tensor (centre-radius form).
 
     Rounding: the centre product and the radius product each carry at most ``(k + 2) eps``
     relative error of ``|W| (|c| + r)``; that bound is added to the radius."""
-    W = torch.as_tensor(np.asarray(weight, dtype=np.float64))
     lo, hi = v.lo.movedim(axis, -1), v.hi.movedim(axis, -1)
+    W = _weights(weight, lo)
     c, r = 0.5 * (lo + hi), 0.5 * (hi - lo)
     r = _up(torch.maximum(hi - c, c - lo))  # covers both ends although c itself is rounded
     absW = W.abs()
@@ -348,7 +371,7 @@ def linear_along(v: Interval, weight, bias=None, axis: int = -1) -> Interval:
     err = ((c.abs() + r) @ absW.T) * ((k + 2) * _EPS) + _TINY
     rad = radius + err
     if bias is not None:
-        b = torch.as_tensor(np.asarray(bias, dtype=np.float64))
+        b = _weights(bias, lo)
         center = center + b
         rad = rad + (center.abs() + b.abs()) * _EPS
     rad = rad * (1 + 4 * _EPS)
@@ -377,8 +400,9 @@ class Jet:
         """The identity jet on a box ``(B, n)``: value the box (an ``Interval``, or any enclosure
         with the same methods, such as ``falsifiers.affine.Affine``), gradient ``I``, Hessian 0."""
         B, n = box.shape
-        g = box.const(torch.eye(n, dtype=torch.float64).expand(B, n, n))
-        h = box.const(torch.zeros(B, n, n, n, dtype=torch.float64)) if order == 2 else None
+        dev = box.device
+        g = box.const(torch.eye(n, dtype=torch.float64, device=dev).expand(B, n, n))
+        h = box.const(torch.zeros(B, n, n, n, dtype=torch.float64, device=dev)) if order == 2 else None
         return cls(box, g, h)
 
     @property
@@ -548,7 +572,7 @@ class JetOps:
         # the zero of the vector fn is given (its length, x.v's last axis), not of the state
         # (x.g's last axis): on a sub-vector they differ, and fn(0) would be another constant
         k = x.v.shape[-1]
-        return fn(x, self) - fn(Interval.point(torch.zeros(1, k, dtype=torch.float64)), INTERVAL)
+        return fn(x, self) - fn(Interval.point(torch.zeros(1, k, dtype=torch.float64, device=x.v.device)), INTERVAL)
 
     def stack(self, items):
         ref = next(i for i in items if isinstance(i, Jet))

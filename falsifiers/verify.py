@@ -175,7 +175,7 @@ def bound_quadratic(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, P) -> 
     the linear relaxation of the state (through the region's coordinates) with the quadratic
     form bounded as a whole (:func:`falsifiers.affine.dot`)."""
     X = _state(problem, lo, hi)
-    PX = AFFINE.linear(X, torch.as_tensor(P, dtype=torch.float64))
+    PX = AFFINE.linear(X, torch.as_tensor(P, dtype=torch.float64, device=lo.device))
     n = lo.shape[-1]
     return dot([X[..., i] for i in range(n)], [PX[..., i] for i in range(n)]).interval()
 
@@ -317,21 +317,24 @@ class _Budget:
     max_points: int
 
 
-def _frame(region):
-    """The box the search splits: the domain, or a box of ``z`` covering it (``x = T z``)."""
+def _frame(region, device=None):
+    """The box the search splits: the domain, or a box of ``z`` covering it (``x = T z``), as
+    float64 tensors on ``device``."""
     if region.transform is not None:
-        return region.transform.z_box()
-    return region.domain.tensors(torch.float64)
+        return tuple(t.to(device) for t in region.transform.z_box())
+    return region.domain.tensors(torch.float64, device)
 
 
-def grid_cells(lower, upper, k: int, fixed: tuple | None = None):
+def grid_cells(lower, upper, k: int, fixed: tuple | None = None, device=None):
     """The ``k^n`` cells of a regular grid of the box ``[lower, upper]`` as ``(lo, hi)``,
     ``(k^n, n)`` float64 each (the cells' corners are the grid's points, so they tile the box
     exactly). ``fixed=(i, value)``: the face ``x_i = value`` instead, as ``k^(n-1)`` degenerate
-    cells with ``lo_i = hi_i = value``."""
+    cells with ``lo_i = hi_i = value``. The cells are made on ``device``."""
     n = len(lower)
-    edges = [torch.linspace(float(a), float(b), k + 1, dtype=torch.float64) for a, b in zip(lower, upper)]
-    idx = torch.cartesian_prod(*[torch.arange(k)] * n).reshape(-1, n) if n > 1 else torch.arange(k)[:, None]
+    edges = [torch.linspace(float(a), float(b), k + 1, dtype=torch.float64, device=device)
+             for a, b in zip(lower, upper)]
+    ks = torch.arange(k, device=device)
+    idx = torch.cartesian_prod(*[ks] * n).reshape(-1, n) if n > 1 else ks[:, None]
     if fixed is not None:
         idx = idx[idx[:, fixed[0]] == 0]
     lo = torch.stack([edges[i][idx[:, i]] for i in range(n)], -1)
@@ -345,16 +348,16 @@ def bisect(lo, hi, axis):
     """Each box ``[lo, hi]`` split in two at the midpoint of its side ``axis`` (``(B,)``): the
     ``2B`` children as ``(lo, hi)``, the first halves then the second halves."""
     mid = (0.5 * (lo + hi)).gather(1, axis[:, None])[:, 0]
-    rows = torch.arange(len(lo))
+    rows = torch.arange(len(lo), device=lo.device)
     hi_left, lo_right = hi.clone(), lo.clone()
     hi_left[rows, axis] = mid
     lo_right[rows, axis] = mid
     return torch.cat([lo, lo_right]), torch.cat([hi_left, hi])
 
 
-def _initial_boxes(region, k: int):
-    dlo, dhi = _frame(region)
-    return grid_cells(dlo, dhi, k)
+def _initial_boxes(region, k: int, device=None):
+    dlo, dhi = _frame(region, device)
+    return grid_cells(dlo, dhi, k, device=device)
 
 
 def _needs_proof(region, lo, hi) -> torch.Tensor:
@@ -365,7 +368,7 @@ def _needs_proof(region, lo, hi) -> torch.Tensor:
         far = torch.maximum(lo.abs(), hi.abs()).norm(dim=-1)
         return ~(far < region.exclude_radius)
     xb = t.x_hull(lo, hi)
-    d_lo, d_hi = region.domain.tensors(torch.float64)
+    d_lo, d_hi = region.domain.tensors(torch.float64, lo.device)
     far = torch.maximum(xb.lo.abs(), xb.hi.abs()).norm(dim=-1)
     missed = ((xb.hi < d_lo) | (xb.lo > d_hi)).any(-1)
     return ~(far < region.exclude_radius) & ~missed
@@ -375,7 +378,8 @@ def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
     """Depth-first branch and bound from the boxes ``[lo, hi]`` within the budget ``b``."""
     t0 = time.perf_counter()
     deadline = None if b.deadline_s is None else t0 + b.deadline_s
-    dlo, dhi = _frame(region)
+    device = lo.device
+    dlo, dhi = _frame(region, device)
     n = len(dlo)
     t = region.transform
     stack = [(lo, hi)] if len(lo) else []
@@ -441,14 +445,14 @@ def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
     stats = {"boxes": processed, "evaluations": processed, "proved_boxes": proved, "max_proved_bound": worst,
              "wall_time_s": time.perf_counter() - t0}
     return _outcome(stop_reason, [torch.stack([a, c], 1) for a, c in stack], unknown, found, found_val, stats,
-                    b.max_points, n)
+                    b.max_points, n, device)
 
 
 def _outcome(stop_reason, frontier: list, unknown: list, points: list, values: list, stats: dict, max_points: int,
-             n: int) -> BranchAndBound:
+             n: int, device=None) -> BranchAndBound:
     """A search's :class:`BranchAndBound` from the boxes it left (``frontier``: still splittable,
     ``unknown``: at the minimum width; lists of ``(K, 2, n)``) and the points it proved."""
-    empty = torch.zeros(0, 2, n, dtype=torch.float64)
+    empty = torch.zeros(0, 2, n, dtype=torch.float64, device=device)
     frontier = torch.cat(frontier) if frontier else empty
     unknown = torch.cat(unknown) if unknown else empty
     unproved = torch.cat([frontier, unknown])
@@ -462,6 +466,14 @@ def _outcome(stop_reason, frontier: list, unknown: list, points: list, values: l
     return BranchAndBound(stop_reason is None, stop_reason, unproved, None, None, stats, frontier)
 
 
+def _on_cpu(out: BranchAndBound) -> BranchAndBound:
+    """The search's boxes and points as CPU tensors (what the verifier's callers get, whatever
+    device the search ran on)."""
+    cpu = lambda t: None if t is None else t.cpu()
+    return replace(out, unproved=cpu(out.unproved), points=cpu(out.points), values=cpu(out.values),
+                   frontier=cpu(out.frontier))
+
+
 def _piece(args):
     """One worker's share of a parallel branch and bound (a module-level function: picklable)."""
     region, decide, confirm, budget, boxes = args
@@ -469,7 +481,7 @@ def _piece(args):
     return _serial(region, decide, confirm, budget, boxes[:, 0], boxes[:, 1])
 
 
-def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBound:
+def branch_and_bound(region, decide, confirm=None, settings=None, device=None) -> BranchAndBound:
     """Split the region's box until ``decide(lo, hi) -> (B,) bool`` holds on every box that
     meets the region (boxes inside the excluded ball are skipped).
 
@@ -487,10 +499,13 @@ def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBo
     decide go back into the next round's frontier. Every box is bounded and split exactly as in
     the serial search (its fate depends on it alone), so a search that completes processes the
     same boxes and gives the same verdict; with counterexamples the points found may differ.
+
+    ``device``: where the boxes are made, bounded and split (``decide`` and ``confirm`` get
+    tensors on it; the result's tensors are on it too).
     """
     s = settings or IntervalVerifier()
     t0 = time.perf_counter()
-    lo, hi = _initial_boxes(region, s.initial_splits)
+    lo, hi = _initial_boxes(region, s.initial_splits, device)
     executor = getattr(s, "executor", None)
     budget = lambda boxes, secs: _Budget(boxes, secs, s.batch, s.min_width, s.max_points)
     if executor is None:
@@ -533,7 +548,7 @@ def branch_and_bound(region, decide, confirm=None, settings=None) -> BranchAndBo
     stats = {"boxes": used, "evaluations": used, "proved_boxes": proved, "max_proved_bound": worst,
              "wall_time_s": time.perf_counter() - t0, "workers": workers}
     return _outcome("counterexamples" if points else stop_reason, [frontier], unknown, points, values, stats,
-                    s.max_points, n)
+                    s.max_points, n, device)
 
 
 @register("interval")
@@ -584,7 +599,7 @@ class IntervalVerifier(Falsifier):
         check_pos = problem.condition.check_positivity
         by_sensitivity, relaxation = self.branching == "sensitivity", self.relaxation  # no self in the closures:
         # they travel to the workers of a parallel search
-        ellipsoid = region.ellipsoid()
+        ellipsoid = region.ellipsoid(problem.device)
 
         def decide(lo, hi):
             upper, value, sens = bound_violation(problem, lo, hi, relaxation, sensitivity=True)
@@ -605,16 +620,16 @@ class IntervalVerifier(Falsifier):
 
         confirm = IntervalVerifier._confirm
         to_x = (lambda z: z) if region.transform is None else region.transform.points
-        out = branch_and_bound(region, decide, lambda pts: confirm(problem, to_x(pts)), self)
+        out = _on_cpu(branch_and_bound(region, decide, lambda pts: confirm(problem, to_x(pts)), self, problem.device))
         n = region.domain.dim
         if out.points is not None:
             return Result(Status.COUNTEREXAMPLES, out.points, out.values, out.stats,
                           "violations proved by interval evaluation at the points")
+        none = torch.zeros(0, n, dtype=torch.float64, device="cpu")
         if out.complete:
-            return Result(Status.VERIFIED, torch.zeros(0, n, dtype=torch.float64),
-                          torch.zeros(0, dtype=torch.float64), out.stats, "every box proved")
-        res = Result(Status.UNKNOWN, torch.zeros(0, n, dtype=torch.float64), torch.zeros(0, dtype=torch.float64),
-                     out.stats, f"stopped by {out.stop_reason} with {len(out.unproved)} unproved boxes")
+            return Result(Status.VERIFIED, none, none[:, 0], out.stats, "every box proved")
+        res = Result(Status.UNKNOWN, none, none[:, 0], out.stats,
+                     f"stopped by {out.stop_reason} with {len(out.unproved)} unproved boxes")
         res.unproved = out.unproved
         if region.transform is not None and len(out.unproved):  # as boxes of the state
             xb = region.transform.x_hull(out.unproved[:, 0], out.unproved[:, 1])
@@ -635,7 +650,7 @@ class IntervalVerifier(Falsifier):
             lower = torch.where(value.hi <= problem.region.level, lower, torch.full_like(lower, -math.inf))
         if problem.region.inner_level is not None:
             lower = torch.where(value.lo >= problem.region.inner_level, lower, torch.full_like(lower, -math.inf))
-        ellipsoid = problem.region.ellipsoid()
+        ellipsoid = problem.region.ellipsoid(pts.device)
         if ellipsoid is not None:  # a counterexample is proved outside the excluded ellipsoid
             plain = replace(problem, region=replace(problem.region, transform=None))
             q = bound_quadratic(plain, pts, pts, ellipsoid[0])

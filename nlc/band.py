@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 
-from falsifiers import Condition, Problem, Region, Status
+from falsifiers import Condition, Problem, Region, Status, search_device
 from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier
 from nlc_registry import ParameterError
 from systems import Box
@@ -75,7 +75,7 @@ def _down(m: float, digits: int = 3) -> str:
 
 def certify_band(system, vnet, ctrl, c1: float, c2: float, box: Box | None = None,
                  max_boxes: int = DEFAULT_MAX_BOXES, relaxation: str = "affine",
-                 time_limit: float | None = None) -> BandCertificate:
+                 time_limit: float | None = None, device="cpu") -> BandCertificate:
     """Prove ``V'(x) = grad V(x) . f(x, u(x)) < 0`` on ``{x in box : c1 <= V(x) <= c2}``.
 
     Arguments:
@@ -84,6 +84,8 @@ def certify_band(system, vnet, ctrl, c1: float, c2: float, box: Box | None = Non
         box: the box (default the system's domain).
         max_boxes, relaxation, time_limit: the branch and bound's budget and bound
             (:class:`falsifiers.verify.IntervalVerifier`).
+        device: where the branch and bound runs (``"cpu"``, ``"cuda"``, ``"cuda:N"``); the
+            premises are checked on the CPU.
 
     Returns:
         a :class:`BandCertificate`: ``certified``, ``counterexamples`` (proved points of the band
@@ -96,6 +98,7 @@ def certify_band(system, vnet, ctrl, c1: float, c2: float, box: Box | None = Non
     box = system.domain if box is None else box
     if box.dim != system.n_states:
         raise ParameterError(f"the box has {box.dim} coordinates; {system.name} has {system.n_states} states")
+    device = search_device(device)
     t0 = time.perf_counter()
     v64, c64 = copy.deepcopy(vnet).cpu().double(), copy.deepcopy(ctrl).cpu().double()
     where = (tuple(box.lower), tuple(box.upper))
@@ -104,7 +107,7 @@ def certify_band(system, vnet, ctrl, c1: float, c2: float, box: Box | None = Non
     if failed:
         return BandCertificate(False, "refused", f"a premise of the claim does not hold: {failed}", c1, c2, where,
                                wall_time_s=time.perf_counter() - t0)
-    prob = Problem(system, v64, c64, Region(box, 0.0, level=c2, inner_level=c1), Condition())
+    prob = Problem(system, v64.to(device), c64.to(device), Region(box, 0.0, level=c2, inner_level=c1), Condition())
     res = IntervalVerifier(max_boxes=max_boxes, time_limit=time_limit, relaxation=relaxation)(prob)
     common = dict(c1=c1, c2=c2, box=where, boxes=res.stats.get("boxes", 0), wall_time_s=time.perf_counter() - t0,
                   not_proved=("nothing about {V < c1} (whether trajectories entering it converge) or about "

@@ -42,7 +42,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 import torch
 
-from falsifiers import Condition, Problem, Region, Result, Status
+from falsifiers import Condition, Problem, Region, Result, Status, search_device
 from falsifiers.affine import AFFINE, Affine
 from falsifiers.interval import INTERVAL, Interval, Jet, JetOps, nan_to
 from falsifiers.coords import Coordinates
@@ -197,13 +197,13 @@ def _spectral_bounds(A: np.ndarray, P: np.ndarray) -> tuple[float, float, float]
     return lam_q, float(eig_p.min()) - slack(P), float(eig_p.max()) + slack(P)
 
 
-def _face_cells(domain, splits: int = 8):
+def _face_cells(domain, splits: int = 8, device=None):
     """The faces of the domain box as degenerate cells (``lo_i = hi_i`` on the face's axis),
-    ``splits`` per free axis (fewer above 3 states: about 1024 a face)."""
-    lo_d, hi_d = domain.tensors(torch.float64)
+    ``splits`` per free axis (fewer above 3 states: about 1024 a face), on ``device``."""
+    lo_d, hi_d = domain.tensors(torch.float64, device)
     n = len(lo_d)
     k = max(2, min(splits, int(round(1024 ** (1 / (n - 1)))))) if n > 1 else 1
-    faces = [grid_cells(lo_d, hi_d, k, fixed=(i, side)) for i in range(n) for side in (lo_d[i], hi_d[i])]
+    faces = [grid_cells(lo_d, hi_d, k, fixed=(i, side), device=device) for i in range(n) for side in (lo_d[i], hi_d[i])]
     return torch.cat([f[0] for f in faces]), torch.cat([f[1] for f in faces])
 
 
@@ -221,8 +221,9 @@ def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float
     that ends early still returns the bound of the last round it finished (one stage with the
     final tolerance spent a 4-state budget on cells that were nearly done and returned the
     bound of its worst, unrefined cell: 0 where V's boundary minimum is 0.125)."""
-    lo_d, hi_d = problem.region.domain.tensors(torch.float64)
-    lo, hi = _face_cells(problem.region.domain, splits)
+    device = problem.device
+    lo_d, hi_d = problem.region.domain.tensors(torch.float64, device)
+    lo, hi = _face_cells(problem.region.domain, splits, device)
     tolerances = [t for t in stages if t > rtol] + [rtol]
     with torch.no_grad():
         lb = bound_value(problem, lo, hi, relaxation).lo
@@ -296,9 +297,9 @@ class _Boundary:
             return True, used, "", None
         if c >= self.refuted:
             return False, used, f"a point of the domain boundary has V <= {self.refuted:.4g}", None
-        domain = self.problem.region.domain
-        lo_d, hi_d = domain.tensors(torch.float64)
-        lo, hi = _face_cells(domain)
+        domain, device = self.problem.region.domain, self.problem.device
+        lo_d, hi_d = domain.tensors(torch.float64, device)
+        lo, hi = _face_cells(domain, device=device)
         with torch.no_grad():
             while len(lo):
                 if used + len(lo) > max_boxes:
@@ -351,16 +352,20 @@ class SublevelHull:
 
     def inside(self, c: float, max_boxes: int) -> tuple[bool | None, int, str, str | None]:
         """Like :meth:`_Boundary.above`; when proved, the hull is kept (:meth:`hull`)."""
-        lo_d, hi_d = self.domain.tensors(torch.float64)
+        dev = next(self.vnet.parameters()).device
+        lo_d, hi_d = self.domain.tensors(torch.float64, dev)
         n = len(lo_d)
         r = math.nextafter(math.sqrt(c), math.inf)  # sqrt is correctly rounded: r >= sqrt(c)
-        lo, hi = torch.full((1, n), -r, dtype=torch.float64), torch.full((1, n), r, dtype=torch.float64)
-        h_lo, h_hi = torch.full((n,), math.inf, dtype=torch.float64), torch.full((n,), -math.inf, dtype=torch.float64)
+        full = lambda shape, value: torch.full(shape, value, dtype=torch.float64, device=dev)
+        lo, hi = full((1, n), -r), full((1, n), r)
+        h_lo, h_hi = full((n,), math.inf), full((n,), -math.inf)
         used = 0
         with torch.no_grad():
             # points just inside the sphere first: a level well above V's boundary minimum is
             # refuted at once instead of after the cells have shrunk to the sphere's scale
-            z = torch.randn(self.sphere_points, n, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+            z = torch.randn(self.sphere_points, n, generator=torch.Generator().manual_seed(0), dtype=torch.float64,
+                            device="cpu")
+            z = z.to(dev)  # drawn on the CPU: the same points on any device
             z = z / z.norm(dim=-1, keepdim=True) * (math.sqrt(c) * (1 - 1e-6))
             if self._refutes(z, c, lo_d, hi_d):
                 return False, used, f"a state outside the domain has V <= {c:.4g}", None
@@ -417,7 +422,7 @@ class SublevelHull:
 
 
 def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxation: str, branching: str,
-                    executor=None, factor: float = 4.0) -> tuple[np.ndarray, float, float, int]:
+                    executor=None, factor: float = 4.0, device=None) -> tuple[np.ndarray, float, float, int]:
     """The local ellipsoid grown by branch and bound on the quadratic ``W = x^T P x`` itself.
 
     Shell by shell (``gamma`` times ``factor`` each), ``W' < 0`` is proved on
@@ -431,7 +436,8 @@ def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxati
     Returns ``(P, gamma, inner radius, boxes)``: ``P`` the float64 matrix of ``W`` (``L L^T +
     eps I`` of ``nlc.vnets.Quadratic``, whose symbolic form the proof used), the ellipsoid to
     exclude ``{x^T P x <= gamma}`` (shrunk by ``_SAFETY`` for the rounding of ``P``), a radius
-    whose ball lies in it, and the boxes used. With nothing proved: ``loc``'s own ellipsoid."""
+    whose ball lies in it, and the boxes used. With nothing proved: ``loc``'s own ellipsoid.
+    ``c64`` and the search are on ``device``."""
     from .vnets import Quadratic
 
     P0 = np.asarray(loc.P, dtype=np.float64)
@@ -444,6 +450,7 @@ def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxati
         return base
     with torch.no_grad():
         P = W.matrix().numpy()
+    W = W.to(device)
     eig = np.linalg.eigvalsh(P)
     slack = 16 * n * _EPS * float(np.linalg.norm(P))
     p_min, p_norm = float(eig.min()) - slack, float(eig.max()) + slack
@@ -489,7 +496,7 @@ def _whitening_form(v64, loc: LocalCertificate, n: int) -> np.ndarray:
 def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int = DEFAULT_MAX_BOXES,
             level_steps: int = 6, annulus_verifier=None, relaxation: str = "affine",
             branching: str = "widest", executor=None, coordinates: str = "auto",
-            grow: bool | None = None) -> Certificate:
+            grow: bool | None = None, device="cpu") -> Certificate:
     """Certify asymptotic stability of the origin with region of attraction ``{V <= c2}``.
 
     The certified level ``c2``: first just below a sound lower bound of ``V`` on the domain
@@ -520,6 +527,11 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     took the whole budget; in 2-D the shells cost more boxes than they save (measured in
     ``benchmarks/README.md``, "The verifier at 4 and 6 states").
 
+    ``device``: the torch device every branch and bound runs on (``"cpu"``, ``"cuda"``,
+    ``"cuda:1"``, ...): the boxes, the networks' float64 copies and every bound live there. The
+    premises, the local certificate and the samples stay on the CPU, and the verdict is the
+    same on any device whose float64 arithmetic is IEEE (docs/certificate.md, "Devices").
+
     Budgets: ``max_boxes`` boxes in all (every phase draws on the same count), so the verdict
     is a function of the networks alone; ``time_limit`` seconds, off by default, is an explicit
     extra whose firing is reported as ``stopped_by="time_limit"``.
@@ -537,7 +549,7 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     if annulus_verifier is not None and not getattr(annulus_verifier, "sound", False):
         raise ParameterError(f"certify needs a sound verifier for the annulus, got {type(annulus_verifier).__name__}")
     settings = CertifySettings(time_limit, max_boxes, level_steps, annulus_verifier, relaxation, branching, executor,
-                               coordinates, grow)
+                               coordinates, grow, search_device(device))
     report = {}
     cert = _certify(system, vnet, ctrl, settings, report)
     cert.coordinates = coordinates
@@ -559,6 +571,7 @@ class CertifySettings:
     executor: object
     coordinates: str
     grow: bool
+    device: torch.device = torch.device("cpu")
 
 
 class _Spend:
@@ -700,6 +713,8 @@ def _narrowed(problem: Problem, box, form) -> Problem:
 def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
     t0 = time.perf_counter()
     v64, c64 = copy.deepcopy(vnet).cpu().double(), copy.deepcopy(ctrl).cpu().double()
+    # the searches' copies on their device (the same modules on the CPU)
+    vd, cd = (v64, c64) if s.device.type == "cpu" else (copy.deepcopy(v64).to(s.device), copy.deepcopy(c64).to(s.device))
     failed = check_premises(system, v64, c64, report=report)
     if failed:
         return Certificate(certified=False, status="refused", reason=f"a premise of the certificate does not hold: "
@@ -710,14 +725,14 @@ def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
                            wall_time_s=time.perf_counter() - t0)
     form = _whitening_form(v64, loc, system.n_states) if s.coordinates == "whitened" else None
     transform = None if form is None else Coordinates.whitening(form, system.domain)
-    base = Problem(system, v64, c64, Region(system.domain, 0.0), Condition())
+    base = Problem(system, vd, cd, Region(system.domain, 0.0), Condition())
     # each level's boundary proof may take a fifth of the budget, and at least 50,000 boxes (a
     # 4-state box has 8 three-dimensional faces)
     spend = _Spend(s, t0, _Boundary(base, s.relaxation), max(50_000, s.max_boxes // 5))
     # E grown shell by shell on x^T P x itself (a fifth of the budget); the ball skipped around
     # 0 lies in it (p_norm r^2 < gamma)
-    P_e, gamma_e, r_ball, spend.boxes = _grow_ellipsoid(system, c64, loc, max(1, s.max_boxes // 5) if s.grow else 0,
-                                                        s.relaxation, s.branching, s.executor)
+    P_e, gamma_e, r_ball, spend.boxes = _grow_ellipsoid(system, cd, loc, max(1, s.max_boxes // 5) if s.grow else 0,
+                                                        s.relaxation, s.branching, s.executor, device=s.device)
     loc.grown_gamma, loc.grown_P = gamma_e, np.asarray(P_e).tolist()
     ellipsoid = (tuple(map(tuple, np.asarray(P_e))), gamma_e)
     # the top level: below a sound minimum of V on the boundary, which proves the boundary for
@@ -733,7 +748,7 @@ def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
         # each level's sublevel set proved inside the domain as the image of a ball, where the
         # inverse flow is seen to invert V's on samples (else the faces alone, as for any V)
         if v64.norm_of_flow and check_preimage(v64, system.domain) is None:
-            spend.boundary.sublevel = SublevelHull(v64, system.domain)
+            spend.boundary.sublevel = SublevelHull(vd, system.domain)
             spend.narrow = lambda problem, box: _narrowed(problem, box, form)
         sampled = sampled_boundary_minimum(system, v64)
         if not sampled > 0:
@@ -744,7 +759,7 @@ def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
         level = sampled * _TOP
 
     def problem_at(c):
-        return Problem(system, v64, c64, Region(system.domain, r_ball, level=c, transform=transform,
+        return Problem(system, vd, cd, Region(system.domain, r_ball, level=c, transform=transform,
                                                 exclude_ellipsoid=ellipsoid), Condition())
 
     # the highest level first, with half of the budget: where it is proved (most 2-D runs) that is all

@@ -73,6 +73,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", help="address of a Dask scheduler to run the branch and bound on")
     p.add_argument("--scheduler-timeout", type=_positive(float), default=5.0,
                    help="seconds to wait for the scheduler (default 5)")
+    p.add_argument("--device", default="cpu",
+                   help="torch device of the branch and bound: cpu (default), cuda or cuda:N (docs/certificate.md, 'Devices')")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (default 1, as nlc.run: safe beside other busy processes; docs/guide.md, 'Threads')")
     return p
@@ -115,7 +117,7 @@ def _run_dir(args) -> int:
             executor = DaskExecutor.local(args.jobs)
         cert = certify(system, vnet, ctrl, time_limit=args.time_limit, max_boxes=args.max_boxes,
                        relaxation=args.relaxation, branching=args.branching, executor=executor,
-                       coordinates=args.coordinates)
+                       coordinates=args.coordinates, device=args.device)
     except UsageError as e:
         return fail(str(e))
     except (RunFailure, OSError) as e:
@@ -203,10 +205,12 @@ def _external(args) -> int:
     try:
         if not band:
             cert = certify(system, vnet, ctrl, time_limit=args.time_limit, max_boxes=args.max_boxes,
-                           relaxation=args.relaxation, branching=args.branching, coordinates=args.coordinates)
+                           relaxation=args.relaxation, branching=args.branching, coordinates=args.coordinates,
+                           device=args.device)
             return _report(cert, args)
         cert = certify_band(system, vnet, ctrl, args.band[0], args.band[1], box=system.domain,
-                            max_boxes=args.max_boxes, relaxation=args.relaxation, time_limit=args.time_limit)
+                            max_boxes=args.max_boxes, relaxation=args.relaxation, time_limit=args.time_limit,
+                            device=args.device)
     except RunFailure as e:
         return fail(f"the verification failed: {e}", EXIT_RUNTIME)
     out = cert.as_dict()

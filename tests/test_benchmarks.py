@@ -264,6 +264,24 @@ def test_verify_throughput_prints_a_row_per_run(capsys):
     assert cols[4] in ("certified", "unknown") and int(cols[5].replace(",", "")) > 0
 
 
+def test_gpu_check_compares_devices_and_refuses_a_missing_one(capsys):
+    """The GPU check's CPU side (a machine without a GPU runs the same code with ``--devices cpu
+    cpu``): a row per run and device, bitwise equal bounds on equal devices; a device that is not
+    there exits 3 with what to install."""
+    from benchmarks import gpu_check
+    assert gpu_check.main(["--devices", "cpu", "cpu", "--runs", "card", "--batches", "8", "32", "--reps", "1",
+                           "--no-certify"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 5 and all(line.count("|") == lines[1].count("|") for line in lines[1:])
+    cols = [c.strip() for c in lines[4].strip("|").split("|")]
+    assert cols[:2] == ["card", "cpu"] and cols[4] == "0.0e+00"
+    assert gpu_check.main(["--devices", "tpu"]) == 3
+    assert "'cpu', 'cuda' or 'cuda:N'" in capsys.readouterr().err
+    if not torch.cuda.is_available():
+        assert gpu_check.main(["--devices", "cpu", "cuda"]) == 3
+        assert "install a CUDA build of torch" in capsys.readouterr().err
+
+
 def test_sublevel_hull_prints_a_row_per_level(tmp_path, capsys):
     # a saved 3-state PolarNet run: every level gets a verdict, the proved ones a hull inside the box
     import nlc.controllers as controllers

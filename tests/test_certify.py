@@ -246,12 +246,15 @@ def _saved_lqr_run(d):
     torch.save(u.float().state_dict(), d / "controller.pt")
 
 
-def test_nlc_verify_cli(tmp_path):
+def test_nlc_verify_cli(tmp_path, capsys):
     _saved_lqr_run(tmp_path)
-    assert verify_main([str(tmp_path)]) == 0
+    assert verify_main([str(tmp_path), "--device", "cpu"]) == 0
     out = json.loads((tmp_path / "verify.json").read_text())
     assert out["certified"] and out["level"] > 0 and out["boxes"] > 0
     assert verify_main([str(tmp_path / "missing")]) == 2
+    capsys.readouterr()
+    assert verify_main([str(tmp_path), "--device", "tpu"]) == 2
+    assert "device must be 'cpu', 'cuda' or 'cuda:N'" in capsys.readouterr().err
 
 
 class _SlowClock:
