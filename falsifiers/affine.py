@@ -203,11 +203,10 @@ class Affine:
         if self._range is None:
             r = self.radius()
             lo, hi = _down(self.c - r), _up(self.c + r)
-            lo, hi = nan_to(lo, -_INF), nan_to(hi, _INF)  # inf - inf
             if self.iv is not None:
-                lo = torch.maximum(lo, nan_to(self.iv.lo, -_INF))
-                hi = torch.minimum(hi, nan_to(self.iv.hi, _INF))
-            self._range = (lo, hi)
+                # fmax/fmin take the other bound where one is NaN (inf - inf: nothing known)
+                lo, hi = torch.fmax(lo, self.iv.lo), torch.fmin(hi, self.iv.hi)
+            self._range = (nan_to(lo, -_INF), nan_to(hi, _INF))
         return self._range
 
     @property

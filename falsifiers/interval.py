@@ -34,9 +34,9 @@ _TINY = float(np.finfo(np.float64).tiny)
 
 def nan_to(x: torch.Tensor, value: float) -> torch.Tensor:
     """``x`` with its NaNs (``inf - inf``, ``0 * inf``) replaced by ``value`` and its infinities
-    kept (``torch.nan_to_num`` would turn ``inf`` into the largest float: a finite upper bound
-    of an unbounded quantity)."""
-    return torch.where(torch.isnan(x), value, x)
+    kept (``torch.nan_to_num``'s defaults would turn ``inf`` into the largest float: a finite
+    upper bound of an unbounded quantity; here they are given as the infinities themselves)."""
+    return torch.nan_to_num(x, nan=value, posinf=_INF, neginf=-_INF)
 
 
 # the targets of nextafter as 0-dim tensors: they broadcast against a tensor on any device, and

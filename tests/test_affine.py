@@ -216,6 +216,25 @@ def test_unbounded_arguments_give_unbounded_not_wrong_models():
     assert float(z.lo) <= 0.0
 
 
+def test_a_model_that_knows_nothing_says_so_and_its_interval_fills_in():
+    """``inf - inf`` in a model's centre is NaN: its bounds are then the carried interval's, or
+    the infinities where it carries none, never NaN and never a finite number in place of an
+    infinity (nan_to keeps them)."""
+    from falsifiers.interval import Interval, nan_to
+    x = torch.tensor([math.nan, math.inf, -math.inf, 2.0], dtype=torch.float64)
+    assert nan_to(x, -math.inf).tolist() == [-math.inf, math.inf, -math.inf, 2.0]
+    assert nan_to(x, 0.0).tolist() == [0.0, math.inf, -math.inf, 2.0]
+    c = torch.tensor([math.inf, 1.0], dtype=torch.float64) - torch.tensor([math.inf, 0.0], dtype=torch.float64)
+    e = torch.tensor([0.0, 0.5], dtype=torch.float64)
+    bare = Affine(c, None, e, None)
+    assert bare.lo.tolist()[0] == -math.inf and bare.hi.tolist()[0] == math.inf
+    assert 0.5 > bare.lo.tolist()[1] > 0.49 and 1.5 < bare.hi.tolist()[1] < 1.51
+    iv = Interval(torch.tensor([-3.0, 0.9], dtype=torch.float64), torch.tensor([4.0, math.nan], dtype=torch.float64))
+    known = Affine(c, None, e, None, iv)
+    assert known.lo.tolist() == [-3.0, 0.9] and known.hi.tolist()[0] == 4.0
+    assert known.hi.tolist()[1] == bare.hi.tolist()[1]  # a NaN in the interval bounds nothing
+
+
 def test_a_tracked_remainder_cancels_with_itself_and_not_with_another():
     """``track`` makes each entry's remainder a symbol: the model minus itself is exactly 0,
     while two separately tracked copies are independent (their difference keeps both
