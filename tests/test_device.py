@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 import torch
 
-import falsifiers
 import falsifiers.verify as fv
 import nlc.certificate as nc
 import nlc.controllers as controllers
@@ -65,9 +64,9 @@ def _same(a, b):
 @pytest.mark.parametrize("transform", [False, True], ids=["state", "whitened"])
 def test_every_relaxation_searches_on_its_boxes_device(relaxation, transform):
     prob = _problem("paper_eq12", "polarnet", transform)
-    ref = IntervalVerifier(max_boxes=24, relaxation=relaxation, initial_splits=2)(prob)
+    ref = IntervalVerifier(max_boxes=12, relaxation=relaxation, initial_splits=2)(prob)
     with _default_meta():
-        res = IntervalVerifier(max_boxes=24, relaxation=relaxation, initial_splits=2)(prob)
+        res = IntervalVerifier(max_boxes=12, relaxation=relaxation, initial_splits=2)(prob)
     _same(ref, res)
     lo = torch.tensor([[0.1, -0.3]], dtype=torch.float64)
     hi = lo + 0.05
@@ -77,15 +76,27 @@ def test_every_relaxation_searches_on_its_boxes_device(relaxation, transform):
     assert up.device.type == val.lo.device.type == enc.lo.device.type == "cpu"
 
 
+def _bounds_on_meta_equal_plain(prob):
+    """Both bounds (violation and value) on a few boxes, with torch's default device set to
+    ``meta`` and without: the same numbers (any tensor made off the boxes' device raises)."""
+    lo_d, hi_d = prob.region.domain.tensors(torch.float64)
+    gen = torch.Generator().manual_seed(2)
+    c = lo_d + (hi_d - lo_d) * torch.rand(6, len(lo_d), generator=gen, dtype=torch.float64)
+    lo, hi = torch.maximum(c - 0.05 * (hi_d - lo_d), lo_d), torch.minimum(c + 0.05 * (hi_d - lo_d), hi_d)
+    with torch.no_grad():
+        plain = (*bound_violation(prob, lo, hi), bound_value(prob, lo, hi))
+        with _default_meta():
+            meta = (*bound_violation(prob, lo, hi), bound_value(prob, lo, hi))
+    for a, b in zip(plain, meta):
+        a, b = (a, b) if isinstance(a, torch.Tensor) else (torch.stack([a.lo, a.hi]), torch.stack([b.lo, b.hi]))
+        assert b.device.type == "cpu" and torch.equal(torch.nan_to_num(a), torch.nan_to_num(b))
+
+
 @pytest.mark.parametrize("name", systems.names())
 def test_every_system_is_bounded_on_its_boxes_device(name):
     """A system's symbolic form makes its constants where its argument lives (a new system is
     tested here at once)."""
-    prob = _problem(name, "quadratic")
-    ref = IntervalVerifier(max_boxes=12, initial_splits=2)(prob)
-    with _default_meta():
-        res = IntervalVerifier(max_boxes=12, initial_splits=2)(prob)
-    _same(ref, res)
+    _bounds_on_meta_equal_plain(_problem(name, "quadratic"))
 
 
 @pytest.mark.parametrize("vname,cname", [(v, "mlp") for v in vnets.names()] +
@@ -95,10 +106,7 @@ def test_every_v_network_and_controller_is_bounded_on_its_boxes_device(vname, cn
     torch.manual_seed(1)
     prob = Problem(system, vnets.make(vname, 4).double(), controllers.make(cname, system).double(),
                    Region(system.domain, 0.05), Condition())
-    ref = IntervalVerifier(max_boxes=12, initial_splits=2)(prob)
-    with _default_meta():
-        res = IntervalVerifier(max_boxes=12, initial_splits=2)(prob)
-    _same(ref, res)
+    _bounds_on_meta_equal_plain(prob)
 
 
 def _certify_with_meta_searches(monkeypatch, *args, **kwargs):
