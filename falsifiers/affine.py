@@ -224,12 +224,20 @@ class Affine:
         return torch.maximum(self.lo.abs(), self.hi.abs())
 
     def sensitivity(self):
-        """``|a_j| h_j``: how much of the enclosure's width each state axis carries (the
-        symbols' share is not the state's: splitting a box does not remove it)."""
+        """Per state axis ``j``, a heuristic of what halving the box along ``j`` takes off the
+        upper bound: what its terms would lose were the box halved about the same centre,
+        ``|a_j| h_j / 2`` of the linear part plus, on a model made by :func:`dot`, the quadratic
+        form's share (``split_gain``: ``3/4 max(M_jj, 0) h_j^2`` of the diagonal and half of
+        every ``|M_jk + M_kj| h_j h_k``; an estimate, since the halves have centres of their
+        own). The symbols' share is not the state's: splitting a box does not remove it. What
+        ``branching="sensitivity"`` splits by (measured in ``benchmarks/README.md``)."""
         if self.a is None:
-            return torch.zeros(*self.c.shape, self.n, dtype=torch.float64, device=self.c.device)
-        a = self.a[..., : self.n]
-        return a.abs() * _hb(a, self.h)
+            lin = torch.zeros(*self.c.shape, self.n, dtype=torch.float64, device=self.c.device)
+        else:
+            a = self.a[..., : self.n]
+            lin = 0.5 * a.abs() * _hb(a, self.h)
+        gain = getattr(self, "split_gain", None)
+        return lin if gain is None else lin + gain
 
     @staticmethod
     def track(models):
@@ -522,7 +530,12 @@ def dot(xs, ys) -> Affine:
     # rounding: every sum above has at most n^2 + 2n terms, each at most quad or err in size;
     # _make adds (k + 2) eps of err and scales e by 1 + (k + 4) eps
     err = err + quad * (n * n + 4) + mid.abs()
-    return _make(c, a, e, h, err, n * n + 4 * n + 8, iv)
+    out = _make(c, a, e, h, err, n * n + 4 * n + 8, iv)
+    # what halving each axis takes off the form's half-width (a branching estimate, not a bound)
+    pairs = (m + m.transpose(-1, -2)).abs() * hh
+    pairs = pairs - torch.diag_embed(torch.diagonal(pairs, dim1=-2, dim2=-1))
+    out.split_gain = 0.75 * diag.clamp(min=0.0) + 0.5 * pairs.sum(-1)
+    return out
 
 
 def _select(mask, a: Affine, b: Affine) -> Affine:

@@ -88,8 +88,8 @@ class Relaxation:
     ``violation(problem, lo, hi) -> (upper, value, sens)``: ``(B,)`` upper bounds of ``V' +
     margin + margin_rate ||x||^2`` on the boxes ``[lo, hi]`` (``(B, n)``, float64; ``inf``, never
     ``nan``, where nothing is known), an :class:`Interval` enclosing ``V`` there, and ``(B, n)``
-    per-axis shares of the bound's excess (``nan`` where unknown), which ``branching=
-    "sensitivity"`` splits along. ``value(problem, lo, hi) -> Interval``: an enclosure of ``V``
+    per-axis estimates of what a split along that axis takes off the bound (``nan`` where
+    unknown), which ``branching="sensitivity"`` splits along. ``value(problem, lo, hi) -> Interval``: an enclosure of ``V``
     alone. Both must be sound for every box: ``tests/test_verifier.py`` checks every registered
     relaxation against sampled values."""
 
@@ -133,10 +133,9 @@ def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxa
     Arguments:
         lo, hi: ``(B, n)`` float64 box corners.
         relaxation: a name in :data:`RELAXATIONS` (module docstring).
-        sensitivity: also return, per box and axis, how much of the bound's excess that axis
-            carries (the linear relaxation's ``|a_j| h_j``; for ``"centred"``
-            ``|[dV'/dx_j]| width_j``, ``nan`` where the centred form is not used), which is
-            what splitting that axis can remove.
+        sensitivity: also return, per box and axis, an estimate of what splitting that axis
+            takes off the bound (the linear relaxation's ``Affine.sensitivity``; for
+            ``"centred"`` ``|[dV'/dx_j]| width_j``, ``nan`` where the centred form is not used).
 
     Returns:
         ``(upper, V)``: ``(B,)`` upper bounds of ``V' + margin + margin_rate ||x||^2`` and the
@@ -204,7 +203,9 @@ def _affine_violation(problem: Problem, lo, hi):
     # grad V . F with the products' quadratic parts bounded together: they cancel near 0
     n = lo.shape[-1]
     vdot = dot([V.g[..., i] for i in range(n)], [F[..., i] for i in range(n)])
-    return vdot + _margin(problem.condition, X, AFFINE), V.v
+    out = vdot + _margin(problem.condition, X, AFFINE)
+    out.split_gain = vdot.split_gain  # the form's share of what a split takes off (sensitivity)
+    return out, V.v
 
 
 @register_relaxation("affine", _affine_value, "linear relaxation: V, grad V and F as first-order Taylor models")
@@ -567,10 +568,12 @@ class IntervalVerifier(Falsifier):
             the linear relaxation), ``"centred"`` (the tighter of the centred and the natural
             interval forms), ``"natural"``. Measured in ``benchmarks/README.md``.
         branching: ``"widest"`` (default) splits a box along its widest side (relative to the
-            domain); ``"sensitivity"`` along the axis that carries the largest share of its
-            bound's width (``|a_j| h_j``, or the centred form's ``|[dV'/dx_j]| width_j``).
-            Measured in ``benchmarks/README.md``: with the linear relaxation the widest side
-            needs 1.1-8x fewer boxes, with the centred form sensitivity needs up to 1.3x fewer.
+            domain); ``"sensitivity"`` along the axis whose split is estimated to take the
+            most off its bound (the linear relaxation's ``Affine.sensitivity``: the slopes'
+            ``|a_j| h_j / 2`` and the share of ``grad V . F``'s quadratic form; the centred
+            form's ``|[dV'/dx_j]| width_j``). Measured in ``benchmarks/README.md``: with the
+            linear relaxation the widest side still needs as many or 1.4-2.5x fewer boxes, with the
+            centred form sensitivity needs up to 1.3x fewer.
         executor: run the search on several processes (see :func:`branch_and_bound`):
             ``nlc.cluster.DaskExecutor`` on a local or a remote Dask cluster; ``None``: serial.
     """

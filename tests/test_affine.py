@@ -235,6 +235,24 @@ def test_a_model_that_knows_nothing_says_so_and_its_interval_fills_in():
     assert known.hi.tolist()[1] == bare.hi.tolist()[1]  # a NaN in the interval bounds nothing
 
 
+def test_sensitivity_counts_the_quadratic_form_of_a_product():
+    """``40 x0^2 + 0.001 x1`` on a box centred at 0 with half-widths (0.1, 1): the slopes at the
+    centre see only x1 (0.001 of a slope), the form sees x0 (40 h0^2 = 0.4 of the bound). The
+    estimate splits x0, and each share is the closed form of Affine.sensitivity's docstring."""
+    X = Affine.variables(torch.tensor([[-0.1, -1.0]], dtype=torch.float64),
+                         torch.tensor([[0.1, 1.0]], dtype=torch.float64))
+    x0, x1 = X[..., 0], X[..., 1]
+    y = dot([x0 * 40.0, x1], [x0, x1 * 0.0 + 0.001])
+    sens = y.sensitivity()[0]
+    assert float(sens[0]) == pytest.approx(0.75 * 40 * 0.01, rel=1e-9)
+    assert float(sens[1]) == pytest.approx(0.5 * 0.001 * 1.0, rel=1e-9)
+    assert int(sens.argmax()) == 0
+    assert float(y.hi) >= 0.4 + 0.001 and float(y.lo) <= -0.001  # the bound itself is unchanged
+    # the off-diagonal term 2 x0 x1 is shared: half of |M01 + M10| h0 h1 to each axis
+    z = dot([x0], [x1 * 2.0]).sensitivity()[0]
+    assert z.tolist() == pytest.approx([0.5 * 2 * 0.1 * 1.0] * 2, rel=1e-9)
+
+
 def test_a_tracked_remainder_cancels_with_itself_and_not_with_another():
     """``track`` makes each entry's remainder a symbol: the model minus itself is exactly 0,
     while two separately tracked copies are independent (their difference keeps both
