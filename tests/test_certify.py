@@ -455,9 +455,10 @@ def test_serial_and_split_searches_certify_the_same_level_with_counterexamples()
     sys_ = SecondEquilibrium()
     v = vnets.make("quadratic", 2, P=[[1.0, 0.0], [0.0, 1.0]]).double()
     u = controllers.make("none", sys_).double()
-    serial = certify(sys_, v, u, max_boxes=100_000)
+    # three rungs are enough for the ladder's point (its rungs are fixed fractions of the top)
+    serial = certify(sys_, v, u, max_boxes=100_000, level_steps=3)
     with DaskExecutor.local(2) as ex:
-        split = certify(sys_, v, u, max_boxes=100_000, executor=ex)
+        split = certify(sys_, v, u, max_boxes=100_000, executor=ex, level_steps=3)
     assert serial.certified and split.certified
     assert serial.counterexamples is not None and split.counterexamples is not None
     assert split.level == serial.level < 0.25  # V(0.5, 0) = 0.25: the equilibrium is outside
