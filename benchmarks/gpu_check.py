@@ -30,32 +30,6 @@ RUNS = {
 WIDTH = {"card": 1 / 32, "cartpole": 0.02}
 
 
-def _bounds(system, v64, c64, device, batches, width, reps):
-    """``[(B, seconds per bound, upper bounds on the CPU)]`` on ``device``."""
-    import torch
-    from falsifiers import Condition, Problem, Region
-    from falsifiers.verify import bound_violation
-
-    v, c = copy.deepcopy(v64).to(device), copy.deepcopy(c64).to(device)
-    problem = Problem(system, v, c, Region(system.domain, 0.0), Condition(margin_rate=0.01))
-    lo_d, hi_d = system.domain.tensors(torch.float64)
-    gen = torch.Generator().manual_seed(0)
-    half = (hi_d - lo_d) * width / 2
-    out = []
-    with torch.no_grad():
-        for b in batches:
-            centre = lo_d + (hi_d - lo_d) * torch.rand(b, len(lo_d), generator=gen, dtype=torch.float64)
-            lo, hi = (centre - half).to(device), (centre + half).to(device)
-            bound_violation(problem, lo[:8], hi[:8])  # warm-up (kernels, caches)
-            _sync(device)
-            t = time.perf_counter()
-            for _ in range(reps):
-                upper, _ = bound_violation(problem, lo, hi)
-            _sync(device)
-            out.append((b, (time.perf_counter() - t) / reps, upper.cpu()))
-    return out
-
-
 def _difference(u, f) -> float:
     """The largest ``|u - f| / |f|`` over the bounds both devices found finite (``inf`` where
     only one of them did)."""
@@ -66,12 +40,6 @@ def _difference(u, f) -> float:
     if not bool(both.any()):
         return 0.0
     return float(((u[both] - f[both]).abs() / f[both].abs().clamp(min=1e-300)).max())
-
-
-def _sync(device):
-    import torch
-    if torch.device(device).type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def main(argv=None) -> int:
@@ -90,6 +58,7 @@ def main(argv=None) -> int:
     from nlc.certificate import certify
     from nlc.rundir import load_run
     from nlc_registry import ParameterError
+    from .verify_throughput import bound_rows, synchronize
 
     try:
         devices = [search_device(d) for d in a.devices]
@@ -107,7 +76,7 @@ def main(argv=None) -> int:
         v64, c64 = copy.deepcopy(vnet).double(), copy.deepcopy(ctrl).double()
         first = None
         for device in devices:
-            rows = _bounds(system, v64, c64, device, a.batches, WIDTH[name], a.reps)
+            rows = bound_rows(system, v64, c64, "affine", WIDTH[name], a.reps, a.batches, device)
             cells = " | ".join(f"{dt * 1e3:.1f}, {b / dt:,.0f}" for b, dt, _ in rows)
             if first is None:
                 first, diff = rows, "-"
@@ -115,11 +84,11 @@ def main(argv=None) -> int:
                 diff = f"{max(_difference(u, f) for (_, _, u), (_, _, f) in zip(rows, first)):.1e}"
             tail = "- | - | - | -"
             if not a.no_certify:
-                _sync(device)
+                synchronize(device)
                 t = time.perf_counter()
                 budget = {} if a.max_boxes is None else {"max_boxes": a.max_boxes}
                 cert = certify(system, vnet, ctrl, device=device, **budget)
-                _sync(device)
+                synchronize(device)
                 level = "-" if cert.level is None else f"{cert.level:.6g}"
                 tail = f"{cert.status} | {level} | {cert.boxes:,} | {time.perf_counter() - t:.1f}"
             print(f"| {name} | {device} | {cells} | {diff} | {tail} |", flush=True)

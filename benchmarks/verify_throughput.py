@@ -22,26 +22,39 @@ import time
 BATCHES = (64, 256, 1024, 4096)
 
 
-def _bound_rows(system, v64, c64, relaxation: str, width: float, reps: int, batches):
+def bound_rows(system, v64, c64, relaxation: str, width: float, reps: int, batches, device="cpu"):
+    """``[(B, seconds per bound, the upper bounds on the CPU)]`` for one bound of the decrease
+    condition on ``B`` boxes of relative width ``width`` at seeded random places of the domain,
+    with the networks and boxes on ``device`` (``benchmarks.gpu_check`` compares devices)."""
     import torch
     from falsifiers import Condition, Problem, Region
     from falsifiers.verify import bound_violation
 
-    problem = Problem(system, v64, c64, Region(system.domain, 0.0), Condition(margin_rate=0.01))
+    v, c = (v64, c64) if torch.device(device).type == "cpu" else (copy.deepcopy(v64).to(device),
+                                                                  copy.deepcopy(c64).to(device))
+    problem = Problem(system, v, c, Region(system.domain, 0.0), Condition(margin_rate=0.01))
     lo_d, hi_d = system.domain.tensors(torch.float64)
     gen = torch.Generator().manual_seed(0)
     half = (hi_d - lo_d) * width / 2
     out = []
     with torch.no_grad():
         for b in batches:
-            c = lo_d + (hi_d - lo_d) * torch.rand(b, len(lo_d), generator=gen, dtype=torch.float64)
-            bound_violation(problem, c[:8] - half, c[:8] + half, relaxation)  # warm-up
+            centre = lo_d + (hi_d - lo_d) * torch.rand(b, len(lo_d), generator=gen, dtype=torch.float64)
+            lo, hi = (centre - half).to(device), (centre + half).to(device)
+            bound_violation(problem, lo[:8], hi[:8], relaxation)  # warm-up (kernels, caches)
+            synchronize(device)
             t = time.perf_counter()
             for _ in range(reps):
-                bound_violation(problem, c - half, c + half, relaxation)
-            dt = (time.perf_counter() - t) / reps
-            out.append((b, dt))
+                upper, _ = bound_violation(problem, lo, hi, relaxation)
+            synchronize(device)
+            out.append((b, (time.perf_counter() - t) / reps, upper.cpu()))
     return out
+
+
+def synchronize(device):
+    import torch
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
 
 
 def _certify(system, vnet, ctrl, relaxation: str, max_boxes: int, levels: bool):
@@ -89,8 +102,8 @@ def main(argv=None) -> int:
     for d in a.run_dirs:
         _, system, vnet, ctrl = load_run(d)
         v64, c64 = copy.deepcopy(vnet).double(), copy.deepcopy(ctrl).double()
-        rows = _bound_rows(system, v64, c64, a.relaxation, a.width, a.reps, a.batches)
-        cells = " | ".join(f"{dt * 1e3:.0f}, {b / dt:,.0f}" for b, dt in rows)
+        rows = bound_rows(system, v64, c64, a.relaxation, a.width, a.reps, a.batches)
+        cells = " | ".join(f"{dt * 1e3:.0f}, {b / dt:,.0f}" for b, dt, _ in rows)
         if a.no_certify:
             tail = "- | - | - | - | -"
         else:

@@ -227,7 +227,7 @@ class Affine:
         """Per state axis ``j``, a heuristic of what halving the box along ``j`` takes off the
         upper bound: what its terms would lose were the box halved about the same centre,
         ``|a_j| h_j / 2`` of the linear part plus, on a model made by :func:`dot`, the quadratic
-        form's share (``split_gain``: ``3/4 max(M_jj, 0) h_j^2`` of the diagonal and half of
+        form's share (``form``: ``3/4 max(M_jj, 0) h_j^2`` of the diagonal and half of
         every ``|M_jk + M_kj| h_j h_k``; an estimate, since the halves have centres of their
         own). The symbols' share is not the state's: splitting a box does not remove it. What
         ``branching="sensitivity"`` splits by (measured in ``benchmarks/README.md``)."""
@@ -236,8 +236,13 @@ class Affine:
         else:
             a = self.a[..., : self.n]
             lin = 0.5 * a.abs() * _hb(a, self.h)
-        gain = getattr(self, "split_gain", None)
-        return lin if gain is None else lin + gain
+        form = getattr(self, "form", None)
+        if form is None:
+            return lin
+        diag, m, hh = form
+        pairs = (m + m.transpose(-1, -2)).abs() * hh
+        pairs = pairs - torch.diag_embed(torch.diagonal(pairs, dim1=-2, dim2=-1))
+        return lin + 0.75 * diag.clamp(min=0.0) + 0.5 * pairs.sum(-1)
 
     @staticmethod
     def track(models):
@@ -531,10 +536,7 @@ def dot(xs, ys) -> Affine:
     # _make adds (k + 2) eps of err and scales e by 1 + (k + 4) eps
     err = err + quad * (n * n + 4) + mid.abs()
     out = _make(c, a, e, h, err, n * n + 4 * n + 8, iv)
-    # what halving each axis takes off the form's half-width (a branching estimate, not a bound)
-    pairs = (m + m.transpose(-1, -2)).abs() * hh
-    pairs = pairs - torch.diag_embed(torch.diagonal(pairs, dim1=-2, dim2=-1))
-    out.split_gain = 0.75 * diag.clamp(min=0.0) + 0.5 * pairs.sum(-1)
+    out.form = (diag, m, hh)  # the quadratic form's terms, for sensitivity() (only a split estimate)
     return out
 
 

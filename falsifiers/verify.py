@@ -89,8 +89,8 @@ class Relaxation:
     margin + margin_rate ||x||^2`` on the boxes ``[lo, hi]`` (``(B, n)``, float64; ``inf``, never
     ``nan``, where nothing is known), an :class:`Interval` enclosing ``V`` there, and ``(B, n)``
     per-axis estimates of what a split along that axis takes off the bound (``nan`` where
-    unknown), which ``branching="sensitivity"`` splits along. ``value(problem, lo, hi) -> Interval``: an enclosure of ``V``
-    alone. Both must be sound for every box: ``tests/test_verifier.py`` checks every registered
+    unknown), which ``branching="sensitivity"`` splits along. ``value(problem, lo, hi) ->
+    Interval``: an enclosure of ``V`` alone. Both must be sound for every box: ``tests/test_verifier.py`` checks every registered
     relaxation against sampled values."""
 
     name: str
@@ -204,7 +204,7 @@ def _affine_violation(problem: Problem, lo, hi):
     n = lo.shape[-1]
     vdot = dot([V.g[..., i] for i in range(n)], [F[..., i] for i in range(n)])
     out = vdot + _margin(problem.condition, X, AFFINE)
-    out.split_gain = vdot.split_gain  # the form's share of what a split takes off (sensitivity)
+    out.form = vdot.form  # the form's share of what a split takes off (sensitivity)
     return out, V.v
 
 
