@@ -29,7 +29,7 @@ VNETS = ["polarnet", "mlp", "lyapunov_net", "quadratic_form", "sos_eth"]
 
 def fit(vnet, target, steps, batch, lr, warmup, seed):
     gen = torch.Generator().manual_seed(seed)
-    opt = torch.optim.Adam(vnet.parameters(), lr=lr, betas=(0.9, 0.999), eps=1e-8)
+    opt = torch.optim.Adam(vnet.parameters(), lr=lr, betas=(0.9, 0.999), eps=1e-8, foreach=True)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / warmup))
     for _ in range(steps):
         x = torch.rand(batch, 2, generator=gen) * 2 - 1

@@ -327,7 +327,8 @@ class _Cegis:
         self.dtype, self.device = getattr(torch, config.dtype), config.device
         self.opt = torch.optim.Adam(
             [{"params": [p for p in vnet.parameters() if p.requires_grad], "lr": config.loop.lr_v},
-             {"params": [p for p in ctrl.parameters() if p.requires_grad], "lr": config.loop.lr_u}])
+             {"params": [p for p in ctrl.parameters() if p.requires_grad], "lr": config.loop.lr_u}],
+            foreach=True)
         self.gen = torch.Generator().manual_seed(config.seed)
         lo, hi = system.domain.tensors(self.dtype)
         self.width = hi - lo

@@ -68,7 +68,8 @@ def pretrain_v(system, vnet, ctrl, config: RunConfig, gen: torch.Generator) -> f
         target = field(config.loop.pretrain_target.split(":", 1)[1])
     else:
         target = lambda x: ((x @ P) * x).sum(-1)
-    opt = torch.optim.Adam(vnet.parameters(), lr=config.loop.lr_v if not config.loop.pretrain_target.startswith("field:") else 5e-3)
+    opt = torch.optim.Adam(vnet.parameters(), lr=config.loop.lr_v if not config.loop.pretrain_target.startswith("field:") else 5e-3,
+                           foreach=True)
     err = float("nan")
     for _ in range(config.loop.pretrain_steps):
         x = system.domain.sample(config.loop.batch_size, gen, dtype=dtype)

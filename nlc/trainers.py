@@ -71,7 +71,7 @@ def _exp_stable_level(v, vdot, X, alpha, safe_ball, boundary, floor=1e-4) -> flo
 
 def _fit_quadratic(vnet, X, gen, steps: int, lr: float, batch: int, scale: float):
     """V fitted by MSE to ``scale ||x||^2`` on batches of the points ``X`` (plain SGD)."""
-    opt = torch.optim.SGD(vnet.parameters(), lr=lr)
+    opt = torch.optim.SGD(vnet.parameters(), lr=lr, foreach=True)
     for _ in range(steps):
         x = X[torch.randint(0, len(X), (batch,), generator=gen)]
         loss = ((vnet(x) - scale * (x * x).sum(-1)) ** 2).mean()
@@ -129,7 +129,7 @@ def wei2023(system, vnet, ctrl, gen, *, outer: int = 200, inner: int = 100, batc
     ball = X[in_ball]
     _fit_quadratic(vnet, X, gen, pretrain_steps, pretrain_lr, pretrain_batch, pretrain_scale)
     params_v, params_u = [p for p in vnet.parameters() if p.requires_grad], [p for p in ctrl.parameters() if p.requires_grad]
-    opt = torch.optim.SGD([{"params": params_v, "lr": lr_v}, {"params": params_u, "lr": lr_u}])
+    opt = torch.optim.SGD([{"params": params_v, "lr": lr_v}, {"params": params_u, "lr": lr_u}], foreach=True)
     shift, history = torch.full((system.n_states,), float(lipschitz_step), dtype=dtype), []
     for it in range(outer):
         t0 = time.perf_counter()
@@ -179,7 +179,7 @@ def wei2025(system, vnet, ctrl, gen, *, epochs: int = 200, batch: int = 512, lr_
     params_v = [p for p in vnet.parameters() if p.requires_grad]
     params_u = [p for p in ctrl.parameters() if p.requires_grad]
     opt = torch.optim.Adam([{"params": params_v, "lr": lr_v, "weight_decay": weight_decay},
-                            {"params": params_u, "lr": lr_u, "weight_decay": weight_decay}])
+                            {"params": params_u, "lr": lr_u, "weight_decay": weight_decay}], foreach=True)
     steps_per_epoch = math.ceil(len(X) / batch)
     total = epochs * steps_per_epoch
     warm = warmup_epochs * steps_per_epoch

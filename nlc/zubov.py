@@ -160,7 +160,7 @@ def zubov(system, vnet, ctrl, gen, *, rounds: int = 6, steps: int = 300, samples
     params = [{"params": [p for p in vnet.parameters() if p.requires_grad], "lr": lr_v}]
     if lr_u > 0:
         params.append({"params": [p for p in ctrl.parameters() if p.requires_grad], "lr": lr_u})
-    opt = torch.optim.Adam(params)
+    opt = torch.optim.Adam(params, foreach=True)
     simulation = dict(mu=mu, t_final=sim_time, dt=dt, converge_tol=converge_tol, phi=phi)
     fraction, history = float(initial_fraction), []
     for r in range(rounds):

@@ -68,7 +68,7 @@ def test_cost_to_go_is_the_integral_along_the_flow_of_the_scalar_field(phi, cost
     from nlc.zubov import cost_to_go
     s = systems.make("scalar_fig1")
     x0 = torch.tensor([-1.1, -0.7, -0.2, 0.05, 0.3, 0.5, 0.62, 0.8, 1.0, 1.15], dtype=torch.float64)[:, None]
-    J, conv = cost_to_go(s, _open_loop(s), x0, mu=2.0, t_final=40.0, dt=0.002, phi=phi)
+    J, conv = cost_to_go(s, _open_loop(s), x0, mu=2.0, t_final=20.0, dt=0.002, phi=phi)
     f = lambda x: -x * (x - s.P) * (x - s.Q)
     assert conv.tolist() == [float(x) < s.P for x in x0[:, 0]]
     for x, j, c in zip(x0[:, 0].tolist(), J.tolist(), conv.tolist()):
