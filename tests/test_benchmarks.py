@@ -34,7 +34,7 @@ def test_detectors_count_the_analytic_fields_minima(name, minima):
         assert critical_points(FieldV(FIELDS[name]), box, exclude_radius=0.05) == []
 
 
-def test_synthesis_quick_grid_writes_tables_and_skips_finished_cells(tmp_path, capsys):
+def test_synthesis_quick_grid_writes_tables_and_skips_finished_cells(tmp_path, capsys, short_simulation):
     # one V back end through the cegis loop and a recipe (wei2023 takes the recipes' path too,
     # tests/test_trainers.py runs it): every row, partition and re-run rule is there
     argv = ["--quick", "--out", str(tmp_path), "--systems", "scalar_fig1", "--vnets", "polarnet",

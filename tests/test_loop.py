@@ -262,7 +262,7 @@ def test_ctrl_c_keeps_checkpoint_and_prints_resume_command(tmp_path):
     assert torch.load(ckpt, weights_only=False)["iteration"] >= 1
 
 
-def test_cli_end_to_end_with_figures(tmp_path, capsys):
+def test_cli_end_to_end_with_figures(tmp_path, capsys, short_simulation):
     rc = main(["--system", "paper_eq12", "--vnet", "polarnet", "--falsifier", "pgd", "--iterations", "2",
                "--steps", "10", "--out", str(tmp_path), "--quiet",
                "--set", "falsifier.params.n_starts=128", "--set", "falsifier.params.steps=5",
@@ -503,7 +503,7 @@ def test_the_run_config_chooses_the_verifier_relaxation_and_branching(tmp_path, 
     assert json.loads((next(tmp_path.iterdir()) / "config.json").read_text())["verify_relaxation"] == "centred"
 
 
-def test_every_summary_reports_the_region_certified_and_simulated(tmp_path, monkeypatch):
+def test_every_summary_reports_the_region_certified_and_simulated(tmp_path, monkeypatch, short_simulation):
     import nlc.loop as loop_mod
     from nlc.certificate import Certificate, LocalCertificate
     monkeypatch.setattr(loop_mod, "_certify", lambda *a: Certificate(True, "certified", "stub", LocalCertificate(True, ""),
