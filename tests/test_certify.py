@@ -445,20 +445,17 @@ def test_a_certificate_held_below_counterexamples_carries_them():
     assert plain.certified and plain.counterexamples is None and plain.level > cert.level
 
 
-def test_serial_and_split_searches_certify_the_same_level_with_counterexamples():
+def test_serial_and_split_searches_certify_the_same_level_with_counterexamples(threaded_executor):
     """V = |x|^2 on a system with a second equilibrium at (0.5, 0): the top level is refuted,
     and the two searches find different counterexamples first (serial 0.22583 and split
     0.24999976 before the ladder's rungs were fixed fractions of the top level)."""
-    pytest.importorskip("dask.distributed", reason="the parallel verifier needs dask: pip install 'dask[distributed]'")
-    from nlc.cluster import DaskExecutor
     from tests.test_soundness import SecondEquilibrium
     sys_ = SecondEquilibrium()
     v = vnets.make("quadratic", 2, P=[[1.0, 0.0], [0.0, 1.0]]).double()
     u = controllers.make("none", sys_).double()
     # three rungs are enough for the ladder's point (its rungs are fixed fractions of the top)
     serial = certify(sys_, v, u, max_boxes=100_000, level_steps=3)
-    with DaskExecutor.local(2) as ex:
-        split = certify(sys_, v, u, max_boxes=100_000, executor=ex, level_steps=3)
+    split = certify(sys_, v, u, max_boxes=100_000, executor=threaded_executor, level_steps=3)
     assert serial.certified and split.certified
     assert serial.counterexamples is not None and split.counterexamples is not None
     assert split.level == serial.level < 0.25  # V(0.5, 0) = 0.25: the equilibrium is outside

@@ -351,18 +351,16 @@ def test_the_boundary_proof_on_a_4_state_box_at_a_tenth_of_the_sampled_minimum()
     assert ok is True and used <= 20_000, why
 
 
-def test_parallel_search_on_a_local_cluster_gives_the_serial_verdict_and_boxes():
-    pytest.importorskip("dask.distributed", reason="the parallel verifier needs dask: pip install 'dask[distributed]'")
-    from nlc.cluster import DaskExecutor
+def test_parallel_search_on_a_local_cluster_gives_the_serial_verdict_and_boxes(threaded_executor):
     prob = _linear_quadratic(box=0.3)
     from tests.test_falsifiers import _problem
     bad = _problem(threshold=1e-7)
     serial = falsifiers.make("interval")(prob)
     serial_bad = falsifiers.make("interval")(bad)
-    with DaskExecutor.local(2) as ex:
-        par = falsifiers.make("interval", executor=ex)(prob)
-        par_bad = falsifiers.make("interval", executor=ex)(bad)
-        small = falsifiers.make("interval", executor=ex, max_boxes=10, initial_splits=2)(prob)
+    ex = threaded_executor
+    par = falsifiers.make("interval", executor=ex)(prob)
+    par_bad = falsifiers.make("interval", executor=ex)(bad)
+    small = falsifiers.make("interval", executor=ex, max_boxes=10, initial_splits=2)(prob)
     assert serial.status == par.status == Status.VERIFIED
     assert par.stats["boxes"] == serial.stats["boxes"] and par.stats["workers"] == 2
     assert serial_bad.status == par_bad.status == Status.COUNTEREXAMPLES
