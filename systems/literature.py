@@ -1,17 +1,25 @@
-"""Lyapunov-synthesis benchmarks from the SMT literature: autonomous polynomial systems.
+"""Lyapunov-synthesis benchmarks from the SMT literature: polynomial systems.
 
 Ahmed, Peruffo and Abate (2020) and FOSSIL (Abate et al. 2021) certify these with CEGIS and an
 SMT solver. Those papers pose the non-polynomial ones on the positive orthant of a ball of
 radius 10 (their V templates need ``x, y > 0``); a certificate here is about a box around the
 origin, so each system below states its box, smaller than the papers' sets.
+
+FOSSIL 2.0's own benchmark scripts pose four of them on balls around the origin (minus a ball
+of radius 0.01 or 0.1): ``nonpoly0`` (radius 1), ``poly_cubic`` (FOSSIL's ``poly_2``, radius
+3), ``nonpoly2`` (radius 3) and the controlled ``ctrllyap0`` (radius 10). The smallest box that
+contains each ball is ``domain=[r, ...]``: the default for ``nonpoly0`` and ``ctrllyap0``,
+``systems.make("poly_cubic", domain=[3, 3])`` and ``systems.make("nonpoly2", domain=[3, 3, 3])``
+for the other two (``--set system.params.domain=[3,3]`` on the command line).
 """
 from __future__ import annotations
 
 import torch
 
 from .base import Box, System, register
+from .params import half_width_box
 
-__all__ = ["NonPoly0", "NonPoly1", "NonPoly2", "NonPoly3", "PolyCubic", "VanDerPolReversed"]
+__all__ = ["CtrlLyap0", "NonPoly0", "NonPoly1", "NonPoly2", "NonPoly3", "PolyCubic", "VanDerPolReversed"]
 
 
 class _Autonomous(System):
@@ -78,7 +86,8 @@ class NonPoly2(_Autonomous):
     ``-1.5 +- 1.12 i``).
 
     References:
-        Ahmed, Peruffo, Abate, TACAS 2020 (benchmark NonPoly2); Abate et al., FOSSIL, HSCC 2021.
+        Ahmed, Peruffo, Abate, TACAS 2020 (benchmark NonPoly2); Abate et al., FOSSIL, HSCC 2021;
+        FOSSIL 2.0's benchmark ``non_poly_2`` is on the ball of radius 3 (``domain=[3, 3, 3]``).
 
     Version history: v1.
     """
@@ -119,7 +128,8 @@ class PolyCubic(_Autonomous):
 
     References:
         S. Sankaranarayanan, X. Chen, E. Abraham. Lyapunov Function Synthesis using Handelman
-        Representations. NOLCOS 2013; Ahmed, Peruffo, Abate, TACAS 2020 (its polynomial set).
+        Representations. NOLCOS 2013; Ahmed, Peruffo, Abate, TACAS 2020 (its polynomial set);
+        FOSSIL 2.0's benchmark ``poly_2``, on the ball of radius 3 (``domain=[3, 3]``).
 
     Version history: v1.
     """
@@ -159,3 +169,45 @@ class VanDerPolReversed(_Autonomous):
     def f_symbolic(self, x, u, ops):
         a, b = x
         return [-b, a + (a * a - 1.0) * b]
+
+
+@register("ctrllyap0")
+class CtrlLyap0(System):
+    r"""State ``(x, y)`` in ``(-10, 10)^2`` unless ``domain`` says otherwise, inputs ``(u1, u2)``,
+    unbounded: ``x' = x + y + u1``, ``y' = -x - y + u2``.
+
+    The open loop's linearisation ``[[1, 1], [-1, -1]]`` is nilpotent (both eigenvalues 0, and
+    ``x + y`` grows linearly from most states): not asymptotically stable, so a controller is
+    needed; with ``B = I`` every linear feedback ``u = -K x`` with ``A - K`` Hurwitz works.
+
+    Arguments:
+        domain: half-widths of the box (``(10, 10)``: the smallest box containing FOSSIL's ball
+            of radius 10).
+
+    References:
+        A. Abate, D. Ahmed, A. Edwards, M. Giacobbe, A. Peruffo. FOSSIL: A Software Tool for the
+        Formal Synthesis of Lyapunov Functions and Barrier Certificates using Neural Networks.
+        HSCC 2021; FOSSIL 2.0 (Edwards, Peruffo, Abate, HSCC 2024): the control-Lyapunov
+        benchmark ``ctrllyap0`` (its model ``Benchmark1``, on the ball of radius 10 minus the
+        ball of radius 0.1, with a linear controller).
+
+    Version history: v1.
+    """
+
+    n_states = 2
+    n_inputs = 2
+    state_names = ("x", "y")
+    input_names = ("u1", "u2")
+
+    def __init__(self, domain=(10.0, 10.0)):
+        self.domain = half_width_box(self.name, domain, 2)
+        self._params = {"domain": [float(h) for h in domain]}
+
+    def f(self, x, u):
+        a, b = x[..., 0], x[..., 1]
+        return torch.stack(torch.broadcast_tensors(a + b + u[..., 0], -a - b + u[..., 1]), dim=-1)
+
+    def f_symbolic(self, x, u, ops):
+        a, b = x
+        u1, u2 = u
+        return [a + b + u1, -a - b + u2]

@@ -334,3 +334,20 @@ def test_regions_table_reads_the_cells_and_counts_those_reaching_a_reference(tmp
     assert out[3] == "| b__s1 | unknown | - | - | 0.500 | - | - | 3 |"
     assert out[-1] == "1 of 2 cells certify a volume >= 25."
     assert regions.main([str(tmp_path / "missing")]) == 2
+
+
+def test_fossil_problems_run_on_fossils_boxes_and_tabulate(tmp_path, capsys):
+    from benchmarks import fossil
+    assert fossil.main(["--problems", "nonpoly0", "--vnets", "quadratic", "--seeds", "0", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "| `nonpoly0` | `quadratic` | 1/1 |" in out  # certified, as in every measured run
+    rows = (tmp_path / "fossil_runs.csv").read_text().strip().splitlines()
+    assert len(rows) == 2 and rows[1].startswith("nonpoly0,nonpoly0,quadratic,0,certified,")
+    assert fossil.main(["--vnets", "polarnett", "--out", str(tmp_path)]) == 2
+    assert "unknown V family 'polarnett'" in capsys.readouterr().err
+    # the boxes are FOSSIL's balls' (radius 1, 3, 3, 10)
+    import systems
+    for problem, radius in [("nonpoly0", 1.0), ("poly2", 3.0), ("nonpoly2", 3.0), ("ctrllyap0", 10.0)]:
+        name, params = fossil.PROBLEMS[problem]
+        box = systems.make(name, **params).domain
+        assert set(box.upper) == {radius} and set(box.lower) == {-radius}, problem
