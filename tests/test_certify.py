@@ -397,12 +397,10 @@ def test_a_level_that_fails_is_followed_by_a_ladder_up_from_far_below():
     class Cautious(IntervalVerifier):
         def _run(self, problem, warm_starts=None):
             level = problem.region.level
-            if calls and level > calls[0][0] / 5:
+            if not calls or level > calls[0][0] / 5:  # the top level is not searched at all
                 res = Result(Status.UNKNOWN, torch.zeros(0, 2), torch.zeros(0), {"boxes": 1, "stop_reason": "max_boxes"})
             else:
                 res = super()._run(problem, warm_starts)
-                if not calls:
-                    res = Result(Status.UNKNOWN, torch.zeros(0, 2), torch.zeros(0), {"boxes": 1, "stop_reason": "max_boxes"})
             calls.append((level, res.status))
             return res
 

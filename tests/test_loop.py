@@ -223,9 +223,9 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
-def test_cli_sigkill_then_resume(tmp_path):
+def test_cli_sigkill_then_resume(tmp_path, tiny_seed0):
     cfg = dict(TINY, out=str(tmp_path / "killed"))
-    cfg["loop"] = dict(cfg["loop"], iterations=4)  # killed after 2, resumed for the other 2
+    assert cfg["loop"]["iterations"] == 4  # killed after 2, resumed for the other 2
     cfg_file = tmp_path / "cfg.json"
     cfg_file.write_text(json.dumps(cfg))
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
@@ -236,8 +236,7 @@ def test_cli_sigkill_then_resume(tmp_path):
     assert torch.load(ckpt, weights_only=False)["iteration"] == 2  # loadable after the kill
     assert main(["--resume", str(ckpt.parent), "--quiet"]) == 0
     resumed = json.loads((ckpt.parent / "summary.json").read_text())
-    ref = synthesise(RunConfig.from_dict(dict(cfg, out=str(tmp_path / "ref"))), progress=False).summary
-    assert _numbers(resumed) == _numbers(ref)
+    assert _numbers(resumed) == _numbers(tiny_seed0.summary)  # the uninterrupted run of this config
 
 
 def test_ctrl_c_keeps_checkpoint_and_prints_resume_command(tmp_path):
