@@ -8,7 +8,7 @@ For each saved PolarNet run (``config.json``, ``vnet.pt``, ``controller.pt``) an
   refuted, or undecided within ``--cells`` cells), its cells and seconds, and the volume of the
   proved hull as a fraction of the domain box (the box the search for ``V' < 0`` then runs on);
 - with ``--faces``, the same level by branch and bound on the domain's faces (the older route,
-  ``_Boundary`` without the hull, ``--cells`` boxes);
+  ``BoundaryProof`` without the hull, ``--cells`` boxes);
 - the fraction of 300,000 states sampled in ``{V <= c}`` (``Psi^{-1}`` of uniform points of the
   ball ``||z||^2 <= c``, ``|x| > 1e-3``) where the torch ``V' = grad V . f(x, u(x)) >= 0``, and
   the smallest ``|x|`` among them: where it is not 0, no sound verifier can certify that level.
@@ -62,7 +62,7 @@ def rows(run_dir: str, fractions, cells: int, faces: bool, n_samples: int):
             volume = float((hi - lo).prod()) / system.domain.volume()
         face = None
         if faces:
-            b = nc._Boundary(Problem(system, v64, c64, Region(system.domain, 0.0), Condition()), "affine")
+            b = nc.BoundaryProof(Problem(system, v64, c64, Region(system.domain, 0.0), Condition()), "affine")
             t = time.perf_counter()
             f_ok, f_used, _, _ = b.above(c, cells)
             face = (f_ok, f_used, time.perf_counter() - t)

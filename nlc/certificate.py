@@ -13,7 +13,7 @@
    or, where the budget gives none that is positive, for that level alone: for a PolarNet as
    ``{V <= c2} = Psi^{-1}(ball)`` enclosed inside the domain's interior (:class:`SublevelHull`,
    whose hull then bounds the search below), else by branch and bound on the faces,
-   :class:`_Boundary`), and ``V' < 0`` proved on every box of ``S = {x in D : V(x) <= c2}`` that does not lie wholly in ``E``
+   :class:`BoundaryProof`), and ``V' < 0`` proved on every box of ``S = {x in D : V(x) <= c2}`` that does not lie wholly in ``E``
    (``x^T P x <= gamma`` bounded on the box, or the box inside ``E``'s inscribed ball; ``E``
    the grown ellipsoid).
    Then every trajectory from ``S`` converges to the origin: while it is outside ``E``, V
@@ -52,7 +52,7 @@ from systems import Box
 from .lqr import LMIError, lyapunov_lmi
 from .premises import check_preimage, check_premises
 
-__all__ = ["LocalCertificate", "Certificate", "CertifySettings", "COORDINATES", "SublevelHull", "local_certificate", "certify"]
+__all__ = ["LocalCertificate", "Certificate", "CertifySettings", "COORDINATES", "BoundaryProof", "SublevelHull", "local_certificate", "certify"]
 
 #: what :func:`certify` splits boxes of: ``auto`` is ``state`` up to 3 states, ``whitened`` above
 COORDINATES = ("auto", "state", "whitened")
@@ -261,7 +261,7 @@ def sampled_boundary_minimum(system, v64, samples: int = 200_000) -> float:
         return float(v64(x).min())
 
 
-class _Boundary:
+class BoundaryProof:
     """``V > c`` on the boundary of the domain box, proved for the level ``c`` being certified
     (step 2 needs nothing more of the boundary). Branch and bound on the faces: a cell whose
     lower bound of V exceeds ``c`` is done, the others are split along their widest free side;
@@ -351,7 +351,7 @@ class SublevelHull:
         self.hulls = {}  # level -> (lo, hi) of the proved hull
 
     def inside(self, c: float, max_boxes: int) -> tuple[bool | None, int, str, str | None]:
-        """Like :meth:`_Boundary.above`; when proved, the hull is kept (:meth:`hull`)."""
+        """Like :meth:`BoundaryProof.above`; when proved, the hull is kept (:meth:`hull`)."""
         dev = next(self.vnet.parameters()).device
         lo_d, hi_d = self.domain.tensors(torch.float64, dev)
         n = len(lo_d)
@@ -577,10 +577,10 @@ class CertifySettings:
 class _Spend:
     """The box and time budget that the phases of one certificate share, and the last verdict
     of a level attempt (``last``, and ``stopped_by``: the budget that ended it, if one did).
-    ``boundary``: the :class:`_Boundary` proof that gates every level, with at most
+    ``boundary``: the :class:`BoundaryProof` that gates every level, with at most
     ``boundary_boxes`` boxes for each level it has not decided yet."""
 
-    def __init__(self, s: CertifySettings, t0: float, boundary: "_Boundary | None" = None, boundary_boxes: int = 0):
+    def __init__(self, s: CertifySettings, t0: float, boundary: "BoundaryProof | None" = None, boundary_boxes: int = 0):
         self.s, self.t0, self.boxes = s, t0, 0
         self.last, self.stopped_by = None, None
         self.boundary, self.boundary_boxes = boundary, boundary_boxes
@@ -728,7 +728,7 @@ def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
     base = Problem(system, vd, cd, Region(system.domain, 0.0), Condition())
     # each level's boundary proof may take a fifth of the budget, and at least 50,000 boxes (a
     # 4-state box has 8 three-dimensional faces)
-    spend = _Spend(s, t0, _Boundary(base, s.relaxation), max(50_000, s.max_boxes // 5))
+    spend = _Spend(s, t0, BoundaryProof(base, s.relaxation), max(50_000, s.max_boxes // 5))
     # E grown shell by shell on x^T P x itself (a fifth of the budget); the ball skipped around
     # 0 lies in it (p_norm r^2 < gamma)
     P_e, gamma_e, r_ball, spend.boxes = _grow_ellipsoid(system, cd, loc, max(1, s.max_boxes // 5) if s.grow else 0,
@@ -738,7 +738,7 @@ def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
     # the top level: below a sound minimum of V on the boundary, which proves the boundary for
     # every level under it; where none is positive within a fifth of the budget (wide cells of
     # 5-dimensional faces), 0.995 of the least V sampled there, each level then proved on the
-    # faces on its own (_Boundary), the lower rungs with coarser cells
+    # faces on its own (BoundaryProof), the lower rungs with coarser cells
     c_boundary, used = _boundary_lower_bound(base, max_boxes=max(1, min(spend.boundary_boxes, s.max_boxes - spend.boxes)),
                                              relaxation=s.relaxation)
     spend.boxes += used

@@ -114,8 +114,8 @@ def test_without_a_positive_boundary_minimum_each_level_is_proved_on_the_faces(m
     ref = certify(sys_, v, u, max_boxes=200_000)
     monkeypatch.setattr(nc, "_boundary_lower_bound", lambda *a, **k: (-1e-12, 7))
     seen = []
-    above = nc._Boundary.above
-    monkeypatch.setattr(nc._Boundary, "above", lambda self, c, m: seen.append(c) or above(self, c, m))
+    above = nc.BoundaryProof.above
+    monkeypatch.setattr(nc.BoundaryProof, "above", lambda self, c, m: seen.append(c) or above(self, c, m))
     cert = certify(sys_, v, u, max_boxes=200_000)
     assert ref.certified and cert.certified, cert.reason
     top = nc.sampled_boundary_minimum(sys_, v.double()) * nc._TOP
@@ -305,15 +305,13 @@ def test_nlc_verify_json_and_budgets(tmp_path, capsys):
         assert "expected a positive" in capsys.readouterr().err
 
 
-def test_nlc_verify_jobs_and_scheduler(tmp_path, capsys):
+def test_nlc_verify_scheduler_errors(tmp_path, capsys):
+    # --jobs N on worker processes gives the serial verdict and level: tests/test_cli.py
+    # (test_user_system_from_a_file_reaches_run_verify_and_resume, from a fresh interpreter);
+    # the split search's boxes equal the serial one's: tests/test_verifier.py
     pytest.importorskip("dask.distributed", reason="the parallel verifier needs dask: pip install 'dask[distributed]'")
     _saved_lqr_run(tmp_path)
     capsys.readouterr()
-    assert verify_main([str(tmp_path), "--json"]) == 0
-    serial = json.loads(capsys.readouterr().out)
-    assert verify_main([str(tmp_path), "--json", "--jobs", "2"]) == 0
-    par = json.loads(capsys.readouterr().out)
-    assert (par["status"], par["boxes"], par["level"]) == (serial["status"], serial["boxes"], serial["level"])
     assert verify_main([str(tmp_path), "--scheduler", "tcp://127.0.0.1:9", "--scheduler-timeout", "0.5"]) == 2
     assert "could not reach the Dask scheduler" in capsys.readouterr().err
     assert verify_main([str(tmp_path), "--jobs", "2", "--scheduler", "tcp://127.0.0.1:9"]) == 2

@@ -114,7 +114,7 @@ def _certify_with_meta_searches(monkeypatch, *args, **kwargs):
     a ball) run under a meta default device."""
     monkeypatch.setattr(fv, "_serial", _meta_while(fv._serial))
     monkeypatch.setattr(nc, "_boundary_lower_bound", _meta_while(nc._boundary_lower_bound))
-    monkeypatch.setattr(nc._Boundary, "above", _meta_while(nc._Boundary.above))
+    monkeypatch.setattr(nc.BoundaryProof, "above", _meta_while(nc.BoundaryProof.above))
     monkeypatch.setattr(nc.SublevelHull, "inside", _meta_while(nc.SublevelHull.inside))
     return nc.certify(*args, **kwargs)
 

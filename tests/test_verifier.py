@@ -291,19 +291,19 @@ def test_boundary_lower_bound_on_a_4_state_box_is_useful_when_the_budget_ends_ea
 
 @pytest.mark.parametrize("vnet", ["quadratic", "polarnet", "sos_eth"])
 def test_the_boundary_proof_holds_below_the_boundary_minimum_and_is_refuted_above(vnet):
-    from nlc.certificate import _Boundary
+    from nlc.certificate import BoundaryProof
     v, prob = _random_v(vnet)
     with torch.no_grad():
         sampled = float(v(_edge_points()).min())  # the boundary's minimum to a few 1e-7
-    below = _Boundary(prob, "affine")
+    below = BoundaryProof(prob, "affine")
     ok, used, why, stop = below.above(0.99 * sampled, 50_000)
     assert ok is True and 0 < used <= 50_000 and stop is None, why
     assert below.above(0.5 * sampled, 1) == (True, 0, "", None)  # a proof holds below its level
-    above = _Boundary(prob, "affine")
+    above = BoundaryProof(prob, "affine")
     ok, used, why, stop = above.above(1.001 * sampled, 50_000)  # a boundary point has V below this level
     assert ok is False and "a point of the domain boundary has V <=" in why and stop is None
     assert above.above(2 * sampled, 10)[0] is False  # and a refutation above it
-    ok, used, why, stop = _Boundary(prob, "affine").above(0.99 * sampled, 4)
+    ok, used, why, stop = BoundaryProof(prob, "affine").above(0.99 * sampled, 4)
     assert ok is None and stop == "max_boxes" and used <= 4
 
 
@@ -327,7 +327,7 @@ class _Bowl(vnets.VNet):
 def test_the_boundary_proof_covers_every_face(face):
     """The minimum on each face in turn (3 states): a proof that skipped that face would prove
     a level above the boundary's minimum."""
-    from nlc.certificate import _Boundary
+    from nlc.certificate import BoundaryProof
     sys_ = systems.make("rigid_body")
     s = [0.0, 0.0, 0.0]
     s[face // 2] = 0.6 if face % 2 else -0.6
@@ -336,18 +336,18 @@ def test_the_boundary_proof_covers_every_face(face):
     lo_d, hi_d = sys_.domain.tensors(torch.float64)
     side = float(hi_d[face // 2]) if face % 2 else float(lo_d[face // 2])
     true_min = (abs(side) - 0.6) ** 2
-    assert _Boundary(prob, "affine").above(0.98 * true_min, 200_000)[0] is True
-    assert _Boundary(prob, "affine").above(1.02 * true_min, 200_000)[0] is False
+    assert BoundaryProof(prob, "affine").above(0.98 * true_min, 200_000)[0] is True
+    assert BoundaryProof(prob, "affine").above(1.02 * true_min, 200_000)[0] is False
 
 
 def test_the_boundary_proof_on_a_4_state_box_at_a_tenth_of_the_sampled_minimum():
     """A random 4-state PolarNet on the cart-pole box: V > 0.1 min V is proved on the 8
     three-dimensional faces within 20,000 boxes (the staged sound minimum this replaced
     reached the same bound with that budget)."""
-    from nlc.certificate import _Boundary, sampled_boundary_minimum
+    from nlc.certificate import BoundaryProof, sampled_boundary_minimum
     v, prob = _random_v("polarnet", "cartpole")
     sampled = sampled_boundary_minimum(prob.system, v)
-    ok, used, why, _ = _Boundary(prob, "affine").above(0.1 * sampled, 20_000)
+    ok, used, why, _ = BoundaryProof(prob, "affine").above(0.1 * sampled, 20_000)
     assert ok is True and used <= 20_000, why
 
 
