@@ -124,7 +124,7 @@ def test_cell_bundle_round_trips_and_the_folder_on_disk_wins(tmp_path_factory):
         cells.finished(tmp_path)
 
 
-def test_synthesis_on_a_dask_local_cluster(tmp_path):
+def test_synthesis_on_a_dask_local_cluster(tmp_path, short_simulation):  # its workers are threads: the fixture reaches them
     distributed = pytest.importorskip("dask.distributed", reason="dask[distributed] is in the dev extra")
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
         argv = ["--quick", "--out", str(tmp_path), "--systems", "scalar_fig1", "--vnets", "polarnet",
