@@ -191,27 +191,35 @@ def test_three_state_figure_is_a_slice(tmp_path):
     assert path.is_file() and path.stat().st_size > 20_000
 
 
-def test_the_figure_draws_the_simulated_region_on_a_2_state_system_only(tmp_path):
+def test_the_figure_draws_the_simulated_region_on_a_2_state_system_only(tmp_path, monkeypatch):
     # the summary's region samples go under the phase portrait in 2-D; a slice of a 3-state
     # system has no place for them (they are samples of the whole box), so it ignores them
     import numpy as np
     import torch
     import nlc.controllers as controllers
+    import nlc.plots as plots
     import nlc.vnets as vnets
     import systems
     from nlc.analysis import simulate
-    from nlc.plots import fig4
     from nlc.report import initial_states
-    for name, K in (("paper_eq12", None), ("rigid_body", np.eye(3).tolist())):
+
+    def setup(name, K=None):
         sys_ = systems.make(name)
         u = controllers.make("linear", sys_, **({} if K is None else {"K": K}))
-        v = vnets.make("polarnet", sys_.n_states)
         tr = simulate(sys_, u, initial_states(sys_).float(), t_final=1.0, dt=0.01)
         x0 = sys_.domain.sample(64, torch.Generator().manual_seed(0), dtype=torch.float32)
-        region = (x0, torch.arange(64) % 2 == 0)
-        (a,) = fig4(sys_, v, u, tr, [], [], tmp_path, name="without.png")
-        (b,) = fig4(sys_, v, u, tr, [], [], tmp_path, name="with.png", region=region)
-        assert (a.read_bytes() != b.read_bytes()) == (sys_.n_states == 2), name
+        return sys_, vnets.make("polarnet", sys_.n_states), u, tr, (x0, torch.arange(64) % 2 == 0)
+
+    sys_, v, u, tr, region = setup("paper_eq12")
+    (a,) = plots.fig4(sys_, v, u, tr, [], [], tmp_path, name="without.png")
+    (b,) = plots.fig4(sys_, v, u, tr, [], [], tmp_path, name="with.png", region=region)
+    assert a.read_bytes() != b.read_bytes()  # drawn
+    # the 3-state slice's panels are not given the samples (the panels themselves are those above)
+    sys_, v, u, tr, region = setup("rigid_body", np.eye(3).tolist())
+    given = []
+    monkeypatch.setattr(plots, "_plane_panels", lambda *args: given.append(args[-1]))
+    plots.fig4(sys_, v, u, tr, [], [], tmp_path, name="sliced.png", region=region)
+    assert given == [None]
 
 
 def test_autonomous_system_end_to_end(tmp_path, capsys):
