@@ -24,7 +24,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from benchmarks import write_csv
-from benchmarks.perf import STAGES, _wrap
+from benchmarks.perf import STAGES, time_stages
 
 #: problem -> (system, its params): FOSSIL's ball of radius r as the box (-r, r)^n
 PROBLEMS = {
@@ -33,7 +33,8 @@ PROBLEMS = {
     "nonpoly2": ("nonpoly2", {"domain": [3.0, 3.0, 3.0]}),
     "ctrllyap0": ("ctrllyap0", {}),
 }
-TIMED = [label for label, _, _ in STAGES[:5]]  # the loop's stages; the summary's are off
+LOOP_STAGES = STAGES[:5]  # the loop's stages; the summary's are off
+TIMED = [label for label, _, _ in LOOP_STAGES]
 
 
 def run(problem: str, vnet: str, seed: int, out: Path, totals) -> dict:
@@ -63,8 +64,6 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     p.add_argument("--out", default=None, help="where fossil_runs.csv goes (and the run directories)")
     args = p.parse_args(argv)
-    import importlib
-
     import torch
 
     import nlc.vnets
@@ -75,10 +74,7 @@ def main(argv=None) -> int:
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="nlc-fossil-"))
     out.mkdir(parents=True, exist_ok=True)
     totals = defaultdict(float)
-    for label, module, attr in STAGES[:5]:
-        mod_name, _, cls = module.partition("._")
-        owner = importlib.import_module(mod_name)
-        _wrap(getattr(owner, "_" + cls) if cls else owner, attr, label, totals)
+    time_stages(LOOP_STAGES, totals)
     rows = []
     for problem in args.problems:
         for vnet in args.vnets:

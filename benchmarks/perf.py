@@ -27,6 +27,17 @@ STAGES = [  # (label, module, attribute): each timed where it is called from
 ]
 
 
+def time_stages(stages, totals) -> None:
+    """Wrap each ``(label, module, attribute)`` of ``stages`` (``"pkg.mod._Class"`` for a
+    method) with a timer that adds its wall time to ``totals[label]``; for the rest of the
+    process (benchmarks.perf and benchmarks.fossil time one run each, or reset ``totals``)."""
+    import importlib
+    for label, module, attr in stages:
+        mod_name, _, cls = module.partition("._")
+        owner = importlib.import_module(mod_name)
+        _wrap(getattr(owner, "_" + cls) if cls else owner, attr, label, totals)
+
+
 def _wrap(owner, name, label, totals):
     fn = getattr(owner, name)
 
@@ -50,18 +61,11 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     subprocess.run([sys.executable, "-c", "import nlc.loop, nlc.report, nlc.plots"], check=True)
     imports = time.perf_counter() - t
-    import importlib
-
     import torch
 
     import nlc.loop
     totals = defaultdict(float)
-    for label, module, attr in STAGES:
-        mod_name, _, cls = module.partition("._")
-        owner = importlib.import_module(mod_name)
-        if cls:
-            owner = getattr(owner, "_" + cls)
-        _wrap(owner, attr, label, totals)
+    time_stages(STAGES, totals)
     cfg = nlc.RunConfig.from_dict({"system": {"name": args.system}, "vnet": {"name": args.vnet},
                                    "falsifier": {"name": "pgd"}, "seed": args.seed, "out": args.out})
     t = time.perf_counter()

@@ -165,6 +165,9 @@ class Affine:
     def __init__(self, c, a, e, h, iv=None):
         self.c, self.a, self.e, self.h, self.iv = c, a, e, h, iv
         self._range = self._lin = None
+        #: on a model made by :func:`dot`, its quadratic form's terms ``(diag, M, hh)``, which
+        #: :meth:`sensitivity` reads (only a split estimate: no bound depends on it)
+        self.form = None
 
     @classmethod
     def variables(cls, lo: torch.Tensor, hi: torch.Tensor) -> "Affine":
@@ -236,10 +239,9 @@ class Affine:
         else:
             a = self.a[..., : self.n]
             lin = 0.5 * a.abs() * _hb(a, self.h)
-        form = getattr(self, "form", None)
-        if form is None:
+        if self.form is None:
             return lin
-        diag, m, hh = form
+        diag, m, hh = self.form
         pairs = (m + m.transpose(-1, -2)).abs() * hh
         pairs = pairs - torch.diag_embed(torch.diagonal(pairs, dim1=-2, dim2=-1))
         return lin + 0.75 * diag.clamp(min=0.0) + 0.5 * pairs.sum(-1)
