@@ -7,10 +7,14 @@ value ``c``, slopes ``a`` (one per state coordinate, the trailing axis) and a re
 propagation, forward and with one shared slope per bound):
 
 - sums and linear layers carry the slopes exactly (their rounding goes into ``e``);
-- a product ``(c1 + L1 + E1)(c2 + L2 + E2)`` keeps ``c1 L2 + c2 L1`` and bounds the rest;
-  a square keeps ``2 c L`` and encloses ``(L + E)^2`` in ``[0, rho^2]``;
-- a smooth unary ``f`` is linearised at the centre value, ``f(z) = f(c) + alpha (z - c) +
-  (f'(xi) - alpha)(z - c)``, with ``[f']`` enclosed by interval arithmetic on the range of ``z``;
+- a product ``(c1 + L1 + E1)(c2 + L2 + E2)`` keeps ``c1 L2 + c2 L1`` and bounds the rest; of
+  ``L1 L2 = sum_jk a_j b_k d_j d_k`` the diagonal ``sum_j a_j b_j d_j^2`` has a known sign on each
+  axis and is re-centred; a square keeps ``2 c L`` and encloses ``(L + E)^2`` in ``[0, rho^2]``;
+- a smooth unary ``f`` is linearised at the centre value, ``f(z) = f(c) + alpha (z - c) + R``,
+  with the remainder enclosed by both the mean-value form ``(f'(xi) - alpha)(z - c)`` and
+  Taylor's ``(f'(c) - alpha)(z - c) + f''(xi) (z - c)^2 / 2`` (tanh, exp, sin, cos, softplus),
+  ``[f']`` and ``[f'']`` by interval arithmetic on the segment from ``c`` to the range of ``z``:
+  where ``f''`` keeps its sign, Taylor's form is a quarter of the other on small boxes;
 - ``abs`` across 0 uses the chord slope ``s`` and ``|z| - s z`` in ``[0, t]``; ``where`` across a
   switch uses the mean of the branches with half their (affine) difference as remainder, which
   is small because the branches agree at the switch (``nlc.premises`` checks that).
@@ -414,8 +418,19 @@ class Affine:
         if terms:
             a = terms[0] if len(terms) == 1 else terms[0] + terms[1]
             a = _slopes(a, c.shape)
-        e = c1.abs() * o.e + c2.abs() * self.e + (l1 + self.e) * (l2 + o.e)
+        quad = (l1 + self.e) * (l2 + o.e)
         err = c.abs() + c1.abs() * l2 + c2.abs() * l1
+        if self.a is not None and o.a is not None:
+            # the diagonal of the slopes' product (a.d)(b.d): sum_j a_j b_j d_j^2 has the sign
+            # of a_j b_j on each axis, so it is re-centred; the rest stays in |a|.h |b|.h
+            diag = _pad(self.a, m) * _pad(o.a, m)
+            diag = diag * _hb(diag, h) ** 2
+            signed, size = diag.sum(-1), diag.abs().sum(-1)
+            slack = size * ((m + 4) * _EPS)  # the rounding of both sums
+            c = c + 0.5 * signed
+            quad = _up(_up(quad) - _down(0.5 * size * (1 - (m + 4) * _EPS))) + slack
+            err = err + c.abs() + size
+        e = c1.abs() * o.e + c2.abs() * self.e + quad
         return _make(c, a, e, h, err, 3, self.interval() * o.interval())
 
     __rmul__ = __mul__
@@ -441,23 +456,56 @@ class Affine:
         return _make(c, a, self.e / abs(k), self.h, err, 1, self.interval() / k)
 
     # -- the linearisation of a unary function -----------------------------------------------------
-    def unary(self, f_c: Interval, alpha: torch.Tensor, deriv: Interval, fallback: Interval) -> "Affine":
-        """``f(self)`` from an enclosure of ``f`` at the centre value, a slope ``alpha`` (any
-        finite value is sound; ``f'(c)`` is best) and an enclosure of ``f'`` on the range;
-        ``fallback`` (an enclosure of ``f`` on the range) where the derivative is unbounded."""
+    def unary(self, f_c: Interval, alpha: torch.Tensor, deriv: Interval, fallback: Interval,
+              second: Interval | None = None, deriv_c: Interval | None = None) -> "Affine":
+        """``f(self)`` from an enclosure of ``f`` at the centre value ``c``, a slope ``alpha``
+        (any finite value is sound; ``f'(c)`` is best), an enclosure ``deriv`` of ``f'`` on the
+        segment from ``c`` to the range (:func:`_segment`) and ``fallback``, an enclosure of
+        ``f`` on the range, kept where the derivative is unbounded.
+
+        The remainder ``R = f(z) - f(c) - alpha (z - c)`` is enclosed by the mean-value form
+        ``|R| <= max |deriv - alpha| rho`` (``rho >= |z - c|``) and, where ``second`` (an
+        enclosure of ``f''`` on the same segment) and ``deriv_c`` (of ``f'(c)``) are given,
+        also by Taylor's form ``R = (f'(c) - alpha)(z - c) + f''(xi) (z - c)^2 / 2``: the
+        intersection of the two, re-centred. Where ``f''`` keeps its sign that is a quarter of
+        the mean-value radius for small boxes (``|f''| rho^2 / 4`` against ``|f''| rho^2``)."""
         rho = (self.lin() + self.e) * (1 + 2 * _EPS)
         dev = torch.maximum((deriv.hi - alpha).abs(), (alpha - deriv.lo).abs())
+        r_hi = _up(dev * rho)
+        r_lo = -r_hi
+        if second is not None:
+            t1 = torch.maximum((deriv_c.hi - alpha).abs(), (alpha - deriv_c.lo).abs())
+            t1 = _up(t1 * rho)
+            half_sq = _up(0.5 * _up(rho * rho))
+            q_lo = _down(_down(torch.clamp(second.lo, max=0.0) * half_sq) - t1)
+            q_hi = _up(_up(torch.clamp(second.hi, min=0.0) * half_sq) + t1)
+            # fmax/fmin: an undefined Taylor bound (inf * 0) leaves the mean-value one
+            r_lo, r_hi = torch.fmax(r_lo, q_lo), torch.fmin(r_hi, q_hi)
+        shift = 0.5 * (r_lo + r_hi)
+        r_rad = _up(torch.maximum(r_hi - shift, shift - r_lo))
         mid = 0.5 * (f_c.lo + f_c.hi)
         rad = _up(torch.maximum(f_c.hi - mid, mid - f_c.lo))
+        c = mid + shift
         a = None if self.a is None else alpha.unsqueeze(-1) * self.a
-        e = rad + alpha.abs() * self.e + dev * rho
-        out = _make(mid, a, e, self.h, _lin(a, self.h), 3, fallback)
+        e = rad + alpha.abs() * self.e + r_rad
+        out = _make(c, a, e, self.h, _lin(a, self.h) + c.abs() + mid.abs(), 3, fallback)
         fb = lift(fallback, self.h)
         # where the line is far wider than the interval enclosure (a wide range of a steep
         # function) or unbounded, the interval enclosure is kept; elsewhere the line, whose
         # slopes carry the correlation with the state that an interval loses
         worse = ~(out.radius() <= 4.0 * fb.e) | ~torch.isfinite(alpha) | torch.isnan(out.c)
         return _select(worse, fb, out) if bool(worse.any()) else out
+
+
+def _segment(x: "Affine") -> tuple[Interval, Interval, Interval]:
+    """``(z, centre, segment)``: the range of ``x``, its centre value ``c`` as a point and the
+    hull of the two. Taylor's and the mean-value forms about ``c`` evaluate derivatives at a
+    point between ``c`` and the value, and ``c`` need not lie in the range (the range is
+    intersected with the interval the model carries), so their enclosures are taken on the
+    segment."""
+    z = x.interval()
+    centre = Interval(x.c, x.c)
+    return z, centre, z.hull(centre)
 
 
 def lift(x, h, like=None) -> Affine:
@@ -539,7 +587,32 @@ def dot(xs, ys) -> Affine:
     err = err + quad * (n * n + 4) + mid.abs()
     out = _make(c, a, e, h, err, n * n + 4 * n + 8, iv)
     out.form = (diag, m, hh)  # the quadratic form's terms, for sensitivity() (only a split estimate)
+    out._range = _joint_range(out, diag, torch.abs(a[..., :n]) * hb)
     return out
+
+
+def _joint_range(model: Affine, diag, lin):
+    """The range of a model made by :func:`dot`, with each state axis's slope and diagonal term
+    bounded together: ``max a_j d_j + D_j (d_j / h_j)^2`` over ``|d_j| <= h_j`` is a concave
+    parabola's where ``D_j < 0``, ``|D_j| (1 - (1 - t)^2)`` (``t = min(1, |a_j| h_j / 2|D_j|)``)
+    below the ``|a_j| h_j`` that the model's radius counts for it; the lower end the same
+    where ``D_j > 0``. ``diag``: ``D_j = M_jj h_j^2``; ``lin``: ``|a_j| h_j`` (``S + (n,)``).
+    Near a minimum of ``V`` with ``grad V . F`` close to ``-x^T Q x``, this proves every box
+    that keeps off the origin by a fraction of its width, where the sum of the slopes' and
+    the form's bounds needs boxes ``n`` times narrower than their distance to it."""
+    lo, hi = model._bounds()
+
+    def saving(d):  # d >= 0: the diagonal terms of the side that saves
+        t = torch.clamp(lin / torch.where(d > 0, 2.0 * d, torch.ones_like(d)), max=1.0)
+        s = d * (1.0 - (1.0 - t) ** 2)
+        s = s * (1 - 16 * _EPS) - 16 * _EPS * d - _TINY  # t's and s's rounding, rounded down
+        return torch.where(d > 0, s, torch.zeros_like(s)).clamp(min=0.0).sum(-1) * (1 - (d.shape[-1] + 2) * _EPS)
+
+    r = model.radius()
+    hi2 = _up(_up(model.c + r) - saving(torch.clamp(-diag, min=0.0)))
+    lo2 = _down(_down(model.c - r) + saving(torch.clamp(diag, min=0.0)))
+    lo, hi = torch.fmax(lo, lo2), torch.fmin(hi, hi2)
+    return nan_to(lo, -_INF), nan_to(hi, _INF)
 
 
 def _select(mask, a: Affine, b: Affine) -> Affine:
@@ -600,54 +673,65 @@ class AffineOps:
 
     def tanh(self, x):
         x = self._in(x)
-        z = x.interval()
-        t_c = INTERVAL.tanh(Interval(x.c, x.c))
-        d = 1.0 - INTERVAL.square(INTERVAL.tanh(z))
+        z, centre, seg = _segment(x)
+        t_c = INTERVAL.tanh(centre)
+        t = INTERVAL.tanh(seg)
+        d = 1.0 - INTERVAL.square(t)
         alpha = 1.0 - t_c.mid() ** 2
-        return x.unary(t_c, alpha, d, INTERVAL.tanh(z))
+        # tanh'' = -2 tanh (1 - tanh^2)
+        return x.unary(t_c, alpha, d, INTERVAL.tanh(z), second=t * d * -2.0, deriv_c=1.0 - INTERVAL.square(t_c))
 
     def exp(self, x):
         x = self._in(x)
-        z = x.interval()
-        e_c = INTERVAL.exp(Interval(x.c, x.c))
-        ez = INTERVAL.exp(z)
-        return x.unary(e_c, e_c.mid(), ez, ez)
+        z, centre, seg = _segment(x)
+        e_c = INTERVAL.exp(centre)
+        es = INTERVAL.exp(seg)
+        return x.unary(e_c, e_c.mid(), es, INTERVAL.exp(z), second=es, deriv_c=e_c)
 
     def softplus(self, x):
         x = self._in(x)
-        z = x.interval()
-        centre = Interval(x.c, x.c)
-        s_c = sigmoid_in(INTERVAL, centre)  # softplus' = sigmoid
-        return x.unary(INTERVAL.softplus(centre), s_c.mid(), sigmoid_in(INTERVAL, z), INTERVAL.softplus(z))
+        z, centre, seg = _segment(x)
+        s_c = sigmoid_in(INTERVAL, centre)  # softplus' = sigmoid, softplus'' = sigmoid (1 - sigmoid)
+        s = sigmoid_in(INTERVAL, seg)
+        return x.unary(INTERVAL.softplus(centre), s_c.mid(), s, INTERVAL.softplus(z),
+                       second=s * (1.0 - s), deriv_c=s_c)
 
     def sin(self, x):
         x = self._in(x)
-        z = x.interval()
-        return x.unary(INTERVAL.sin(Interval(x.c, x.c)), torch.cos(x.c), INTERVAL.cos(z), INTERVAL.sin(z))
+        z, centre, seg = _segment(x)
+        return x.unary(INTERVAL.sin(centre), torch.cos(x.c), INTERVAL.cos(seg), INTERVAL.sin(z),
+                       second=-INTERVAL.sin(seg), deriv_c=INTERVAL.cos(centre))
 
     def cos(self, x):
         x = self._in(x)
-        z = x.interval()
-        return x.unary(INTERVAL.cos(Interval(x.c, x.c)), -torch.sin(x.c), -INTERVAL.sin(z), INTERVAL.cos(z))
+        z, centre, seg = _segment(x)
+        return x.unary(INTERVAL.cos(centre), -torch.sin(x.c), -INTERVAL.sin(seg), INTERVAL.cos(z),
+                       second=-INTERVAL.cos(seg), deriv_c=-INTERVAL.sin(centre))
 
     def sqrt(self, x):
         x = self._in(x)
-        z = x.interval()
+        z, centre, seg = _segment(x)
         s = INTERVAL.sqrt(z)  # raises below 0, as the interval namespace does
-        s_c = INTERVAL.sqrt(Interval(x.c, x.c))
-        pos = z.lo > 0
-        safe_lo = torch.where(pos, z.lo, torch.ones_like(z.lo))
-        d = 0.5 * INTERVAL.reciprocal(INTERVAL.sqrt(Interval(safe_lo, torch.where(pos, z.hi, safe_lo))))
+        s_c = INTERVAL.sqrt(Interval(torch.clamp(x.c, min=0.0), torch.clamp(x.c, min=0.0)))
+        pos = seg.lo > 0  # the derivative is bounded on the segment from the centre
+        safe_lo = torch.where(pos, seg.lo, torch.ones_like(seg.lo))
+        d = 0.5 * INTERVAL.reciprocal(INTERVAL.sqrt(Interval(safe_lo, torch.where(pos, seg.hi, safe_lo))))
         d = Interval(d.lo, torch.where(pos, d.hi, torch.full_like(d.hi, _INF)))
         alpha = torch.where(pos, 0.5 / s_c.mid(), torch.full_like(x.c, _INF))
         return x.unary(s_c, alpha, d, s)
 
     def reciprocal(self, x):
         x = self._in(x)
-        z = x.interval()
+        z, centre, seg = _segment(x)
         r = INTERVAL.reciprocal(z)  # raises across 0
-        r_c = INTERVAL.reciprocal(Interval(x.c, x.c))
-        return x.unary(r_c, -r_c.mid() ** 2, -INTERVAL.square(r), r)
+        # the segment from the centre may cross 0 where the range does not: no line there
+        ok = (seg.lo > 0) | (seg.hi < 0)
+        one = torch.ones_like(x.c)
+        safe = Interval(torch.where(ok, seg.lo, one), torch.where(ok, seg.hi, one))
+        c_safe = torch.where(ok, x.c, one)
+        r_c = INTERVAL.reciprocal(Interval(c_safe, c_safe))
+        alpha = torch.where(ok, -r_c.mid() ** 2, torch.full_like(x.c, _INF))
+        return x.unary(r_c, alpha, -INTERVAL.square(INTERVAL.reciprocal(safe)), r)
 
     def abs(self, x):
         x = self._in(x)

@@ -12,7 +12,7 @@ import torch
 import nlc.vnets as vnets
 import systems
 from falsifiers.affine import AFFINE, AFFINE_JET, Affine, dot
-from falsifiers.interval import Jet
+from falsifiers.interval import Interval, Jet
 from systems.expr import TORCH
 from tests.networks import perturbed_networks
 
@@ -63,6 +63,7 @@ UNARY = {
     "exp": (lambda x: AFFINE.exp(x), torch.exp, 0.0),
     "sin": (lambda x: AFFINE.sin(x * 3.0), lambda x: torch.sin(x * 3.0), 0.0),
     "cos": (lambda x: AFFINE.cos(x * 3.0), lambda x: torch.cos(x * 3.0), 0.0),
+    "softplus": (lambda x: AFFINE.softplus(x * 2.0), lambda x: torch.nn.functional.softplus(x * 2.0), 0.0),
     "sqrt": (lambda x: AFFINE.sqrt(x), torch.sqrt, 2.5),
     "reciprocal": (lambda x: AFFINE.reciprocal(x), torch.reciprocal, 2.5),
     "abs": (lambda x: AFFINE.abs(x), torch.abs, 0.0),
@@ -82,12 +83,94 @@ def test_unary_operations_enclose_their_function(name):
     _holds(op(z), ref(zt), lo, hi)
 
 
+#: the smooth unary functions whose remainder has Taylor's second-order form, with ``f''``
+SMOOTH = {
+    "tanh": (AFFINE.tanh, torch.tanh, lambda z: -2 * torch.tanh(z) * (1 - torch.tanh(z) ** 2)),
+    "exp": (AFFINE.exp, torch.exp, torch.exp),
+    "sin": (AFFINE.sin, torch.sin, lambda z: -torch.sin(z)),
+    "cos": (AFFINE.cos, torch.cos, lambda z: -torch.cos(z)),
+    "softplus": (AFFINE.softplus, torch.nn.functional.softplus,
+                 lambda z: torch.sigmoid(z) * (1 - torch.sigmoid(z))),
+}
+
+
+@pytest.mark.parametrize("name", list(SMOOTH))
+def test_unary_models_hold_as_functions_for_any_admissible_argument(name):
+    """Random one-axis models ``z = c + a d + E`` (``|d| <= 1``, ``|E| <= e``) whose interval
+    cuts off part of ``c +- (|a| + e)``, the centre ``c`` often outside it (the Taylor and
+    mean-value forms then need derivatives on the segment from ``c``): at every admissible
+    ``(d, E)`` of a grid, ``f(z)`` lies within the output's remainder of its line and in its
+    range."""
+    op, ref, _ = SMOOTH[name]
+    g = _gen(3)
+    N = 4000
+    c = torch.randn(N, generator=g, dtype=torch.float64) * 2
+    a = torch.randn(N, generator=g, dtype=torch.float64) * torch.rand(N, generator=g, dtype=torch.float64)
+    e = torch.rand(N, generator=g, dtype=torch.float64) ** 2
+    r = a.abs() + e
+    u = torch.rand(2, N, generator=g, dtype=torch.float64).sort(0).values
+    lo, hi = c - r + 2 * r * u[0], c - r + 2 * r * u[1]
+    z = Affine(c, a[:, None], e, torch.ones(N, 1, dtype=torch.float64), Interval(lo, hi))
+    y = op(z)
+    d = torch.linspace(-1, 1, 41, dtype=torch.float64)[None, :, None]
+    E = torch.linspace(-1, 1, 41, dtype=torch.float64)[None, None, :] * e[:, None, None]
+    zt = c[:, None, None] + a[:, None, None] * d + E
+    ok = (zt >= lo[:, None, None]) & (zt <= hi[:, None, None])
+    v = ref(zt)
+    slope = torch.zeros(N, dtype=torch.float64) if y.a is None else y.a[:, 0]
+    line = y.c[:, None, None] + slope[:, None, None] * d
+    tol = 1e-12 * (1 + v.abs())
+    assert int(ok.sum()) > N * 100  # the grid meets the models
+    assert (((v - line).abs() <= y.e[:, None, None] + tol) | ~ok).all()
+    assert (((v >= y.lo[:, None, None] - tol) & (v <= y.hi[:, None, None] + tol)) | ~ok).all()
+
+
+@pytest.mark.parametrize("name", list(SMOOTH))
+def test_taylor_remainder_is_about_a_quarter_of_the_mean_value_one(name):
+    """On a narrow argument where ``f''`` keeps its sign, the second-order remainder is
+    ``|f''| rho^2 / 4`` against the mean-value form's ``|f''| rho^2``: the output's remainder
+    beyond the centre's rounding is at most a third of what the mean-value form alone gives."""
+    op, _, f2 = SMOOTH[name]
+    centre = {"tanh": 1.0, "exp": 0.3, "sin": 1.2, "cos": 0.4, "softplus": 0.5}[name]
+    lo = torch.full((1, 1), centre - 1e-3, dtype=torch.float64)
+    hi = torch.full((1, 1), centre + 1e-3, dtype=torch.float64)
+    x = Affine.variables(lo, hi)[..., 0]
+    assert float(f2(torch.tensor(centre, dtype=torch.float64)).abs()) > 0.1  # away from f'' = 0
+    y = op(x)
+    rho = 1e-3
+    taylor = float(f2(torch.tensor(centre, dtype=torch.float64)).abs()) * rho ** 2 / 4
+    assert float(y.e) <= 1.3 * taylor  # the mean-value form would give 4x that
+    assert float(y.e) >= 0.9 * taylor  # and not less than the true half-band, roughly
+
+
+def test_a_product_recentres_the_diagonal_of_its_slopes():
+    """``(x + y)(x + y)`` as a product of two distinct models on ``[-1, 1]^2``: the diagonal
+    ``x^2 + y^2`` of the slopes' product is >= 0, so the bound is ``[-1, 5]``-ish, not
+    ``[-4, 4]`` (the square's ``[0, 4]`` is the interval's); a negative diagonal the same way."""
+    lo = torch.full((1, 2), -1.0, dtype=torch.float64)
+    hi = torch.full((1, 2), 1.0, dtype=torch.float64)
+    X = Affine.variables(lo, hi)
+    s1, s2 = X[..., 0] + X[..., 1], X[..., 1] + X[..., 0]
+    p = s1 * s2
+    # the line's own range: centre 1 (half the diagonal's 2), radius 4 - 1 = 3
+    assert abs(float(p.c) - 1.0) < 1e-12 and abs(float(p.e) - 3.0) < 1e-9
+    q = s1 * (-s2)
+    assert abs(float(q.c) + 1.0) < 1e-12 and abs(float(q.e) - 3.0) < 1e-9
+    pts = _points(lo, hi)
+    t = pts[..., 0] + pts[..., 1]
+    _holds(p, t * t, lo, hi)
+    _holds(q, -t * t, lo, hi)
+
+
 def test_products_sums_linear_where_and_clamp_enclose():
     lo, hi = _boxes(2, width=0.5)
     X = Affine.variables(lo, hi)
     pts = _points(lo, hi)
     x1, x2 = pts[..., 0], pts[..., 1]
     _holds(X[..., 0] * X[..., 1] - X[..., 1] / 3.0, x1 * x2 - x2 / 3.0, lo, hi)
+    # correlated factors: the slopes' product has a diagonal of both signs
+    _holds((X[..., 0] + X[..., 1] * 0.5) * (X[..., 0] * 2.0 - X[..., 1] + 0.3),
+           (x1 + 0.5 * x2) * (2 * x1 - x2 + 0.3), lo, hi)
     W, b = [[1.5, -2.0], [0.25, 0.75], [-1.0, 0.1]], [0.3, -0.2, 0.0]
     _holds(AFFINE.linear(X, W, b), TORCH.linear(pts, torch.tensor(W, dtype=torch.float64), torch.tensor(b, dtype=torch.float64)), lo, hi)
     _holds(AFFINE.sum(AFFINE.square(X)), (pts * pts).sum(-1), lo, hi)
@@ -119,6 +202,20 @@ def test_rounding_is_outward_for_an_exact_rational_case():
     exact = (Fraction(0.2) + Fraction(0.1)) ** 2
     assert Fraction(float(y.lo)) <= exact <= Fraction(float(y.hi))
     assert float(y.lo) < float(y.hi)
+
+
+def test_rounding_is_outward_for_an_exact_rational_product():
+    # (x + 0.1)(3x - 0.7) on a box of half-width 2^-30 about 0.2: the corners' exact values
+    # lie in the model's range although every float operation rounds
+    from fractions import Fraction
+    w = 2.0 ** -30
+    lo = torch.tensor([[0.2 - w]], dtype=torch.float64)
+    hi = torch.tensor([[0.2 + w]], dtype=torch.float64)
+    X = Affine.variables(lo, hi)[..., 0]
+    y = (X + 0.1) * (X * 3.0 - 0.7)
+    for x in (float(lo), float(hi), 0.2):
+        exact = (Fraction(x) + Fraction(0.1)) * (3 * Fraction(x) - Fraction(0.7))
+        assert Fraction(float(y.lo)) <= exact <= Fraction(float(y.hi))
 
 
 def _networks():
@@ -206,6 +303,30 @@ def test_dot_keeps_the_cancellation_of_a_quadratic_lyapunov_derivative():
     assert float(ref.max()) < 0 and float(joint.hi) < 0 < float(summed.hi)
 
 
+@pytest.mark.parametrize("box,top,bottom", [
+    # the parabola's vertex outside the box on the first axis, inside on neither
+    (((0.5, -0.5), (1.5, 0.5)), -0.25, -2.5),
+    # inside on the first axis (x crosses 0), outside on the second
+    (((-0.5, 0.5), (1.5, 1.5)), -0.25, -4.5),
+])
+def test_dot_bounds_each_axis_slope_and_diagonal_together(box, top, bottom):
+    """``-(x^2 + y^2)`` as ``dot([x, y], [-x, -y])``: its maximum over a box is minus the squared
+    distance of the box to 0, which the joint bound of each axis's slope and diagonal term gets
+    exactly (the slopes' and the form's bounds summed give 0 and 0.75); the lower end is the
+    concave side's, ``c - radius``."""
+    lo = torch.tensor([box[0]], dtype=torch.float64)
+    hi = torch.tensor([box[1]], dtype=torch.float64)
+    X = Affine.variables(lo, hi)
+    q = dot([X[..., 0], X[..., 1]], [-X[..., 0], -X[..., 1]])
+    assert abs(float(q.hi) - top) < 1e-12
+    assert abs(float(q.lo) - bottom) < 1e-12
+    pts = _points(lo, hi)
+    _holds(q, -(pts * pts).sum(-1), lo, hi)
+    # the convex side the same: x^2 + y^2 from below
+    p = dot([X[..., 0], X[..., 1]], [X[..., 0], X[..., 1]])
+    assert abs(float(p.lo) + top) < 1e-12 and abs(float(p.hi) + bottom) < 1e-12
+
+
 def test_unbounded_arguments_give_unbounded_not_wrong_models():
     lo = torch.tensor([[-40.0, -1.0]], dtype=torch.float64)
     hi = torch.tensor([[800.0, 1.0]], dtype=torch.float64)
@@ -286,9 +407,11 @@ def test_symbols_of_two_batches_cannot_be_combined():
 
 def test_tracking_polarnet_layers_tightens_a_4_state_lyapunov_derivative():
     """The committed 4-state cart-pole certificate's networks, on whitened boxes of half-width
-    0.01 at |z| = 0.3: with each coupling layer's remainder tracked, the bound of V' is 4.8x
-    the sampled range of V' (median; 20.9x untracked) and proves V' < 0 on 23 of 32 boxes (2
-    untracked); the enclosure holds at the samples."""
+    0.01 at |z| = 0.3: with each coupling layer's remainder tracked, the bound of V' is 3.1x
+    the sampled range of V' (median; 7.5x untracked) and proves V' < 0 on 29 of 32 boxes (12
+    untracked); the enclosure holds at the samples. (Before the unary functions' Taylor
+    remainder and the products' re-centred diagonal: 4.8x and 23 tracked, 20.9x and 2
+    untracked.)"""
     import copy
 
     from falsifiers.base import Condition, Problem, Region
@@ -313,8 +436,8 @@ def test_tracking_polarnet_layers_tightens_a_4_state_lyapunov_derivative():
     tracked, _ = _affine_violation(prob, lo, hi)
     assert ((true <= tracked.hi[:, None] + 1e-12) & (true >= tracked.lo[:, None] - 1e-12)).all()
     ratio = (tracked.hi - tracked.lo) / (true.max(1).values - true.min(1).values)
-    assert float(ratio.median()) < 6.0  # 4.8 measured
-    assert int((tracked.hi < 0).sum()) >= 20  # 23 of 32
+    assert float(ratio.median()) < 4.0  # 3.07 measured
+    assert int((tracked.hi < 0).sum()) >= 26  # 29 of 32
 
     class Untracked:
         """The same PolarNet with ``track`` skipped: the bound before it existed."""
@@ -328,5 +451,5 @@ def test_tracking_polarnet_layers_tightens_a_4_state_lyapunov_derivative():
             return ops.sum(x * x)
 
     plain, _ = _affine_violation(Problem(sys_, Untracked(v), u, prob.region, Condition()), lo, hi)
-    assert int((plain.hi < 0).sum()) <= 4  # 2 of 32
-    assert float(((plain.hi - plain.lo) / (true.max(1).values - true.min(1).values)).median()) > 15.0  # 20.9
+    assert int((plain.hi < 0).sum()) <= 16  # 12 of 32
+    assert float(((plain.hi - plain.lo) / (true.max(1).values - true.min(1).values)).median()) > 6.0  # 7.49
