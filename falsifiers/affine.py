@@ -7,9 +7,10 @@ value ``c``, slopes ``a`` (one per state coordinate, the trailing axis) and a re
 propagation, forward and with one shared slope per bound):
 
 - sums and linear layers carry the slopes exactly (their rounding goes into ``e``);
-- a product ``(c1 + L1 + E1)(c2 + L2 + E2)`` keeps ``c1 L2 + c2 L1`` and bounds the rest; of
-  ``L1 L2 = sum_jk a_j b_k d_j d_k`` the diagonal ``sum_j a_j b_j d_j^2`` has a known sign on each
-  axis and is re-centred; a square keeps ``2 c L`` and encloses ``(L + E)^2`` in ``[0, rho^2]``;
+- a product ``(c1 + L1 + E1)(c2 + L2 + E2)`` keeps ``c1 L2 + c2 L1`` and bounds the rest;
+  a square keeps ``2 c L`` and encloses ``(L + E)^2`` in ``[0, rho^2]`` (re-centring the
+  diagonal ``sum_j a_j b_j d_j^2`` of a product's slopes was tried: 0.4% fewer boxes on the
+  cart-pole example for 15-20% more time per bound);
 - a smooth unary ``f`` is linearised at the centre value, ``f(z) = f(c) + alpha (z - c) + R``,
   with the remainder enclosed by both the mean-value form ``(f'(xi) - alpha)(z - c)`` and
   Taylor's ``(f'(c) - alpha)(z - c) + f''(xi) (z - c)^2 / 2`` (tanh, exp, sin, cos, softplus),
@@ -418,19 +419,8 @@ class Affine:
         if terms:
             a = terms[0] if len(terms) == 1 else terms[0] + terms[1]
             a = _slopes(a, c.shape)
-        quad = (l1 + self.e) * (l2 + o.e)
+        e = c1.abs() * o.e + c2.abs() * self.e + (l1 + self.e) * (l2 + o.e)
         err = c.abs() + c1.abs() * l2 + c2.abs() * l1
-        if self.a is not None and o.a is not None:
-            # the diagonal of the slopes' product (a.d)(b.d): sum_j a_j b_j d_j^2 has the sign
-            # of a_j b_j on each axis, so it is re-centred; the rest stays in |a|.h |b|.h
-            diag = _pad(self.a, m) * _pad(o.a, m)
-            diag = diag * _hb(diag, h) ** 2
-            signed, size = diag.sum(-1), diag.abs().sum(-1)
-            slack = size * ((m + 4) * _EPS)  # the rounding of both sums
-            c = c + 0.5 * signed
-            quad = _up(_up(quad) - _down(0.5 * size * (1 - (m + 4) * _EPS))) + slack
-            err = err + c.abs() + size
-        e = c1.abs() * o.e + c2.abs() * self.e + quad
         return _make(c, a, e, h, err, 3, self.interval() * o.interval())
 
     __rmul__ = __mul__

@@ -143,25 +143,6 @@ def test_taylor_remainder_is_about_a_quarter_of_the_mean_value_one(name):
     assert float(y.e) >= 0.9 * taylor  # and not less than the true half-band, roughly
 
 
-def test_a_product_recentres_the_diagonal_of_its_slopes():
-    """``(x + y)(x + y)`` as a product of two distinct models on ``[-1, 1]^2``: the diagonal
-    ``x^2 + y^2`` of the slopes' product is >= 0, so the bound is ``[-1, 5]``-ish, not
-    ``[-4, 4]`` (the square's ``[0, 4]`` is the interval's); a negative diagonal the same way."""
-    lo = torch.full((1, 2), -1.0, dtype=torch.float64)
-    hi = torch.full((1, 2), 1.0, dtype=torch.float64)
-    X = Affine.variables(lo, hi)
-    s1, s2 = X[..., 0] + X[..., 1], X[..., 1] + X[..., 0]
-    p = s1 * s2
-    # the line's own range: centre 1 (half the diagonal's 2), radius 4 - 1 = 3
-    assert abs(float(p.c) - 1.0) < 1e-12 and abs(float(p.e) - 3.0) < 1e-9
-    q = s1 * (-s2)
-    assert abs(float(q.c) + 1.0) < 1e-12 and abs(float(q.e) - 3.0) < 1e-9
-    pts = _points(lo, hi)
-    t = pts[..., 0] + pts[..., 1]
-    _holds(p, t * t, lo, hi)
-    _holds(q, -t * t, lo, hi)
-
-
 def test_products_sums_linear_where_and_clamp_enclose():
     lo, hi = _boxes(2, width=0.5)
     X = Affine.variables(lo, hi)
@@ -408,10 +389,9 @@ def test_symbols_of_two_batches_cannot_be_combined():
 def test_tracking_polarnet_layers_tightens_a_4_state_lyapunov_derivative():
     """The committed 4-state cart-pole certificate's networks, on whitened boxes of half-width
     0.01 at |z| = 0.3: with each coupling layer's remainder tracked, the bound of V' is 3.1x
-    the sampled range of V' (median; 7.5x untracked) and proves V' < 0 on 29 of 32 boxes (12
+    the sampled range of V' (median; 7.6x untracked) and proves V' < 0 on 29 of 32 boxes (12
     untracked); the enclosure holds at the samples. (Before the unary functions' Taylor
-    remainder and the products' re-centred diagonal: 4.8x and 23 tracked, 20.9x and 2
-    untracked.)"""
+    remainder: 4.8x and 23 tracked, 20.9x and 2 untracked.)"""
     import copy
 
     from falsifiers.base import Condition, Problem, Region
@@ -436,7 +416,7 @@ def test_tracking_polarnet_layers_tightens_a_4_state_lyapunov_derivative():
     tracked, _ = _affine_violation(prob, lo, hi)
     assert ((true <= tracked.hi[:, None] + 1e-12) & (true >= tracked.lo[:, None] - 1e-12)).all()
     ratio = (tracked.hi - tracked.lo) / (true.max(1).values - true.min(1).values)
-    assert float(ratio.median()) < 4.0  # 3.07 measured
+    assert float(ratio.median()) < 4.0  # 3.11 measured
     assert int((tracked.hi < 0).sum()) >= 26  # 29 of 32
 
     class Untracked:
@@ -452,4 +432,4 @@ def test_tracking_polarnet_layers_tightens_a_4_state_lyapunov_derivative():
 
     plain, _ = _affine_violation(Problem(sys_, Untracked(v), u, prob.region, Condition()), lo, hi)
     assert int((plain.hi < 0).sum()) <= 16  # 12 of 32
-    assert float(((plain.hi - plain.lo) / (true.max(1).values - true.min(1).values)).median()) > 6.0  # 7.49
+    assert float(((plain.hi - plain.lo) / (true.max(1).values - true.min(1).values)).median()) > 6.0  # 7.57
