@@ -264,6 +264,22 @@ def test_verify_throughput_prints_a_row_per_run(capsys):
     assert cols[4] in ("certified", "unknown") and int(cols[5].replace(",", "")) > 0
 
 
+def test_bound_tightness_prints_a_row_per_run_and_a_sound_bound(capsys):
+    """On the card's networks: the bound lies above every sample, proves what it says, and the
+    figures match a direct evaluation (8 boxes, the card's state coordinates)."""
+    from benchmarks import bound_tightness
+    from pathlib import Path
+    card = str(Path(__file__).parents[1] / "benchmarks/results/grid/paper_eq12/cells/paper_eq12__cegis__polarnet__s0")
+    r = bound_tightness.tightness(card, 0.5, 0.05, 8, 200, "auto", "affine")
+    assert r["encloses"] and not r["whitened"] and 0 <= r["proved"] <= r["negative"] <= 8 and r["excess"] >= 0
+    assert bound_tightness.main([card, "--boxes", "8", "--samples", "200", "--radius", "0.5",
+                                 "--half-width", "0.05"]) == 0
+    row = capsys.readouterr().out.strip().splitlines()[2]
+    assert row.startswith("| paper_eq12__cegis__polarnet__s0 | state | 0.5 | 0.05 |") and row.endswith("| yes |")
+    assert f"| {r['proved']}/8 | {r['negative']}/8 |" in row
+    assert bound_tightness.main([card + "-missing"]) == 2
+
+
 def test_gpu_check_compares_devices_and_refuses_a_missing_one(capsys):
     """The GPU check's CPU side (a machine without a GPU runs the same code with ``--devices cpu
     cpu``): a row per run and device, bitwise equal bounds on equal devices; a device that is not
