@@ -671,6 +671,22 @@ class AffineOps:
         # tanh'' = -2 tanh (1 - tanh^2)
         return x.unary(t_c, alpha, d, INTERVAL.tanh(z), second=t * d * -2.0, deriv_c=1.0 - INTERVAL.square(t_c))
 
+    def dtanh(self, x):
+        """``tanh'(x) = 1 - tanh(x)^2`` linearised as one function (``f' = -2 t (1 - t^2)``,
+        ``f'' = (1 - t^2)(6 t^2 - 2)``, ``t = tanh``), not as the square of tanh's model: on a
+        small box at ``t = 0.5`` its remainder is a fifth of the composition's (on wide ones,
+        where the mean-value form decides, it can be larger)."""
+        x = self._in(x)
+        z, centre, seg = _segment(x)
+        t_c = INTERVAL.tanh(centre)
+        t = INTERVAL.tanh(seg)
+        d = 1.0 - INTERVAL.square(t)
+        d_c = 1.0 - INTERVAL.square(t_c)
+        slope = t * d * -2.0
+        second = d * (INTERVAL.square(t) * 6.0 - 2.0)
+        alpha = -2.0 * t_c.mid() * d_c.mid()
+        return x.unary(d_c, alpha, slope, INTERVAL.dtanh(z), second=second, deriv_c=t_c * d_c * -2.0)
+
     def exp(self, x):
         x = self._in(x)
         z, centre, seg = _segment(x)

@@ -233,6 +233,11 @@ class IntervalOps:
         out = _monotone(torch.tanh, x)
         return Interval(torch.clamp(out.lo, min=-1.0), torch.clamp(out.hi, max=1.0))
 
+    def dtanh(self, x):
+        """``tanh'(x) = 1 - tanh(x)^2``: what :class:`JetOps` asks of its base for tanh's
+        derivative (a relaxation may enclose it as one function instead of a composition)."""
+        return 1.0 - self.square(self.tanh(x))
+
     @staticmethod
     def softplus(x):
         # log(1 + e^z) is increasing; torch.logaddexp is faithful to a few ulp
@@ -479,7 +484,8 @@ def sigmoid_in(ops, x):
 
 class JetOps:
     """The ``systems.expr`` namespace over :class:`Jet`, with values and derivatives in the
-    namespace ``base`` (intervals by default; ``falsifiers.affine.AFFINE`` for linear relaxations)."""
+    namespace ``base`` (intervals by default; ``falsifiers.affine.AFFINE`` for linear relaxations).
+    Besides the ``systems.expr`` operations a base provides ``dtanh`` (tanh's derivative)."""
 
     def __init__(self, base=INTERVAL):
         self.I = base
@@ -487,7 +493,7 @@ class JetOps:
 
     def tanh(self, x):
         t = self.I.tanh(x.v)
-        d1 = 1.0 - self.I.square(t)
+        d1 = self.I.dtanh(x.v)
         return x.unary(t, d1, -2.0 * t * d1 if x.h is not None else None)
 
     def exp(self, x):

@@ -91,6 +91,9 @@ SMOOTH = {
     "cos": (AFFINE.cos, torch.cos, lambda z: -torch.cos(z)),
     "softplus": (AFFINE.softplus, torch.nn.functional.softplus,
                  lambda z: torch.sigmoid(z) * (1 - torch.sigmoid(z))),
+    # tanh's derivative, which the jets of every tanh layer multiply by
+    "dtanh": (AFFINE.dtanh, lambda z: 1 - torch.tanh(z) ** 2,
+              lambda z: (1 - torch.tanh(z) ** 2) * (6 * torch.tanh(z) ** 2 - 2)),
 }
 
 
@@ -131,7 +134,7 @@ def test_taylor_remainder_is_about_a_quarter_of_the_mean_value_one(name):
     ``|f''| rho^2 / 4`` against the mean-value form's ``|f''| rho^2``: the output's remainder
     beyond the centre's rounding is at most a third of what the mean-value form alone gives."""
     op, _, f2 = SMOOTH[name]
-    centre = {"tanh": 1.0, "exp": 0.3, "sin": 1.2, "cos": 0.4, "softplus": 0.5}[name]
+    centre = {"tanh": 1.0, "exp": 0.3, "sin": 1.2, "cos": 0.4, "softplus": 0.5, "dtanh": 1.0}[name]
     lo = torch.full((1, 1), centre - 1e-3, dtype=torch.float64)
     hi = torch.full((1, 1), centre + 1e-3, dtype=torch.float64)
     x = Affine.variables(lo, hi)[..., 0]
@@ -388,10 +391,10 @@ def test_symbols_of_two_batches_cannot_be_combined():
 
 def test_tracking_polarnet_layers_tightens_a_4_state_lyapunov_derivative():
     """The committed 4-state cart-pole certificate's networks, on whitened boxes of half-width
-    0.01 at |z| = 0.3: with each coupling layer's remainder tracked, the bound of V' is 3.1x
-    the sampled range of V' (median; 7.6x untracked) and proves V' < 0 on 29 of 32 boxes (12
-    untracked); the enclosure holds at the samples. (Before the unary functions' Taylor
-    remainder: 4.8x and 23 tracked, 20.9x and 2 untracked.)"""
+    0.01 at |z| = 0.3: with each coupling layer's remainder tracked, the bound of V' is 2.7x
+    the sampled range of V' (median; 7.0x untracked) and proves V' < 0 on 30 of 32 boxes (15
+    untracked); the enclosure holds at the samples. (Before the Taylor remainders and tanh's
+    derivative as one function: 4.8x and 23 tracked, 20.9x and 2 untracked.)"""
     import copy
 
     from falsifiers.base import Condition, Problem, Region
@@ -416,8 +419,8 @@ def test_tracking_polarnet_layers_tightens_a_4_state_lyapunov_derivative():
     tracked, _ = _affine_violation(prob, lo, hi)
     assert ((true <= tracked.hi[:, None] + 1e-12) & (true >= tracked.lo[:, None] - 1e-12)).all()
     ratio = (tracked.hi - tracked.lo) / (true.max(1).values - true.min(1).values)
-    assert float(ratio.median()) < 4.0  # 3.11 measured
-    assert int((tracked.hi < 0).sum()) >= 26  # 29 of 32
+    assert float(ratio.median()) < 3.5  # 2.72 measured
+    assert int((tracked.hi < 0).sum()) >= 27  # 30 of 32
 
     class Untracked:
         """The same PolarNet with ``track`` skipped: the bound before it existed."""
@@ -431,5 +434,5 @@ def test_tracking_polarnet_layers_tightens_a_4_state_lyapunov_derivative():
             return ops.sum(x * x)
 
     plain, _ = _affine_violation(Problem(sys_, Untracked(v), u, prob.region, Condition()), lo, hi)
-    assert int((plain.hi < 0).sum()) <= 16  # 12 of 32
-    assert float(((plain.hi - plain.lo) / (true.max(1).values - true.min(1).values)).median()) > 6.0  # 7.57
+    assert int((plain.hi < 0).sum()) <= 19  # 15 of 32
+    assert float(((plain.hi - plain.lo) / (true.max(1).values - true.min(1).values)).median()) > 5.5  # 6.99
