@@ -6,7 +6,7 @@
    ``rho = (lambda_min(Q) - 2 |P| delta) / (|P| M)`` (capped at ``R``), ``Q = -(A^T P + P A)``.
    The ellipsoid ``E = {x^T P x <= lambda_min(P) rho^2}`` is then forward invariant and in the
    region of attraction. From 4 states on, ``E`` is then grown (:func:`_grow_ellipsoid`): branch and bound on the
-   quadratic itself proves ``(x^T P x)' < 0`` on shells ``{x^T P x <= 4^k gamma}`` minus the last
+   quadratic itself proves ``(x^T P x)' < 0`` on shells ``{x^T P x <= 32^k gamma}`` minus the last
    ellipsoid proved, inside the domain; each proved ellipsoid is in the region of attraction by
    the argument of step 2. (On a trained cart-pole the radius grows from 0.0004 to 0.015.)
 2. Neural: ``V > c2`` proved on the domain boundary (``c2`` below a sound minimum of V there,
@@ -422,10 +422,11 @@ class SublevelHull:
 
 
 def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxation: str, branching: str,
-                    executor=None, factor: float = 4.0, device=None) -> tuple[np.ndarray, float, float, int]:
+                    executor=None, factor: float = 32.0, device=None) -> tuple[np.ndarray, float, float, int]:
     """The local ellipsoid grown by branch and bound on the quadratic ``W = x^T P x`` itself.
 
-    Shell by shell (``gamma`` times ``factor`` each), ``W' < 0`` is proved on
+    Shell by shell (``gamma`` times ``factor`` each: 32, about 5.7 in radius; measured against 4,
+    8, 16, 64 and 256 in ``benchmarks/README.md``), ``W' < 0`` is proved on
     ``{W <= gamma_new}`` minus the last ellipsoid proved, in coordinates where ``W = |z|^2``,
     while the new ellipsoid provably lies inside the domain and the budget lasts. Each proved
     ellipsoid is then forward invariant and in the region of attraction, by the argument of
