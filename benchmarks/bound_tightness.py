@@ -24,17 +24,16 @@ def tightness(run_dir: str, radius: float, half_width: float, boxes: int, sample
     from falsifiers import Condition, Problem, Region
     from falsifiers.coords import Coordinates
     from falsifiers.verify import bound_violation
-    from nlc.certificate import _whitening_form, local_certificate
+    from nlc.certificate import local_certificate, resolve_coordinates, whitening_form
     from nlc.rundir import load_run
 
     _, system, v, u = load_run(run_dir)
     v, u = copy.deepcopy(v).double(), copy.deepcopy(u).double()
     n = system.n_states
-    whitened = coordinates == "whitened" or (coordinates == "auto" and n >= 4)
+    whitened = resolve_coordinates(coordinates, n) == "whitened"
     transform = None
     if whitened:
-        form = _whitening_form(v, local_certificate(system, u), n)
-        transform = Coordinates.whitening(form, system.domain)
+        transform = Coordinates.whitening(whitening_form(v, local_certificate(system, u), n), system.domain)
     problem = Problem(system, v, u, Region(system.domain, 0.0, transform=transform), Condition())
     gen = torch.Generator().manual_seed(0)
     d = torch.randn(boxes, n, generator=gen, dtype=torch.float64)

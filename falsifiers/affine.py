@@ -661,31 +661,41 @@ class AffineOps:
     def _in(self, x) -> Affine:
         return lift(x, self._h(x))
 
-    def tanh(self, x):
+    def _tanh_parts(self, x):
+        """What tanh's and its derivative's models share: the argument, ``tanh`` on its range,
+        at its centre and on the segment between (:func:`_segment`), ``1 - tanh^2`` at the
+        centre and on the segment, and ``-2 tanh (1 - tanh^2)`` on the segment (tanh'', the
+        derivative's slope)."""
         x = self._in(x)
         z, centre, seg = _segment(x)
-        t_c = INTERVAL.tanh(centre)
-        t = INTERVAL.tanh(seg)
+        t_c, t = INTERVAL.tanh(centre), INTERVAL.tanh(seg)
         d = 1.0 - INTERVAL.square(t)
-        alpha = 1.0 - t_c.mid() ** 2
-        # tanh'' = -2 tanh (1 - tanh^2)
-        return x.unary(t_c, alpha, d, INTERVAL.tanh(z), second=t * d * -2.0, deriv_c=1.0 - INTERVAL.square(t_c))
+        return x, INTERVAL.tanh(z), t_c, t, 1.0 - INTERVAL.square(t_c), d, t * d * -2.0
+
+    @staticmethod
+    def _tanh_model(x, tz, t_c, t, d_c, d, dd):
+        return x.unary(t_c, 1.0 - t_c.mid() ** 2, d, tz, second=dd, deriv_c=d_c)
+
+    @staticmethod
+    def _dtanh_model(x, tz, t_c, t, d_c, d, dd):
+        # f = 1 - t^2: f' = -2 t (1 - t^2), f'' = (1 - t^2)(6 t^2 - 2)
+        return x.unary(d_c, -2.0 * t_c.mid() * d_c.mid(), dd, 1.0 - INTERVAL.square(tz),
+                       second=d * (INTERVAL.square(t) * 6.0 - 2.0), deriv_c=t_c * d_c * -2.0)
+
+    def tanh(self, x):
+        return self._tanh_model(*self._tanh_parts(x))
 
     def dtanh(self, x):
         """``tanh'(x) = 1 - tanh(x)^2`` linearised as one function (``f' = -2 t (1 - t^2)``,
         ``f'' = (1 - t^2)(6 t^2 - 2)``, ``t = tanh``), not as the square of tanh's model: on a
         small box at ``t = 0.5`` its remainder is a fifth of the composition's (on wide ones,
         where the mean-value form decides, it can be larger)."""
-        x = self._in(x)
-        z, centre, seg = _segment(x)
-        t_c = INTERVAL.tanh(centre)
-        t = INTERVAL.tanh(seg)
-        d = 1.0 - INTERVAL.square(t)
-        d_c = 1.0 - INTERVAL.square(t_c)
-        slope = t * d * -2.0
-        second = d * (INTERVAL.square(t) * 6.0 - 2.0)
-        alpha = -2.0 * t_c.mid() * d_c.mid()
-        return x.unary(d_c, alpha, slope, INTERVAL.dtanh(z), second=second, deriv_c=t_c * d_c * -2.0)
+        return self._dtanh_model(*self._tanh_parts(x))
+
+    def tanh_pair(self, x):
+        """``(tanh(x), dtanh(x))`` from one set of enclosures (what :class:`JetOps` asks for)."""
+        parts = self._tanh_parts(x)
+        return self._tanh_model(*parts), self._dtanh_model(*parts)
 
     def exp(self, x):
         x = self._in(x)

@@ -233,10 +233,11 @@ class IntervalOps:
         out = _monotone(torch.tanh, x)
         return Interval(torch.clamp(out.lo, min=-1.0), torch.clamp(out.hi, max=1.0))
 
-    def dtanh(self, x):
-        """``tanh'(x) = 1 - tanh(x)^2``: what :class:`JetOps` asks of its base for tanh's
-        derivative (a relaxation may enclose it as one function instead of a composition)."""
-        return 1.0 - self.square(self.tanh(x))
+    def tanh_pair(self, x):
+        """``(tanh(x), 1 - tanh(x)^2)``: what :class:`JetOps` asks of its base for tanh and its
+        derivative (a relaxation may enclose the derivative as one function, sharing the work)."""
+        t = self.tanh(x)
+        return t, 1.0 - self.square(t)
 
     @staticmethod
     def softplus(x):
@@ -485,15 +486,14 @@ def sigmoid_in(ops, x):
 class JetOps:
     """The ``systems.expr`` namespace over :class:`Jet`, with values and derivatives in the
     namespace ``base`` (intervals by default; ``falsifiers.affine.AFFINE`` for linear relaxations).
-    Besides the ``systems.expr`` operations a base provides ``dtanh`` (tanh's derivative)."""
+    Besides the ``systems.expr`` operations a base provides ``tanh_pair`` (tanh and its derivative)."""
 
     def __init__(self, base=INTERVAL):
         self.I = base
         self.name = f"{base.name}-jet"
 
     def tanh(self, x):
-        t = self.I.tanh(x.v)
-        d1 = self.I.dtanh(x.v)
+        t, d1 = self.I.tanh_pair(x.v)
         return x.unary(t, d1, -2.0 * t * d1 if x.h is not None else None)
 
     def exp(self, x):

@@ -52,10 +52,21 @@ from systems import Box
 from .lqr import LMIError, lyapunov_lmi
 from .premises import check_preimage, check_premises
 
-__all__ = ["LocalCertificate", "Certificate", "CertifySettings", "COORDINATES", "BoundaryProof", "SublevelHull", "local_certificate", "certify"]
+__all__ = ["LocalCertificate", "Certificate", "CertifySettings", "COORDINATES", "BoundaryProof", "SublevelHull",
+           "local_certificate", "certify", "resolve_coordinates", "whitening_form"]
 
 #: what :func:`certify` splits boxes of: ``auto`` is ``state`` up to 3 states, ``whitened`` above
 COORDINATES = ("auto", "state", "whitened")
+
+
+def resolve_coordinates(coordinates: str, n_states: int) -> str:
+    """``state`` or ``whitened``: what ``coordinates`` (one of :data:`COORDINATES`) means for a
+    system of ``n_states`` states."""
+    if coordinates not in COORDINATES:
+        raise ParameterError(f"certify coordinates must be one of {', '.join(COORDINATES)}, got {coordinates!r}")
+    if coordinates == "auto":
+        return "state" if n_states <= 3 else "whitened"
+    return coordinates
 
 _JET = JetOps()
 _SAFETY = 1 - 1e-6
@@ -482,7 +493,7 @@ def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxati
     return P, gamma, math.sqrt(gamma / p_norm) * (1 - 1e-9), used
 
 
-def _whitening_form(v64, loc: LocalCertificate, n: int) -> np.ndarray:
+def whitening_form(v64, loc: LocalCertificate, n: int) -> np.ndarray:
     """The form ``H = L L^T`` whose ``z = L^T x`` the whitened search splits: the Hessian of V at
     0 where it is positive definite, the local certificate's ``P`` otherwise (V's small sublevel
     sets are then nearly balls). Any non-singular choice is sound; this one only decides how many
@@ -541,10 +552,7 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
         raise ParameterError(f"certify max_boxes must be a positive int, got {max_boxes!r}")
     if time_limit is not None and not (isinstance(time_limit, (int, float)) and time_limit > 0):
         raise ParameterError(f"certify time_limit must be None or a positive number of seconds, got {time_limit!r}")
-    if coordinates not in COORDINATES:
-        raise ParameterError(f"certify coordinates must be one of {', '.join(COORDINATES)}, got {coordinates!r}")
-    if coordinates == "auto":
-        coordinates = "state" if system.n_states <= 3 else "whitened"
+    coordinates = resolve_coordinates(coordinates, system.n_states)
     if grow is None:
         grow = system.n_states >= 4
     if annulus_verifier is not None and not getattr(annulus_verifier, "sound", False):
@@ -698,7 +706,7 @@ def _not_certified(loc, spend: _Spend) -> Certificate:
 
 def _narrowed(problem: Problem, box, form) -> Problem:
     """The problem on the box ``(lo, hi)`` that holds its sublevel set (``SublevelHull``), in
-    whitened coordinates of that box (``form``, :func:`_whitening_form`) where the problem had
+    whitened coordinates of that box (``form``, :func:`whitening_form`) where the problem had
     them. A region's box must hold its
     excluded ball: where the hull is narrower, the ball shrinks (less is excluded; the local
     ellipsoid, which holds the ball, still spares the boxes inside it)."""
@@ -724,7 +732,7 @@ def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
     if not loc.ok:
         return Certificate(certified=False, status="unknown", reason=loc.reason, local=loc,
                            wall_time_s=time.perf_counter() - t0)
-    form = _whitening_form(v64, loc, system.n_states) if s.coordinates == "whitened" else None
+    form = whitening_form(v64, loc, system.n_states) if s.coordinates == "whitened" else None
     transform = None if form is None else Coordinates.whitening(form, system.domain)
     base = Problem(system, vd, cd, Region(system.domain, 0.0), Condition())
     # each level's boundary proof may take a fifth of the budget, and at least 50,000 boxes (a

@@ -400,12 +400,12 @@ def test_tracking_polarnet_layers_tightens_a_4_state_lyapunov_derivative():
     from falsifiers.base import Condition, Problem, Region
     from falsifiers.verify import _affine_violation
     from falsifiers.coords import Coordinates
-    from nlc.certificate import _whitening_form, local_certificate
+    from nlc.certificate import whitening_form, local_certificate
     from nlc.rundir import load_run
 
     _, sys_, v, u = load_run("benchmarks/results/examples/cartpole__cegis__polarnet__s0")
     v, u = copy.deepcopy(v).double(), copy.deepcopy(u).double()
-    T = Coordinates.whitening(_whitening_form(v, local_certificate(sys_, u), sys_.n_states), sys_.domain)
+    T = Coordinates.whitening(whitening_form(v, local_certificate(sys_, u), sys_.n_states), sys_.domain)
     prob = Problem(sys_, v, u, Region(sys_.domain, 0.0, transform=T), Condition())
     g = _gen(0)
     d = torch.randn(32, 4, generator=g, dtype=torch.float64)
