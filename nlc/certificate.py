@@ -1,6 +1,7 @@
 """Certification: a local quadratic certificate at the origin joined to the neural V.
 
-1. Local: ``A`` = Jacobian of ``F(x) = f(x, u(x))`` at 0; ``P`` from the LMI (``nlc.lqr``);
+1. Local: ``A`` = Jacobian of ``F(x) = f(x, u(x))`` at 0; ``P`` solves ``A^T P + P A = -I``
+   (``nlc.lqr.lyapunov_matrix``; its bounds below are checked, not assumed);
    interval second-order jets bound the Hessians of ``F`` on ``[-R, R]^n`` by ``M``, so that
    ``|F(x) - A x| <= (delta + M |x| / 2) |x|`` and ``x^T P x`` decreases on the ball of radius
    ``rho = (lambda_min(Q) - 2 |P| delta) / (|P| M)`` (capped at ``R``), ``Q = -(A^T P + P A)``.
@@ -49,7 +50,7 @@ from falsifiers.coords import Coordinates
 from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bisect, bound_value, grid_cells
 from nlc_registry import ParameterError
 from systems import Box
-from .lqr import LMIError, lyapunov_lmi
+from .lqr import LMIError, lyapunov_matrix
 from .premises import check_preimage, check_premises
 
 __all__ = ["LocalCertificate", "Certificate", "CertifySettings", "COORDINATES", "BoundaryProof", "SublevelHull",
@@ -147,16 +148,16 @@ def local_certificate(system, ctrl, splits: int | None = None, radii: int = 30) 
         return LocalCertificate(False, f"the closed loop linearised at 0 is not Hurwitz (eigenvalues {np.round(eig, 4).tolist()}): "
                                        "the origin is not locally exponentially stable")
     try:
-        P = lyapunov_lmi(A)
+        P = lyapunov_matrix(A)
     except LMIError as e:
         return LocalCertificate(False, str(e))
     P = 0.5 * (P + P.T)  # the matrix of the quadratic form, exactly symmetric
     lam_q, p_min, p_norm = _spectral_bounds(A, P)
     if not (p_min > 0):
-        return LocalCertificate(False, "the LMI solution P is not provably positive definite "
+        return LocalCertificate(False, "the Lyapunov matrix P is not provably positive definite "
                                        f"(lambda_min(P) >= {p_min:.3g} after its rounding margin)", P=P.tolist())
     if not (lam_q > 0):
-        return LocalCertificate(False, "the LMI solution does not make -(A^T P + P A) provably positive definite "
+        return LocalCertificate(False, "the Lyapunov matrix P does not make -(A^T P + P A) provably positive definite "
                                        f"(lambda_min >= {lam_q:.3g} after its rounding margin)", P=P.tolist())
     zero = Interval(torch.zeros(1, n, dtype=torch.float64), torch.zeros(1, n, dtype=torch.float64))
     J0 = _closed_loop(system, c64, Jet.variables(zero, order=1)).g  # (1, n, n): rows F_i

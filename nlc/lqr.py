@@ -6,7 +6,7 @@ import scipy.linalg
 
 from nlc_registry import RunFailure, UsageError
 
-__all__ = ["lqr", "lyapunov_lmi", "LMIError", "NotStabilisable"]
+__all__ = ["lqr", "lyapunov_lmi", "lyapunov_matrix", "LMIError", "NotStabilisable"]
 
 
 class LMIError(RunFailure):
@@ -64,6 +64,35 @@ def lqr(A, B, Q=None, R=None) -> tuple[np.ndarray, np.ndarray]:
     return K, S
 
 
+def _require_hurwitz(A: np.ndarray, who: str) -> None:
+    if not np.all(np.isfinite(A)):
+        raise LMIError(f"{who}: A has entries that are not finite ({A.tolist()}); the closed loop's linearisation "
+                       "is not Hurwitz")
+    eig = np.linalg.eigvals(A)
+    if np.max(eig.real) >= 0:
+        raise LMIError(f"{who}: A is not Hurwitz (eigenvalues {eig.tolist()}); no quadratic Lyapunov function exists")
+
+
+def lyapunov_matrix(A, Q=None) -> np.ndarray:
+    """``P`` with ``A^T P + P A = -Q`` (``Q`` the identity by default), symmetrised: the
+    minimiser of :func:`lyapunov_lmi`'s problem in closed form
+    (``scipy.linalg.solve_continuous_lyapunov``, a Bartels-Stewart solve). It is what the local
+    certificate and the pre-training use: the same matrix to the LMI solver's tolerance, in
+    microseconds and without importing cvxpy (0.8 s a process). The certificate does not trust
+    it: ``nlc.certificate`` bounds ``lambda_min(P)`` and ``lambda_min(-(A^T P + P A))`` itself.
+    """
+    A = np.atleast_2d(np.asarray(A, float))
+    n = A.shape[0]
+    Q = np.eye(n) if Q is None else np.atleast_2d(np.asarray(Q, float))
+    _require_hurwitz(A, "lyapunov_matrix")
+    P = scipy.linalg.solve_continuous_lyapunov(A.T, -Q)
+    P = 0.5 * (P + P.T)
+    if not (np.all(np.isfinite(P)) and np.linalg.eigvalsh(P).min() > 0):
+        raise LMIError("lyapunov_matrix: the Lyapunov equation's solution is not positive definite in floating "
+                       "point (A is too close to having an eigenvalue on the imaginary axis)")
+    return P
+
+
 def lyapunov_lmi(A, Q=None, eps: float = 1e-8) -> np.ndarray:
     """``P`` minimising ``trace(P)`` subject to ``A^T P + P A + Q <= 0``, ``P >= eps I`` (cvxpy).
 
@@ -76,9 +105,7 @@ def lyapunov_lmi(A, Q=None, eps: float = 1e-8) -> np.ndarray:
     A = np.atleast_2d(np.asarray(A, float))
     n = A.shape[0]
     Q = np.eye(n) if Q is None else np.atleast_2d(np.asarray(Q, float))
-    if np.max(np.linalg.eigvals(A).real) >= 0:
-        raise LMIError(f"lyapunov_lmi: A is not Hurwitz (eigenvalues {np.linalg.eigvals(A).tolist()}); "
-                       "no quadratic Lyapunov function exists")
+    _require_hurwitz(A, "lyapunov_lmi")
     P = cp.Variable((n, n), symmetric=True)
     M = A.T @ P + P @ A + Q
     problem = cp.Problem(cp.Minimize(cp.trace(P)), [0.5 * (M + M.T) << 0, P >> eps * np.eye(n)])

@@ -40,12 +40,12 @@ def lyapunov_risk(system, vnet, ctrl, x, config: RunConfig, canonical: bool, lev
 def pretrain_v(system, vnet, ctrl, config: RunConfig, gen: torch.Generator) -> float:
     """Fit V by MSE to a quadratic before the loop (Wei et al. 2023 fit 0.1 ||x||^2).
 
-    ``pretrain_target="lqr"``: ``x^T P x`` with ``P`` the LMI Lyapunov matrix of the closed
-    loop linearised at the origin (``nlc.lqr.lyapunov_lmi``), scaled to ``max = 1`` on the
+    ``pretrain_target="lqr"``: ``x^T P x`` with ``P`` the Lyapunov matrix of the closed
+    loop linearised at the origin (``nlc.lqr.lyapunov_matrix``), scaled to ``max = 1`` on the
     box corners; ``"norm"``: ``0.1 ||x||^2``. Returns the final MSE.
     """
     import numpy as np
-    from .lqr import lyapunov_lmi
+    from .lqr import lyapunov_matrix
 
     dtype = next(vnet.parameters()).dtype
     if config.loop.pretrain_target == "lqr":
@@ -53,7 +53,7 @@ def pretrain_v(system, vnet, ctrl, config: RunConfig, gen: torch.Generator) -> f
         c64 = copy.deepcopy(ctrl).double()
         A = torch.autograd.functional.jacobian(lambda z: system.f(z, c64(z)), x0).numpy()
         try:
-            P = lyapunov_lmi(A)
+            P = lyapunov_matrix(A)
         except Exception:  # the linearised closed loop is not Hurwitz: fall back to the norm
             P = 0.1 * np.eye(system.n_states)
         corner = np.array(system.domain.upper)

@@ -8,7 +8,7 @@ import torch
 
 import nlc.controllers as controllers
 import systems
-from nlc.lqr import LMIError, lqr, lyapunov_lmi
+from nlc.lqr import LMIError, lqr, lyapunov_lmi, lyapunov_matrix
 from systems.expr import TORCH
 
 NAMES = controllers.names()
@@ -129,9 +129,28 @@ def test_lmi_matches_scipy_lyapunov(system):
     assert np.linalg.eigvalsh(P).min() > 0
 
 
-def test_lmi_rejects_unstable():
+@pytest.mark.parametrize("system", ["paper_eq12", "inverted_pendulum", "rigid_body", "cartpole", "pvtol"])
+def test_the_closed_form_lyapunov_matrix_solves_the_equation_and_is_the_lmis_minimiser(system):
+    sys = systems.make(system)
+    A, B = sys.linearize()
+    K, _ = lqr(A, B)
+    Acl = A - B @ K
+    P = lyapunov_matrix(Acl)
+    n = len(A)
+    assert np.array_equal(P, P.T) and np.linalg.eigvalsh(P).min() > 0
+    residual = Acl.T @ P + P @ Acl + np.eye(n)
+    assert np.abs(residual).max() < 1e-9 * max(1.0, np.abs(P).max() * np.abs(Acl).max())
+    # min trace(P) s.t. A^T P + P A + I <= 0: every feasible P is >= the equation's solution
+    np.testing.assert_allclose(P, lyapunov_lmi(Acl), rtol=1e-4, atol=1e-6)
+    Q = np.diag(np.arange(1.0, n + 1))
+    assert np.abs(Acl.T @ lyapunov_matrix(Acl, Q) + lyapunov_matrix(Acl, Q) @ Acl + Q).max() < 1e-8 * np.abs(P).max() * n
+
+
+@pytest.mark.parametrize("solve", [lyapunov_lmi, lyapunov_matrix])
+@pytest.mark.parametrize("A", [[[1.0, 0.0], [0.0, -1.0]], [[0.0, 1.0], [-1.0, 0.0]], [[float("nan"), 0.0], [0.0, -1.0]]])
+def test_lyapunov_solvers_reject_a_matrix_that_is_not_hurwitz(solve, A):
     with pytest.raises(LMIError, match="not Hurwitz"):
-        lyapunov_lmi(np.array([[1.0, 0.0], [0.0, -1.0]]))
+        solve(np.array(A))
 
 
 def test_controller_for_wrong_state_size():

@@ -95,13 +95,15 @@ def test_violation_bounds_enclose_sampled_values(system, vnet, ctrl):
     prob = Problem(sys_, v, u, Region(sys_.domain, 0.1), Condition(margin=0.01, margin_rate=0.1))
     gen = GEN(3)
     n = sys_.n_states
-    c = sys_.domain.sample(1000, gen)
-    w = torch.rand(1000, n, generator=gen, dtype=torch.float64) * 0.05
+    # 500 boxes of 150 samples each: with every remainder scaled by 0.7 (a wrong bound) the same
+    # three cases fail as with 1,000 boxes, in two thirds of the time
+    c = sys_.domain.sample(500, gen)
+    w = torch.rand(500, n, generator=gen, dtype=torch.float64) * 0.05
     lo, hi = sys_.domain.project(c - w), sys_.domain.project(c + w)
-    x = lo[:, None] + (hi - lo)[:, None] * torch.rand(1000, 150, n, generator=gen, dtype=torch.float64)
+    x = lo[:, None] + (hi - lo)[:, None] * torch.rand(500, 150, n, generator=gen, dtype=torch.float64)
     xf = x.reshape(-1, n)
-    vio = prob.violation(xf).detach().reshape(1000, 150)
-    val = v(xf).detach().reshape(1000, 150)
+    vio = prob.violation(xf).detach().reshape(500, 150)
+    val = v(xf).detach().reshape(500, 150)
     for relaxation in RELAXATIONS:
         upper, V = bound_violation(prob, lo, hi, relaxation)
         assert (vio <= upper[:, None]).all(), relaxation
