@@ -48,11 +48,18 @@ class LossConfig:
     margin_rate: float = 0.01
     decay_rate: float = 0.1
     lower_bound_rate: float = 0.1
+    #: weight of the origin term (``nlc.risk.origin_risk``): the decrease condition divided by
+    #: ``||x||^2`` on ``origin_samples`` states a step at log-uniform radii near the origin,
+    #: where uniform samples of a 4-6 state box (and the falsifier's starts) almost never land
+    #: and ``V'`` is too small for the plain risk to weigh. 0 (off) by default.
+    origin_weight: float = 0.0
+    origin_samples: int = 256
 
     def validate(self):
         if self.kind not in ("auto", "canonical", "reduced"):
             raise ConfigError(f"loss.kind must be 'auto', 'canonical' or 'reduced', got {self.kind!r}")
-        for k in ("margin", "margin_rate", "decay_rate", "lower_bound_rate"):
+        _integer("loss.origin_samples", self.origin_samples, minimum=1)
+        for k in ("margin", "margin_rate", "decay_rate", "lower_bound_rate", "origin_weight"):
             _number(f"loss.{k}", getattr(self, k), minimum=0.0)
 
 

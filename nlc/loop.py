@@ -37,7 +37,7 @@ from .components import build, resolve_controller, saved_controller
 from .config import ConfigError, RunConfig
 from .errors import Interrupted, TrainingDiverged
 from .report import at_counterexamples, detect, initial_states, provenance, stall_signature, summarise
-from .risk import lyapunov_risk, pretrain_v
+from .risk import lyapunov_risk, origin_risk, origin_states, pretrain_v
 from .trainers import REFINED, TRAINERS, check_name
 from .rundir import (FORMAT_VERSION, RUN_FILES, atomic_save, atomic_write_text, load_run, new_run_dir,
                      write_history)
@@ -450,6 +450,10 @@ class _Cegis:
             idx = torch.randint(0, len(state.data), (min(config.loop.batch_size, len(state.data)),), generator=self.gen)
             x = state.data[idx].to(self.device)
             loss = lyapunov_risk(self.system, self.vnet, self.ctrl, x, config, self.canonical, level, self.floor)
+            if config.loss.origin_weight:
+                near = origin_states(self.system, config.loop.exclude_radius, config.loss.origin_samples, self.gen,
+                                     self.dtype).to(self.device)
+                loss = loss + config.loss.origin_weight * origin_risk(self.system, self.vnet, self.ctrl, near, config)
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
             gv.append(_grad_norm(self.vnet.parameters()))

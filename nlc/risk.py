@@ -7,7 +7,7 @@ import torch
 
 from .config import ConfigError, RunConfig
 
-__all__ = ["lyapunov_risk", "pretrain_v"]
+__all__ = ["lyapunov_risk", "origin_risk", "origin_states", "pretrain_v"]
 
 
 def lyapunov_risk(system, vnet, ctrl, x, config: RunConfig, canonical: bool, level: float | None = None,
@@ -35,6 +35,32 @@ def lyapunov_risk(system, vnet, ctrl, x, config: RunConfig, canonical: bool, lev
         v0 = vnet(torch.zeros(1, system.n_states, dtype=x.dtype, device=x.device))
         risk = risk + torch.relu(-v).mean() + (v0 * v0).sum()
     return risk
+
+
+def origin_states(system, exclude_radius: float, n: int, gen: torch.Generator, dtype=torch.float32):
+    """``n`` states of the domain near the origin: uniform directions, radii log-uniform from
+    ``exclude_radius / 4`` to a quarter of the domain's smallest half-width around 0 (every
+    scale gets the same share, as the ball's volume would give the outermost almost all)."""
+    lo = max(exclude_radius / 4, 1e-6)
+    half = min(min(-a, b) for a, b in zip(system.domain.lower, system.domain.upper))
+    hi = max(half / 4, 2 * lo)
+    d = torch.randn(n, system.n_states, generator=gen, dtype=dtype)
+    r = lo * (hi / lo) ** torch.rand(n, 1, generator=gen, dtype=dtype)
+    return system.domain.project(r * d / d.norm(dim=-1, keepdim=True))
+
+
+def origin_risk(system, vnet, ctrl, x, config: RunConfig):
+    """``mean relu(V' + margin_rate ||x||^2 + decay_rate V) / ||x||^2`` on states ``x`` near the
+    origin (:func:`origin_states`): the decrease term of :func:`lyapunov_risk` without the constant
+    margin, divided by ``||x||^2`` so that a violation at ``|x| = 0.01`` weighs what one at
+    ``|x| = 1`` does. Near 0 it is the condition on V's and the closed loop's linearisations,
+    ``x^T (H A + A^T H) x / 2 + ... <= 0``, which the local certificate needs V to meet down to
+    its ellipsoid."""
+    fx = system.f(x, ctrl(x))
+    v, vdot = vnet.value_and_lie(x, fx)
+    c = config.loss
+    r2 = (x * x).sum(-1)
+    return (torch.relu(vdot + c.margin_rate * r2 + c.decay_rate * v) / r2).mean()
 
 
 def pretrain_v(system, vnet, ctrl, config: RunConfig, gen: torch.Generator) -> float:

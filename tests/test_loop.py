@@ -1,5 +1,6 @@
 """The loss terms, the loop on small budgets, the CLI end to end, resume after SIGKILL, determinism."""
 import json
+import math
 import os
 import signal
 import subprocess
@@ -54,6 +55,69 @@ def test_reduced_risk_matches_hand_computation():
     vx = ((x @ P) * x).sum(-1)
     expected = torch.relu(vdot + 0.01 + 0.1 * (x * x).sum(-1) + 0.2 * vx).mean()
     torch.testing.assert_close(lyapunov_risk(sys_, v, u, x, cfg, canonical=False), expected)
+
+
+class _Linear(systems.System):
+    """x' = A x with a non-normal Hurwitz A: |x|^2 grows along some directions."""
+
+    n_states, n_inputs = 2, 0
+    domain = systems.Box((-1.0, -1.0), (1.0, 1.0))
+    A = torch.tensor([[-1.0, 4.0], [0.0, -1.0]], dtype=torch.float64)
+
+    def f(self, x, u):
+        return x @ self.A.T
+
+    def f_symbolic(self, x, u, ops):
+        return [-x[0] + 4 * x[1], -x[1]]
+
+
+def test_origin_risk_is_the_scaled_decrease_condition_and_does_not_depend_on_the_radius():
+    from nlc.risk import origin_risk
+    sys_ = _Linear()
+    u = controllers.make("none", sys_).double()
+    cfg = RunConfig.from_dict({"loss": {"margin": 0.5, "margin_rate": 0.1, "decay_rate": 0.2}})
+    d = torch.randn(512, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    d = d / d.norm(dim=-1, keepdim=True)
+    v = vnets.make("quadratic", 2).double()  # V = x^T P x, P the identity
+    P = v.matrix().detach()
+    # closed form on unit directions: x^T (P A + A^T P) x + rate |x|^2 + decay x^T P x, the
+    # constant margin left out (it does not vanish at 0, so no V could meet it there)
+    M = P @ sys_.A + sys_.A.T @ P + 0.1 * torch.eye(2, dtype=torch.float64) + 0.2 * P
+    expected = torch.relu(((d @ M) * d).sum(-1)).mean()
+    assert float(expected) > 0  # |x|^2 is no Lyapunov function of this A
+    for r in (1e-3, 0.05, 0.7):
+        torch.testing.assert_close(origin_risk(sys_, v, u, r * d, cfg).detach(), expected, rtol=1e-9, atol=0)
+    # P with A^T P + P A = -I: V' = -|x|^2, below the rate's 0.1 |x|^2 (no decay asked): 0
+    import nlc.lqr as lqr
+    good = vnets.make("quadratic", 2, P=lqr.lyapunov_matrix(sys_.A.numpy()).tolist()).double()
+    cfg = RunConfig.from_dict({"loss": {"margin_rate": 0.1, "decay_rate": 0.0}})
+    assert float(origin_risk(sys_, good, u, 0.01 * d, cfg).detach()) == 0.0
+
+
+def test_origin_states_are_in_the_domain_at_log_uniform_radii():
+    from nlc.risk import origin_states
+    sys_ = systems.make("pvtol")
+    x = origin_states(sys_, 0.02, 20_000, torch.Generator().manual_seed(0), torch.float64)
+    lo_d, hi_d = sys_.domain.tensors(torch.float64)
+    assert ((x >= lo_d) & (x <= hi_d)).all()
+    r = x.norm(dim=-1)
+    half = min(min(-a, b) for a, b in zip(sys_.domain.lower, sys_.domain.upper))
+    lo, hi = 0.005, half / 4
+    assert float(r.min()) >= lo * (1 - 1e-12) and float(r.max()) <= hi * (1 + 1e-12)
+    # log-uniform: each decade of radii holds its share (uniform in the ball, almost all would be near hi)
+    q = torch.log(r / lo) / math.log(hi / lo)
+    for a in (0.25, 0.5, 0.75):
+        assert abs(float((q <= a).double().mean()) - a) < 0.02
+
+
+def test_the_origin_term_trains_and_is_validated(tmp_path):
+    short = {**TINY["loop"], "iterations": 1}
+    base = synthesise(tiny(tmp_path / "a", loop=short), progress=False)
+    near = synthesise(tiny(tmp_path / "b", loop=short, loss={"origin_weight": 1.0, "origin_samples": 64}), progress=False)
+    assert base.history[0]["loss"] != near.history[0]["loss"]
+    for bad in ({"origin_weight": -1.0}, {"origin_samples": 0}):
+        with pytest.raises(ConfigError, match="loss.origin_"):
+            RunConfig.from_dict({"loss": bad})
 
 
 def test_sublevel_risk_counts_only_the_points_below_the_level():
