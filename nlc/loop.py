@@ -37,6 +37,7 @@ from .components import build, resolve_controller, saved_controller
 from .config import ConfigError, RunConfig
 from .errors import Interrupted, TrainingDiverged
 from .report import at_counterexamples, detect, initial_states, provenance, stall_signature, summarise
+from .optim import Adam
 from .risk import lyapunov_risk, origin_risk, origin_states, pretrain_v
 from .trainers import REFINED, TRAINERS, check_name
 from .rundir import (FORMAT_VERSION, RUN_FILES, atomic_save, atomic_write_text, load_run, new_run_dir,
@@ -325,10 +326,9 @@ class _Cegis:
         self.condition = falsifiers.Condition(config.loss.margin, config.loss.margin_rate,
                                               check_positivity=self.canonical)
         self.dtype, self.device = getattr(torch, config.dtype), config.device
-        self.opt = torch.optim.Adam(
+        self.opt = Adam(
             [{"params": [p for p in vnet.parameters() if p.requires_grad], "lr": config.loop.lr_v},
-             {"params": [p for p in ctrl.parameters() if p.requires_grad], "lr": config.loop.lr_u}],
-            foreach=True)
+             {"params": [p for p in ctrl.parameters() if p.requires_grad], "lr": config.loop.lr_u}])
         self.gen = torch.Generator().manual_seed(config.seed)
         lo, hi = system.domain.tensors(self.dtype)
         self.width = hi - lo

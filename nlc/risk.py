@@ -6,6 +6,7 @@ import copy
 import torch
 
 from .config import ConfigError, RunConfig
+from .optim import Adam
 
 __all__ = ["lyapunov_risk", "origin_risk", "origin_states", "pretrain_v"]
 
@@ -94,8 +95,7 @@ def pretrain_v(system, vnet, ctrl, config: RunConfig, gen: torch.Generator) -> f
         target = field(config.loop.pretrain_target.split(":", 1)[1])
     else:
         target = lambda x: ((x @ P) * x).sum(-1)
-    opt = torch.optim.Adam(vnet.parameters(), lr=config.loop.lr_v if not config.loop.pretrain_target.startswith("field:") else 5e-3,
-                           foreach=True)
+    opt = Adam(vnet.parameters(), lr=config.loop.lr_v if not config.loop.pretrain_target.startswith("field:") else 5e-3)
     err = float("nan")
     for _ in range(config.loop.pretrain_steps):
         x = system.domain.sample(config.loop.batch_size, gen, dtype=dtype)

@@ -17,6 +17,7 @@ import torch
 from nlc_registry import Registry, UnknownNameError
 from .analysis import lie_derivative
 from .errors import TrainingDiverged
+from .optim import SGD, Adam
 from .zubov import zubov
 
 __all__ = ["TRAINERS", "REFINED", "wei2023", "wei2025", "zubov", "names", "check_name"]
@@ -71,7 +72,7 @@ def _exp_stable_level(v, vdot, X, alpha, safe_ball, boundary, floor=1e-4) -> flo
 
 def _fit_quadratic(vnet, X, gen, steps: int, lr: float, batch: int, scale: float):
     """V fitted by MSE to ``scale ||x||^2`` on batches of the points ``X`` (plain SGD)."""
-    opt = torch.optim.SGD(vnet.parameters(), lr=lr, foreach=True)
+    opt = SGD(vnet.parameters(), lr=lr)
     for _ in range(steps):
         x = X[torch.randint(0, len(X), (batch,), generator=gen)]
         loss = ((vnet(x) - scale * (x * x).sum(-1)) ** 2).mean()
@@ -129,7 +130,7 @@ def wei2023(system, vnet, ctrl, gen, *, outer: int = 200, inner: int = 100, batc
     ball = X[in_ball]
     _fit_quadratic(vnet, X, gen, pretrain_steps, pretrain_lr, pretrain_batch, pretrain_scale)
     params_v, params_u = [p for p in vnet.parameters() if p.requires_grad], [p for p in ctrl.parameters() if p.requires_grad]
-    opt = torch.optim.SGD([{"params": params_v, "lr": lr_v}, {"params": params_u, "lr": lr_u}], foreach=True)
+    opt = SGD([{"params": params_v, "lr": lr_v}, {"params": params_u, "lr": lr_u}])
     shift, history = torch.full((system.n_states,), float(lipschitz_step), dtype=dtype), []
     for it in range(outer):
         t0 = time.perf_counter()
@@ -178,8 +179,8 @@ def wei2025(system, vnet, ctrl, gen, *, epochs: int = 200, batch: int = 512, lr_
     X = X[X.norm(dim=-1) >= cutoff_radius]
     params_v = [p for p in vnet.parameters() if p.requires_grad]
     params_u = [p for p in ctrl.parameters() if p.requires_grad]
-    opt = torch.optim.Adam([{"params": params_v, "lr": lr_v, "weight_decay": weight_decay},
-                            {"params": params_u, "lr": lr_u, "weight_decay": weight_decay}], foreach=True)
+    opt = Adam([{"params": params_v, "lr": lr_v, "weight_decay": weight_decay},
+                {"params": params_u, "lr": lr_u, "weight_decay": weight_decay}])
     steps_per_epoch = math.ceil(len(X) / batch)
     total = epochs * steps_per_epoch
     warm = warmup_epochs * steps_per_epoch
@@ -189,7 +190,14 @@ def wei2025(system, vnet, ctrl, gen, *, epochs: int = 200, batch: int = 512, lr_
             return (step + 1) / warm
         return 0.5 * (1 + math.cos(math.pi * (step - warm) / max(total - warm, 1)))
 
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, schedule)
+    # torch.optim.lr_scheduler.LambdaLR's rule: the k-th step's rate is the group's rate times schedule(k)
+    base = [g["lr"] for g in opt.param_groups]
+
+    def set_rates(k):
+        for g, b in zip(opt.param_groups, base):
+            g["lr"] = b * schedule(k)
+
+    set_rates(step := 0)
     history = []
     for ep in range(epochs):
         t0 = time.perf_counter()
@@ -205,7 +213,8 @@ def wei2025(system, vnet, ctrl, gen, *, epochs: int = 200, batch: int = 512, lr_
             gnorm.append(_grad_norm(params_v) + _grad_norm(params_u))
             torch.nn.utils.clip_grad_norm_(params_v + params_u, grad_clip)
             opt.step()
-            sched.step()
+            step += 1
+            set_rates(step)
             losses.append(float(loss.detach()))
         _check_finite(losses[-1], f"wei2025 epoch {ep}")
         history.append({"iteration": ep, "loss": sum(losses) / len(losses), "final_loss": losses[-1],

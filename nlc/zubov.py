@@ -48,6 +48,7 @@ from nlc_registry import ParameterError
 from systems import Box
 from .analysis import simulate
 from .errors import TrainingDiverged
+from .optim import Adam
 
 __all__ = ["OUTSIDE_SAMPLES", "cost_to_go", "training_box", "outside_points", "check_settings", "zubov"]
 
@@ -160,7 +161,7 @@ def zubov(system, vnet, ctrl, gen, *, rounds: int = 6, steps: int = 300, samples
     params = [{"params": [p for p in vnet.parameters() if p.requires_grad], "lr": lr_v}]
     if lr_u > 0:
         params.append({"params": [p for p in ctrl.parameters() if p.requires_grad], "lr": lr_u})
-    opt = torch.optim.Adam(params, foreach=True)
+    opt = Adam(params)
     simulation = dict(mu=mu, t_final=sim_time, dt=dt, converge_tol=converge_tol, phi=phi)
     fraction, history = float(initial_fraction), []
     for r in range(rounds):

@@ -1,0 +1,152 @@
+"""Adam and plain SGD for the library's training loops, without ``torch.optim``.
+
+``torch.optim`` imports ``torch._dynamo`` the first time an optimizer is built or stepped (its
+methods are wrapped to disable the compiler): 2.6 s of every process that trains, on this
+project's 2-core machine, against a card run whose target is 20 s. These two classes do the
+same arithmetic as ``torch.optim.Adam(..., foreach=True)`` and ``torch.optim.SGD(...,
+foreach=True)`` for the options the library uses (Adam with ``lr``, ``betas``, ``eps``,
+``weight_decay``; SGD with ``lr`` only), so a run's numbers are bitwise those of ``torch.optim``
+(``tests/test_optim.py`` compares them step by step), and their ``state_dict`` has
+``torch.optim``'s layout, so a checkpoint written by either loads into the other. Anything
+else (momentum, AMSGrad, ``maximize``, fused kernels) is ``torch.optim``'s: use it there.
+"""
+from __future__ import annotations
+
+import copy
+
+import torch
+
+__all__ = ["Adam", "SGD"]
+
+
+class _Optimizer:
+    """Parameter groups, ``zero_grad`` and ``torch.optim``'s ``state_dict`` layout."""
+
+    defaults: dict = {}
+
+    def __init__(self, params, **options):
+        unknown = set(options) - set(self.defaults)
+        if unknown:
+            raise TypeError(f"{type(self).__name__} takes {sorted(self.defaults)}, not {sorted(unknown)}")
+        self.defaults = {**self.defaults, **options}
+        params = list(params)
+        if not params:
+            raise ValueError(f"{type(self).__name__} got an empty parameter list")
+        groups = params if isinstance(params[0], dict) else [{"params": params}]
+        self.param_groups, self.state = [], {}
+        for g in groups:
+            group = {**self.defaults, **{k: v for k, v in g.items() if k != "params"}}
+            unknown = set(group) - set(self.defaults)
+            if unknown:
+                raise TypeError(f"{type(self).__name__}'s parameter groups take {sorted(self.defaults)}, "
+                                f"not {sorted(unknown)}")
+            self._check(group)
+            group["params"] = list(g["params"])
+            self.param_groups.append(group)
+
+    def _check(self, group):
+        if not group["lr"] >= 0:
+            raise ValueError(f"invalid learning rate: {group['lr']}")
+
+    def zero_grad(self, set_to_none: bool = True):
+        for group in self.param_groups:
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                if set_to_none:
+                    p.grad = None
+                else:
+                    p.grad.detach_().zero_()
+
+    def _params(self):
+        return [p for g in self.param_groups for p in g["params"]]
+
+    def state_dict(self) -> dict:
+        """``{"state": {index: {...}}, "param_groups": [{..., "params": [indices]}]}``, the
+        parameters numbered in order across the groups, as ``torch.optim`` numbers them."""
+        index = {id(p): i for i, p in enumerate(self._params())}
+        groups = [{**{k: v for k, v in g.items() if k != "params"}, "params": [index[id(p)] for p in g["params"]]}
+                  for g in self.param_groups]
+        state = {index[id(p)]: s for p, s in self.state.items()}
+        return {"state": state, "param_groups": groups}
+
+    def load_state_dict(self, state_dict: dict):
+        groups = state_dict["param_groups"]
+        if len(groups) != len(self.param_groups) or any(
+                len(g["params"]) != len(mine["params"]) for g, mine in zip(groups, self.param_groups)):
+            raise ValueError("the saved optimizer state has other parameter groups than this optimizer")
+        by_index = dict(zip((i for g in groups for i in g["params"]), self._params()))
+        self.state = {}
+        for i, s in state_dict["state"].items():
+            p = by_index[int(i)]
+            # as torch.optim: the step count keeps its float32 CPU tensor, the rest the parameter's dtype and device
+            self.state[p] = {key: (v.clone() if key == "step" else v.to(dtype=p.dtype, device=p.device).clone())
+                             if isinstance(v, torch.Tensor) else copy.deepcopy(v) for key, v in s.items()}
+        for g, mine in zip(groups, self.param_groups):
+            for key, v in g.items():
+                if key != "params" and key in self.defaults:
+                    mine[key] = v
+
+
+class Adam(_Optimizer):
+    """``torch.optim.Adam(params, lr, betas, eps, weight_decay, foreach=True)``'s update: the
+    moments by ``lerp`` and ``addcmul``, the step ``-lr / (1 - beta1^t)`` times the first moment
+    over ``sqrt(v) / sqrt(1 - beta2^t) + eps``, in the same order of operations."""
+
+    defaults = {"lr": 1e-3, "betas": (0.9, 0.999), "eps": 1e-8, "weight_decay": 0.0}
+
+    def _check(self, group):
+        super()._check(group)
+        b1, b2 = group["betas"]
+        if not (0 <= b1 < 1 and 0 <= b2 < 1):
+            raise ValueError(f"invalid betas: {group['betas']}")
+        if not (group["eps"] >= 0 and group["weight_decay"] >= 0):
+            raise ValueError(f"invalid eps or weight_decay: {group['eps']}, {group['weight_decay']}")
+
+    @torch.no_grad()
+    def step(self):
+        for group in self.param_groups:
+            params, grads, m1, m2, steps = [], [], [], [], []
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                s = self.state.get(p)
+                if s is None:
+                    s = self.state[p] = {"step": torch.tensor(0.0, dtype=torch.float32),
+                                         "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
+                                         "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format)}
+                params.append(p)
+                grads.append(p.grad)
+                m1.append(s["exp_avg"])
+                m2.append(s["exp_avg_sq"])
+                steps.append(s["step"])
+            if not params:
+                continue
+            beta1, beta2 = group["betas"]
+            lr, eps, weight_decay = group["lr"], group["eps"], group["weight_decay"]
+            torch._foreach_add_(steps, torch.tensor(1.0), alpha=1.0)
+            if weight_decay != 0:
+                grads = torch._foreach_add(grads, params, alpha=weight_decay)
+            torch._foreach_lerp_(m1, grads, 1 - beta1)
+            torch._foreach_mul_(m2, beta2)
+            torch._foreach_addcmul_(m2, grads, grads, 1 - beta2)
+            t = [s.item() for s in steps]
+            step_size = [(lr / (1 - beta1 ** k)) * -1 for k in t]
+            denom = torch._foreach_sqrt(m2)
+            torch._foreach_div_(denom, [(1 - beta2 ** k) ** 0.5 for k in t])
+            torch._foreach_add_(denom, eps)
+            torch._foreach_addcdiv_(params, m1, denom, step_size)
+
+
+class SGD(_Optimizer):
+    """``torch.optim.SGD(params, lr, foreach=True)``'s update without momentum:
+    ``p <- p - lr grad``."""
+
+    defaults = {"lr": 1e-3}
+
+    @torch.no_grad()
+    def step(self):
+        for group in self.param_groups:
+            params = [p for p in group["params"] if p.grad is not None]
+            if params:
+                torch._foreach_add_(params, [p.grad for p in params], alpha=-group["lr"])

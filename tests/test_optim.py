@@ -1,0 +1,101 @@
+"""nlc.optim's Adam and SGD against torch.optim's foreach implementations: bitwise the same
+parameters after every step, and checkpoints that load across the two."""
+import pytest
+import torch
+
+from nlc.optim import SGD, Adam
+
+
+def _nets(dtype, seed=0):
+    torch.manual_seed(seed)
+    v = torch.nn.Sequential(torch.nn.Linear(3, 16), torch.nn.Tanh(), torch.nn.Linear(16, 1)).to(dtype)
+    u = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 2)).to(dtype)
+    u[2].bias.requires_grad_(False)  # a parameter without a gradient: no state, no update
+    return v, u
+
+
+def _groups(v, u, settings=None):
+    settings = settings or {}
+    return [{"params": list(v.parameters()), **settings.get("v", {})},
+            {"params": [p for p in u.parameters() if p.requires_grad], **settings.get("u", {})}]
+
+
+def _loss(v, u, x):
+    return (v(x) ** 2).mean() + (torch.tanh(u(x)) ** 3).sum(-1).mean()
+
+
+def _step(opt, v, u, x):
+    opt.zero_grad(set_to_none=True)
+    _loss(v, u, x).backward()
+    opt.step()
+
+
+def _same(a, b):
+    return all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
+
+
+SETTINGS = [
+    ("adam", {"v": {"lr": 1e-3}, "u": {"lr": 2e-3}}, {}),
+    ("adam", {"v": {"lr": 5e-4, "weight_decay": 1e-5}, "u": {"lr": 2e-3, "weight_decay": 1e-5}}, {}),
+    ("adam", {"v": {"lr": 3e-2}}, {"betas": (0.5, 0.9), "eps": 1e-6}),
+    ("sgd", {"v": {"lr": 0.05}, "u": {"lr": 0.01}}, {}),
+]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("kind,groups,options", SETTINGS)
+def test_every_step_is_bitwise_torch_optims(kind, groups, options, dtype):
+    ours_v, ours_u = _nets(dtype)
+    ref_v, ref_u = _nets(dtype)
+    mine = (Adam if kind == "adam" else SGD)(_groups(ours_v, ours_u, groups), **options)
+    cls = torch.optim.Adam if kind == "adam" else torch.optim.SGD
+    ref = cls(_groups(ref_v, ref_u, groups), foreach=True, **options)
+    gen = torch.Generator().manual_seed(1)
+    for k in range(60):
+        x = torch.randn(64, 3, generator=gen, dtype=dtype)
+        if k == 30:  # a schedule changes the learning rates between steps
+            for g, h in zip(mine.param_groups, ref.param_groups):
+                g["lr"] = h["lr"] = g["lr"] * 0.3
+        _step(mine, ours_v, ours_u, x)
+        _step(ref, ref_v, ref_u, x)
+        assert _same(ours_v, ref_v) and _same(ours_u, ref_u), f"step {k}"
+    assert not _same(ours_v, _nets(dtype)[0])  # it trained
+
+
+@pytest.mark.parametrize("direction", ["ours_to_torch", "torch_to_ours"])
+def test_a_checkpoint_loads_across_and_the_run_goes_on_bitwise(direction, tmp_path):
+    dtype = torch.float32
+    groups = {"v": {"lr": 1e-3}, "u": {"lr": 2e-3}}
+    a_v, a_u = _nets(dtype)
+    ours = direction == "ours_to_torch"
+    a = Adam(_groups(a_v, a_u, groups)) if ours else torch.optim.Adam(_groups(a_v, a_u, groups), foreach=True)
+    gen = torch.Generator().manual_seed(2)
+    xs = [torch.randn(64, 3, generator=gen, dtype=dtype) for _ in range(20)]
+    for x in xs[:10]:
+        _step(a, a_v, a_u, x)
+    torch.save({"opt": a.state_dict(), "v": a_v.state_dict(), "u": a_u.state_dict()}, tmp_path / "ckpt.pt")
+    saved = torch.load(tmp_path / "ckpt.pt")
+    b_v, b_u = _nets(dtype, seed=5)
+    b_v.load_state_dict(saved["v"])
+    b_u.load_state_dict(saved["u"])
+    b = torch.optim.Adam(_groups(b_v, b_u, groups), foreach=True) if ours else Adam(_groups(b_v, b_u, groups))
+    b.load_state_dict(saved["opt"])
+    for x in xs[10:]:
+        _step(a, a_v, a_u, x)
+        _step(b, b_v, b_u, x)
+    assert _same(a_v, b_v) and _same(a_u, b_u)
+    assert set(a.state_dict()["state"]) == set(b.state_dict()["state"])
+
+
+def test_bad_options_are_one_clear_error():
+    v, _ = _nets(torch.float32)
+    with pytest.raises(ValueError, match="invalid learning rate"):
+        Adam(v.parameters(), lr=-1.0)
+    with pytest.raises(ValueError, match="invalid betas"):
+        Adam(v.parameters(), betas=(1.0, 0.9))
+    with pytest.raises(TypeError, match="momentum"):
+        SGD(v.parameters(), lr=0.1, momentum=0.9)
+    with pytest.raises(ValueError, match="empty parameter list"):
+        Adam([])
+    with pytest.raises(ValueError, match="other parameter groups"):
+        Adam(v.parameters()).load_state_dict(Adam(_groups(*_nets(torch.float32))).state_dict())
