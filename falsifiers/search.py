@@ -35,8 +35,15 @@ class PGD(Falsifier):
     """Batched multi-start projected sign-gradient ascent on the violation (Wu et al. 2023 style).
 
     Starts: ``n_starts`` uniform points of the region plus the warm starts (the previous
-    round's counterexamples). Each step moves every start by ``step * sign(grad)``, projects
-    onto the box and out of the excluded ball; ``step`` decays geometrically from
+    round's counterexamples); with ``near_origin`` a fraction of the ``n_starts`` is drawn
+    instead at log-uniform radii from the excluded ball's to the largest ball inside the box
+    (``Box.radial_sample``). In 4-6 states a sublevel set ``{V <= level}`` can be 1e-3 of the
+    box or less, so uniform starts almost never land in it, and the violation is ``-inf``
+    outside it; the radial starts put a share of the search at every scale around 0 (each start
+    is evaluated where it is drawn before its first step).
+
+    Each step moves every start by ``step * sign(grad)``, projects onto the box and out of the
+    excluded ball; ``step`` decays geometrically from
     ``step_size * width`` to ``final_step_size * width``. The best point per start is kept.
 
     Arguments:
@@ -45,11 +52,12 @@ class PGD(Falsifier):
         dedupe_tol: counterexamples closer than this (per coordinate cell) are merged.
         max_points: at most this many counterexamples are returned, worst first.
         batch: starts evaluated per call (bounds the memory of one step).
+        near_origin: the fraction of ``n_starts`` drawn around the origin (0, the default: none).
     """
 
     def __init__(self, n_starts: int = 4096, steps: int = 50, step_size: float = 0.02,
                  final_step_size: float = 1e-5, dedupe_tol: float = 1e-3, max_points: int = 512,
-                 batch: int = 65536):
+                 batch: int = 65536, near_origin: float = 0.0):
         self.n_starts = _positive("pgd n_starts", n_starts)
         self.steps = _positive("pgd steps", steps)
         self.step_size = _positive("pgd step_size", step_size, float)
@@ -57,13 +65,23 @@ class PGD(Falsifier):
         self.dedupe_tol = _positive("pgd dedupe_tol", dedupe_tol, float)
         self.max_points = _positive("pgd max_points", max_points)
         self.batch = _positive("pgd batch", batch)
+        ok = isinstance(near_origin, (int, float)) and not isinstance(near_origin, bool) and 0 <= near_origin <= 1
+        if not ok:
+            raise ParameterError(f"pgd near_origin must be a fraction in [0, 1], got {near_origin!r}")
+        self.near_origin = float(near_origin)
 
     def _run(self, problem: Problem, warm_starts=None) -> Result:
         gen = torch.Generator().manual_seed(problem.seed)
         dtype = problem.dtype
         device = next(problem.vnet.parameters()).device
         region = problem.region
-        x = region.sample(self.n_starts, gen, dtype=dtype).to(device)
+        n_near = int(round(self.near_origin * self.n_starts))
+        x = region.sample(self.n_starts - n_near, gen, dtype=dtype)
+        if n_near:
+            r_in = region.domain.inner_radius()
+            r_min = min(max(region.exclude_radius, 1e-6 * r_in), r_in)
+            x = torch.cat([x, region.project(region.domain.radial_sample(n_near, r_min, r_in, gen, dtype))])
+        x = x.to(device)
         if warm_starts is not None and len(warm_starts):
             x = torch.cat([x, region.project(warm_starts.to(device=device, dtype=dtype))])
         lo, hi = region.domain.tensors(dtype, device)

@@ -43,11 +43,7 @@ def origin_states(system, exclude_radius: float, n: int, gen: torch.Generator, d
     ``exclude_radius / 4`` to a quarter of the domain's smallest half-width around 0 (every
     scale gets the same share, as the ball's volume would give the outermost almost all)."""
     lo = max(exclude_radius / 4, 1e-6)
-    half = min(min(-a, b) for a, b in zip(system.domain.lower, system.domain.upper))
-    hi = max(half / 4, 2 * lo)
-    d = torch.randn(n, system.n_states, generator=gen, dtype=dtype)
-    r = lo * (hi / lo) ** torch.rand(n, 1, generator=gen, dtype=dtype)
-    return system.domain.project(r * d / d.norm(dim=-1, keepdim=True))
+    return system.domain.radial_sample(n, lo, max(system.domain.inner_radius() / 4, 2 * lo), gen, dtype)
 
 
 def origin_risk(system, vnet, ctrl, x, config: RunConfig):

@@ -72,6 +72,22 @@ class Box:
         r = torch.rand(n, self.dim, generator=generator, dtype=dtype)  # CPU generator: same draws on any device
         return lo + (hi - lo) * r.to(device=lo.device)
 
+    def inner_radius(self) -> float:
+        """The radius of the largest ball around the origin inside the box (0 if the box does not
+        hold the origin inside)."""
+        return max(0.0, min(min(-a, b) for a, b in zip(self.lower, self.upper)))
+
+    def radial_sample(self, n: int, r_min: float, r_max: float, generator: torch.Generator | None = None,
+                      dtype=torch.float64) -> torch.Tensor:
+        """``n`` states ``r u`` around the origin, ``u`` uniform on the sphere and ``r``
+        log-uniform in ``[r_min, r_max]`` (every scale its share, where uniform samples of a box
+        in 4-6 states almost never come near 0), projected onto the box; shape ``(n, dim)``."""
+        if not (0 < r_min <= r_max and math.isfinite(r_max)):
+            raise ParameterError(f"radial_sample needs 0 < r_min <= r_max, got {r_min!r} and {r_max!r}")
+        d = torch.randn(n, self.dim, generator=generator, dtype=dtype)
+        r = r_min * (r_max / r_min) ** torch.rand(n, 1, generator=generator, dtype=dtype)
+        return self.project(r * d / d.norm(dim=-1, keepdim=True))
+
     def boundary_sample(self, n: int, generator: torch.Generator | None = None, dtype=torch.float64) -> torch.Tensor:
         """Uniform samples of the box with one coordinate pinned to a face, shape ``(n, dim)``."""
         lo, hi = self.tensors(dtype)

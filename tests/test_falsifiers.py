@@ -162,6 +162,40 @@ def test_pgd_finds_a_sliver_uniform_sampling_misses():
     assert uniform.status == Status.NONE_FOUND
 
 
+class Shell6(systems.System):
+    """x' = s(|x|) x in 6 states, ``s = +1`` on the shell ``0.03 < |x| < 0.04`` and -1 elsewhere:
+    with V = |x|^2, V' = 2 s |x|^2 >= 0 only on the shell, deep inside {V <= 0.01} (a ball of
+    about 1e-7 of the box)."""
+
+    n_states, n_inputs = 6, 0
+    domain = systems.Box((-1.0,) * 6, (1.0,) * 6)
+
+    def f(self, x, u):
+        r = x.norm(dim=-1, keepdim=True)
+        return torch.where((r > 0.03) & (r < 0.04), x, -x)
+
+    def f_symbolic(self, x, u, ops):
+        raise NotImplementedError("a falsifier test system: no symbolic form")
+
+
+def test_pgd_near_origin_starts_find_a_shell_around_0_that_uniform_starts_miss():
+    sys_ = Shell6()
+    v = vnets.make("quadratic", 6).double()
+    u = controllers.make("none", sys_).double()
+    prob = Problem(sys_, v, u, Region(sys_.domain, 0.01, level=0.01), Condition())
+    assert falsifiers.make("pgd", n_starts=4096, steps=10)(prob).status == Status.NONE_FOUND
+    res = falsifiers.make("pgd", n_starts=4096, steps=10, near_origin=0.5)(prob)
+    assert res.status == Status.COUNTEREXAMPLES
+    r = res.points.norm(dim=-1)
+    assert bool(((r > 0.03) & (r < 0.04)).all()) and (prob.violation(res.points) >= 0).all()
+    x = sys_.domain.radial_sample(20_000, 0.01, 1.0, torch.Generator().manual_seed(0))
+    q = torch.log(x.norm(dim=-1) / 0.01) / torch.log(torch.tensor(100.0, dtype=torch.float64))
+    assert float(x.norm(dim=-1).min()) >= 0.01 * (1 - 1e-12) and abs(float((q < 0.5).double().mean()) - 0.5) < 0.02
+    for bad in (-0.1, 1.5, True):
+        with pytest.raises(ValueError, match="near_origin must be a fraction"):
+            falsifiers.make("pgd", near_origin=bad)
+
+
 def test_warm_starts_are_used():
     prob = _problem(threshold=1e-7)
     warm = torch.tensor([[0.5, 0.3]], dtype=torch.float64)
