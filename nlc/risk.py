@@ -52,12 +52,15 @@ def origin_risk(system, vnet, ctrl, x, config: RunConfig):
     margin, divided by ``||x||^2`` so that a violation at ``|x| = 0.01`` weighs what one at
     ``|x| = 1`` does. Near 0 it is the condition on V's and the closed loop's linearisations,
     ``x^T (H A + A^T H) x / 2 + ... <= 0``, which the local certificate needs V to meet down to
-    its ellipsoid."""
+    its ellipsoid. The decay term takes ``V(x) - V(0)``: a V that is not positive definite by
+    construction (its ``V(0)`` only pushed to 0 by the canonical risk) would otherwise have its
+    offset divided by ``||x||^2``."""
     fx = system.f(x, ctrl(x))
     v, vdot = vnet.value_and_lie(x, fx)
+    v0 = vnet(torch.zeros(1, x.shape[-1], dtype=x.dtype, device=x.device))
     c = config.loss
     r2 = (x * x).sum(-1)
-    return (torch.relu(vdot + c.margin_rate * r2 + c.decay_rate * v) / r2).mean()
+    return (torch.relu(vdot + c.margin_rate * r2 + c.decay_rate * (v - v0)) / r2).mean()
 
 
 def pretrain_v(system, vnet, ctrl, config: RunConfig, gen: torch.Generator) -> float:

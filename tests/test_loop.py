@@ -92,6 +92,22 @@ def test_origin_risk_is_the_scaled_decrease_condition_and_does_not_depend_on_the
     good = vnets.make("quadratic", 2, P=lqr.lyapunov_matrix(sys_.A.numpy()).tolist()).double()
     cfg = RunConfig.from_dict({"loss": {"margin_rate": 0.1, "decay_rate": 0.0}})
     assert float(origin_risk(sys_, good, u, 0.01 * d, cfg).detach()) == 0.0
+    # an offset V + 1 (V(0) = 1, as an MLP V may have) is the same term, not 0.2 / |x|^2 more
+    cfg = RunConfig.from_dict({"loss": {"margin_rate": 0.1, "decay_rate": 0.2}})
+
+    class Offset(torch.nn.Module):
+        def __init__(self, v):
+            super().__init__()
+            self.v = v
+
+        def forward(self, x):
+            return self.v(x) + 1.0
+
+        def value_and_lie(self, x, fx):
+            value, lie = self.v.value_and_lie(x, fx)
+            return value + 1.0, lie
+
+    torch.testing.assert_close(origin_risk(sys_, Offset(v), u, 0.01 * d, cfg).detach(), expected, rtol=1e-9, atol=0)
 
 
 def test_origin_states_are_in_the_domain_at_log_uniform_radii():
