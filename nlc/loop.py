@@ -37,7 +37,7 @@ from .components import build, resolve_controller, saved_controller
 from .config import ConfigError, RunConfig
 from .errors import Interrupted, TrainingDiverged
 from .report import at_counterexamples, detect, initial_states, provenance, stall_signature, summarise
-from .optim import Adam
+from .optim import Adam, clip_grad_norm
 from .risk import lyapunov_risk, origin_risk, origin_states, pretrain_v
 from .trainers import REFINED, TRAINERS, check_name
 from .rundir import (FORMAT_VERSION, RUN_FILES, atomic_save, atomic_write_text, load_run, new_run_dir,
@@ -58,11 +58,6 @@ class RunResult:
     system: object = field(repr=False)
     vnet: object = field(repr=False)
     controller: object = field(repr=False)
-
-
-def _grad_norm(params) -> float:
-    sq = [p.grad.detach().pow(2).sum() for p in params if p.grad is not None]
-    return float(torch.stack(sq).sum().sqrt()) if sq else 0.0
 
 
 def _budget_param(falsifier) -> str | None:
@@ -445,7 +440,7 @@ class _Cegis:
         """``steps_per_iteration`` Adam steps on batches of the data; the losses and gradient norms."""
         config, losses, gv, gu = self.config, [], [], []
         level = self.level()
-        params = list(self.vnet.parameters()) + list(self.ctrl.parameters())
+        params_v, params_u = list(self.vnet.parameters()), list(self.ctrl.parameters())
         for _ in range(config.loop.steps_per_iteration):
             idx = torch.randint(0, len(state.data), (min(config.loop.batch_size, len(state.data)),), generator=self.gen)
             x = state.data[idx].to(self.device)
@@ -456,9 +451,9 @@ class _Cegis:
                 loss = loss + config.loss.origin_weight * origin_risk(self.system, self.vnet, self.ctrl, near, config)
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
-            gv.append(_grad_norm(self.vnet.parameters()))
-            gu.append(_grad_norm(self.ctrl.parameters()))
-            torch.nn.utils.clip_grad_norm_(params, config.loop.grad_clip)
+            norm_v, norm_u = clip_grad_norm((params_v, params_u), config.loop.grad_clip)
+            gv.append(norm_v)
+            gu.append(norm_u)
             loss_value = float(loss.detach())
             if not math.isfinite(loss_value) or not all(math.isfinite(g) for g in (gv[-1], gu[-1])):
                 it = state.iteration

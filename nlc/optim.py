@@ -9,6 +9,11 @@ foreach=True)`` for the options the library uses (Adam with ``lr``, ``betas``, `
 (``tests/test_optim.py`` compares them step by step), and their ``state_dict`` has
 ``torch.optim``'s layout, so a checkpoint written by either loads into the other. Anything
 else (momentum, AMSGrad, ``maximize``, fused kernels) is ``torch.optim``'s: use it there.
+
+:func:`clip_grad_norm` is ``torch.nn.utils.clip_grad_norm_``'s arithmetic (bitwise the same
+gradients) that also returns each parameter group's norm, which the loops log: one foreach norm
+for all of it, where a norm per group by hand and then torch's clip took 2.7 ms of the card's
+16 ms training step (about 170 small operations on PolarNet's and the controller's 41 tensors).
 """
 from __future__ import annotations
 
@@ -16,7 +21,7 @@ import copy
 
 import torch
 
-__all__ = ["Adam", "SGD"]
+__all__ = ["Adam", "SGD", "clip_grad_norm", "grad_norms"]
 
 
 class _Optimizer:
@@ -150,3 +155,54 @@ class SGD(_Optimizer):
             params = [p for p in group["params"] if p.grad is not None]
             if params:
                 torch._foreach_add_(params, [p.grad for p in params], alpha=-group["lr"])
+
+
+def _grads(groups) -> list[list[torch.Tensor]]:
+    return [[p.grad for p in g if p.grad is not None] for g in groups]
+
+
+def grad_norms(groups) -> list[float]:
+    """The 2-norm of the gradients of each group (a list of parameters; ``0.0`` for a group
+    without gradients), from one foreach norm of all of them."""
+    grads = _grads(groups)
+    flat = [t for g in grads for t in g]
+    if not flat:
+        return [0.0] * len(grads)
+    return _group_norms(grads, _tensor_norms(flat))
+
+
+def _tensor_norms(flat):
+    if len({(t.device, t.dtype) for t in flat}) == 1:
+        return list(torch._foreach_norm(flat, 2.0))
+    return [torch.linalg.vector_norm(t, 2.0) for t in flat]
+
+
+def _group_norms(grads, norms) -> list[float]:
+    out, i = [], 0
+    for g in grads:
+        part = norms[i:i + len(g)]
+        i += len(g)
+        out.append(float(torch.linalg.vector_norm(torch.stack([n.to(part[0].device) for n in part]), 2.0))
+                   if part else 0.0)
+    return out
+
+
+@torch.no_grad()
+def clip_grad_norm(groups, max_norm: float) -> list[float]:
+    """Scale every gradient in ``groups`` (lists of parameters) by ``min(1, max_norm / (total +
+    1e-6))``, ``total`` the 2-norm of all of them together, as ``torch.nn.utils.clip_grad_norm_``
+    does (the same operations: bitwise the same gradients, ``tests/test_optim.py``). Returns each
+    group's norm before the scaling (:func:`grad_norms`)."""
+    grads = _grads(groups)
+    flat = [t for g in grads for t in g]
+    if not flat:
+        return [0.0] * len(grads)
+    if len({(t.device, t.dtype) for t in flat}) > 1:  # torch groups them by device and dtype itself
+        norms = _group_norms(grads, _tensor_norms(flat))
+        torch.nn.utils.clip_grad_norm_([p for g in groups for p in g if p.grad is not None], max_norm)
+        return norms
+    norms = list(torch._foreach_norm(flat, 2.0))
+    total = torch.linalg.vector_norm(torch.stack(norms), 2.0)
+    coef = float(max_norm) / (total + 1e-6)
+    torch._foreach_mul_(flat, torch.clamp(coef, max=1.0))
+    return _group_norms(grads, norms)

@@ -17,7 +17,7 @@ import torch
 from nlc_registry import Registry, UnknownNameError
 from .analysis import lie_derivative
 from .errors import TrainingDiverged
-from .optim import SGD, Adam
+from .optim import SGD, Adam, clip_grad_norm, grad_norms
 from .zubov import zubov
 
 __all__ = ["TRAINERS", "REFINED", "wei2023", "wei2025", "zubov", "names", "check_name"]
@@ -45,11 +45,6 @@ def check_name(name: str) -> None:
 def _grid(system, per_axis: int, dtype):
     return system.domain.grid(per_axis if system.n_states <= 2 else max(8, int(round(10000 ** (1 / system.n_states)))),
                               dtype=dtype)
-
-
-def _grad_norm(params) -> float:
-    sq = [p.grad.detach().pow(2).sum() for p in params if p.grad is not None]
-    return float(torch.stack(sq).sum().sqrt()) if sq else 0.0
 
 
 def _check_finite(value: float, where: str):
@@ -150,7 +145,7 @@ def wei2023(system, vnet, ctrl, gen, *, outer: int = 200, inner: int = 100, batc
             loss = decrease_coeff * torch.relu(vd + alpha * (x * x).sum(-1) + offset).mean() + lipschitz_coeff * slope
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            gnorm.append(_grad_norm(params_v) + _grad_norm(params_u))
+            gnorm.append(sum(grad_norms((params_v, params_u))))
             opt.step()
             losses.append(float(loss.detach()))
         _check_finite(losses[-1], f"wei2023 iteration {it}")
@@ -210,8 +205,7 @@ def wei2025(system, vnet, ctrl, gen, *, epochs: int = 200, batch: int = 512, lr_
             loss = torch.relu(vd + gamma * vx + margin).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            gnorm.append(_grad_norm(params_v) + _grad_norm(params_u))
-            torch.nn.utils.clip_grad_norm_(params_v + params_u, grad_clip)
+            gnorm.append(sum(clip_grad_norm((params_v, params_u), grad_clip)))
             opt.step()
             step += 1
             set_rates(step)

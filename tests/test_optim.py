@@ -1,9 +1,10 @@
 """nlc.optim's Adam and SGD against torch.optim's foreach implementations: bitwise the same
-parameters after every step, and checkpoints that load across the two."""
+parameters after every step, and checkpoints that load across the two; its gradient clipping
+against torch.nn.utils.clip_grad_norm_ and its group norms against float64 sums."""
 import pytest
 import torch
 
-from nlc.optim import SGD, Adam
+from nlc.optim import SGD, Adam, clip_grad_norm, grad_norms
 
 
 def _nets(dtype, seed=0):
@@ -99,3 +100,44 @@ def test_bad_options_are_one_clear_error():
         Adam([])
     with pytest.raises(ValueError, match="other parameter groups"):
         Adam(v.parameters()).load_state_dict(Adam(_groups(*_nets(torch.float32))).state_dict())
+
+
+def _with_grads(dtype, scale, seed=0):
+    v, u = _nets(dtype, seed)
+    gen = torch.Generator().manual_seed(seed + 5)
+    for p in [*v.parameters(), *u.parameters()]:
+        if p.requires_grad:
+            p.grad = scale * torch.randn(p.shape, generator=gen, dtype=torch.float64).to(dtype)
+    return v, u
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("scale", [1e-4, 0.05, 3.0, 1e3])  # below and above max_norm = 1
+def test_clipping_is_bitwise_torchs_and_returns_each_groups_norm(dtype, scale):
+    ours_v, ours_u = _with_grads(dtype, scale)
+    ref_v, ref_u = _with_grads(dtype, scale)
+    exact = [sum(float((p.grad.double() ** 2).sum()) for p in m.parameters() if p.grad is not None) ** 0.5
+             for m in (ours_v, ours_u)]
+    norms = clip_grad_norm((list(ours_v.parameters()), list(ours_u.parameters())), 1.0)
+    total = torch.nn.utils.clip_grad_norm_([*ref_v.parameters(), *ref_u.parameters()], 1.0)
+    for p, q in zip([*ours_v.parameters(), *ours_u.parameters()], [*ref_v.parameters(), *ref_u.parameters()]):
+        assert (p.grad is None) == (q.grad is None)
+        assert p.grad is None or torch.equal(p.grad, q.grad)
+    tol = 1e-6 if dtype == torch.float32 else 1e-14
+    assert norms == pytest.approx(exact, rel=tol)
+    assert (norms[0] ** 2 + norms[1] ** 2) ** 0.5 == pytest.approx(float(total), rel=tol)
+    clipped = sum(float((p.grad.double() ** 2).sum()) for m in (ours_v, ours_u) for p in m.parameters()
+                  if p.grad is not None) ** 0.5
+    assert clipped == pytest.approx(min(sum(e * e for e in exact) ** 0.5, 1.0), rel=1e-5)
+
+
+def test_group_norms_without_gradients_and_with_mixed_dtypes():
+    v, u = _with_grads(torch.float32, 2.0)
+    assert grad_norms(([], [p for p in u.parameters() if p.grad is None])) == [0.0, 0.0]
+    assert clip_grad_norm(([],), 1.0) == [0.0]
+    w = torch.nn.Linear(3, 2).double()
+    w.weight.grad = torch.full_like(w.weight, 3.0)
+    norms = clip_grad_norm((list(v.parameters()), [w.weight]), 0.5)  # float32 and float64 together
+    assert norms[1] == pytest.approx(54 ** 0.5)  # six entries of 3
+    total = sum(float((p.grad.double() ** 2).sum()) for p in [*v.parameters(), w.weight]) ** 0.5
+    assert total == pytest.approx(0.5, rel=1e-5)
