@@ -2,7 +2,8 @@
 
 Runs ``python -m nlc.run --system paper_eq12 --vnet polarnet --falsifier pgd`` (the README's
 first run, its defaults) in this process with a timer around each stage, and prints a markdown
-table: the imports (in a fresh interpreter), pre-training, training, the falsifier, the
+table: the imports (in a fresh interpreter), pre-training, training (and of it the risk and the
+gradient clipping), the falsifier, the
 verifier (and its branch and bound), the summary's analysis (equilibria and critical points, the
 simulation, the figure) and the whole run. Run it alone on the machine, or with
 ``OMP_NUM_THREADS=1``: the seconds are wall time.
@@ -24,6 +25,13 @@ STAGES = [  # (label, module, attribute): each timed where it is called from
     ("summary: equilibria and critical points", "nlc.report", "detect"),
     ("summary: simulation", "nlc.analysis", "simulate"),
     ("summary: figure", "nlc.plots", "fig4"),
+]
+
+#: the training steps' parts that have a function of their own (this script's table only; the
+#: backward pass and Adam's update are the rest of the steps)
+TRAINING_PARTS = [
+    ("  of it: the risk (V, V' and the loss)", "nlc.loop", "lyapunov_risk"),
+    ("  of it: gradient norms and clipping", "nlc.loop", "clip_grad_norm"),
 ]
 
 
@@ -65,7 +73,7 @@ def main(argv=None) -> int:
 
     import nlc.loop
     totals = defaultdict(float)
-    time_stages(STAGES, totals)
+    time_stages(STAGES + TRAINING_PARTS, totals)
     cfg = nlc.RunConfig.from_dict({"system": {"name": args.system}, "vnet": {"name": args.vnet},
                                    "falsifier": {"name": "pgd"}, "seed": args.seed, "out": args.out})
     t = time.perf_counter()
@@ -79,6 +87,9 @@ def main(argv=None) -> int:
     print(f"| imports (a fresh interpreter) | {imports:.1f} |")
     for label, _, _ in STAGES:
         print(f"| {label} | {totals[label]:.1f} |")
+        if label == "training steps":
+            for part, _, _ in TRAINING_PARTS:
+                print(f"| {part} | {totals[part]:.1f} |")
     print(f"| the run (synthesise) | {run:.1f} |")
     return 0
 

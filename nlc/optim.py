@@ -12,8 +12,9 @@ else (momentum, AMSGrad, ``maximize``, fused kernels) is ``torch.optim``'s: use 
 
 :func:`clip_grad_norm` is ``torch.nn.utils.clip_grad_norm_``'s arithmetic (bitwise the same
 gradients) that also returns each parameter group's norm, which the loops log: one foreach norm
-for all of it, where a norm per group by hand and then torch's clip took 2.7 ms of the card's
-16 ms training step (about 170 small operations on PolarNet's and the controller's 41 tensors).
+for all of it. A norm per group by hand (about 170 small operations on PolarNet's and the
+controller's 41 tensors) and then torch's clip took 1.2 ms a step against 0.5 ms, on an idle
+2-core machine, one thread; the card's step is about 15 ms.
 """
 from __future__ import annotations
 
