@@ -422,3 +422,26 @@ def test_whitened_search_verifies_and_refutes_like_the_state_search():
     assert small.status == Status.UNKNOWN
     inside = small.unproved  # boxes of the state that enclose the undecided z-boxes
     assert inside.shape[1:] == (2, 2) and (inside[:, 0] <= inside[:, 1]).all()
+
+
+@pytest.mark.parametrize("threshold,dtype", [(1e-12, torch.float64), (1e-7, torch.float64), (1e-7, torch.float32)])
+def test_confirm_bounds_only_points_not_clearly_satisfied_and_loses_none(threshold, dtype, monkeypatch):
+    """The verifier bounds a box centre only where the condition, evaluated in floating point,
+    is not clearly met; on a grid and at the centre of a violating disc (where V' is 1e-12 of
+    the threshold's size, so a filter that asked for a margin above 0 would drop it) it proves
+    exactly the points that bounding every point proves."""
+    import falsifiers.verify as fv
+    from tests.test_falsifiers import _problem
+    prob = _problem(threshold=threshold)
+    prob = Problem(prob.system, prob.vnet.to(dtype), prob.controller.to(dtype), prob.region, prob.condition)
+    g = torch.linspace(-1, 1, 81, dtype=torch.float64)
+    pts = torch.cat([torch.cartesian_prod(g, g), torch.tensor([[0.5, 0.3]], dtype=torch.float64),
+                     0.5 + 3e-4 * torch.randn(200, 2, generator=GEN(3), dtype=torch.float64) * torch.tensor([1.0, 0.0])
+                     + torch.tensor([0.0, 0.3])])
+    kept = fv._candidates(prob, pts)
+    assert 0 < int(kept.sum()) < len(pts) // 10  # most points are clearly met, and are skipped
+    found, values = fv.IntervalVerifier._confirm(prob, pts)
+    monkeypatch.setattr(fv, "_candidates", lambda problem, p: torch.ones(len(p), dtype=torch.bool))
+    every, every_values = fv.IntervalVerifier._confirm(prob, pts)
+    assert len(every) > 0 and (every == torch.tensor([0.5, 0.3], dtype=torch.float64)).all(-1).any()
+    assert torch.equal(found, every) and torch.equal(values, every_values)
