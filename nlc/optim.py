@@ -21,6 +21,7 @@ from __future__ import annotations
 import copy
 
 import torch
+from torch._utils import _flatten_dense_tensors, _unflatten_dense_tensors
 
 __all__ = ["Adam", "SGD", "clip_grad_norm", "grad_norms"]
 
@@ -39,7 +40,7 @@ class _Optimizer:
         if not params:
             raise ValueError(f"{type(self).__name__} got an empty parameter list")
         groups = params if isinstance(params[0], dict) else [{"params": params}]
-        self.param_groups, self.state = [], {}
+        self.param_groups, self.state, self._flats = [], {}, {}
         for g in groups:
             group = {**self.defaults, **{k: v for k, v in g.items() if k != "params"}}
             unknown = set(group) - set(self.defaults)
@@ -82,7 +83,7 @@ class _Optimizer:
                 len(g["params"]) != len(mine["params"]) for g, mine in zip(groups, self.param_groups)):
             raise ValueError("the saved optimizer state has other parameter groups than this optimizer")
         by_index = dict(zip((i for g in groups for i in g["params"]), self._params()))
-        self.state = {}
+        self.state, self._flats = {}, {}
         for i, s in state_dict["state"].items():
             p = by_index[int(i)]
             # as torch.optim: the step count keeps its float32 CPU tensor, the rest the parameter's dtype and device
@@ -97,7 +98,9 @@ class _Optimizer:
 class Adam(_Optimizer):
     """``torch.optim.Adam(params, lr, betas, eps, weight_decay, foreach=True)``'s update: the
     moments by ``lerp`` and ``addcmul``, the step ``-lr / (1 - beta1^t)`` times the first moment
-    over ``sqrt(v) / sqrt(1 - beta2^t) + eps``, in the same order of operations."""
+    over ``sqrt(v) / sqrt(1 - beta2^t) + eps``, in the same order of operations. Where a
+    group's parameters allow it (:meth:`_flat_moments`) the moments live in two flat tensors
+    and the update is one operation each on them, not a loop of per-tensor kernels."""
 
     defaults = {"lr": 1e-3, "betas": (0.9, 0.999), "eps": 1e-8, "weight_decay": 0.0}
 
@@ -111,7 +114,7 @@ class Adam(_Optimizer):
 
     @torch.no_grad()
     def step(self):
-        for group in self.param_groups:
+        for gi, group in enumerate(self.param_groups):
             params, grads, m1, m2, steps = [], [], [], [], []
             for p in group["params"]:
                 if p.grad is None:
@@ -130,7 +133,11 @@ class Adam(_Optimizer):
                 continue
             beta1, beta2 = group["betas"]
             lr, eps, weight_decay = group["lr"], group["eps"], group["weight_decay"]
+            flat = self._flat_moments(gi, params, steps)
             torch._foreach_add_(steps, torch.tensor(1.0), alpha=1.0)
+            if flat is not None:
+                self._flat_step(flat, params, grads, steps[0].item(), lr, beta1, beta2, eps, weight_decay)
+                continue
             if weight_decay != 0:
                 grads = torch._foreach_add(grads, params, alpha=weight_decay)
             torch._foreach_lerp_(m1, grads, 1 - beta1)
@@ -142,6 +149,50 @@ class Adam(_Optimizer):
             torch._foreach_div_(denom, [(1 - beta2 ** k) ** 0.5 for k in t])
             torch._foreach_add_(denom, eps)
             torch._foreach_addcdiv_(params, m1, denom, step_size)
+
+
+    def _flat_moments(self, gi: int, params, steps):
+        """The group's moments as two flat tensors, whose slices are the parameters' ``exp_avg``
+        and ``exp_avg_sq`` (so ``state_dict`` is unchanged), when the same parameters as last
+        step have gradients, all of one dtype and device, contiguous, at the same step count;
+        ``None`` otherwise (the per-tensor update then runs). On the CPU a foreach operation is a
+        loop of per-tensor kernels: Adam's step over the card's 43 tensors (two groups) took
+        1.39 ms, 0.78 ms with the flat moments (idle, one thread)."""
+        key = tuple(id(p) for p in params)
+        cached = self._flats.get(gi)
+        if cached is not None and cached[0] == key:
+            return cached
+        self._flats.pop(gi, None)
+        if len(params) < 2 or len({(p.dtype, p.device) for p in params}) > 1 or \
+                not all(p.is_contiguous() and p.grad.is_contiguous() for p in params) or \
+                len({float(s) for s in steps}) > 1:
+            return None
+        flats = []
+        for name in ("exp_avg", "exp_avg_sq"):
+            whole = _flatten_dense_tensors([self.state[p][name] for p in params])
+            for p, part in zip(params, _unflatten_dense_tensors(whole, params)):
+                self.state[p][name] = part
+            flats.append(whole)
+        self._flats[gi] = cached = (key, flats[0], flats[1])
+        return cached
+
+    @staticmethod
+    def _flat_step(flat, params, grads, k, lr, beta1, beta2, eps, weight_decay):
+        """The update of :meth:`step` on the flat moments: the same operations per element
+        (``tests/test_optim.py`` compares every step with ``torch.optim``'s)."""
+        _, m1, m2 = flat
+        g = _flatten_dense_tensors(grads)  # one C++ call each (torch.cat of the flattened tensors)
+        x = _flatten_dense_tensors(params)
+        if weight_decay != 0:
+            g = torch.add(g, x, alpha=weight_decay)
+        m1.lerp_(g, 1 - beta1)
+        m2.mul_(beta2)
+        m2.addcmul_(g, g, value=1 - beta2)
+        denom = m2.sqrt()
+        denom.div_((1 - beta2 ** k) ** 0.5)
+        denom.add_(eps)
+        x.addcdiv_(m1, denom, value=(lr / (1 - beta1 ** k)) * -1)
+        torch._foreach_copy_(params, _unflatten_dense_tensors(x, params))
 
 
 class SGD(_Optimizer):

@@ -61,6 +61,27 @@ def test_every_step_is_bitwise_torch_optims(kind, groups, options, dtype):
         _step(ref, ref_v, ref_u, x)
         assert _same(ours_v, ref_v) and _same(ours_u, ref_u), f"step {k}"
     assert not _same(ours_v, _nets(dtype)[0])  # it trained
+    if kind == "adam":
+        assert len(mine._flats) == len(mine.param_groups)  # the flat update is what was compared
+
+
+def test_a_parameter_without_a_gradient_for_a_step_keeps_adam_bitwise_torchs():
+    """A parameter whose gradient is None for one step falls behind the others' step count: the
+    update goes on per tensor from then on, still as torch.optim does it."""
+    ours_v, ours_u = _nets(torch.float32)
+    ref_v, ref_u = _nets(torch.float32)
+    mine, ref = Adam(_groups(ours_v, ours_u)), torch.optim.Adam(_groups(ref_v, ref_u), foreach=True)
+    gen = torch.Generator().manual_seed(4)
+    for k in range(30):
+        x = torch.randn(32, 3, generator=gen)
+        for opt, v, u in ((mine, ours_v, ours_u), (ref, ref_v, ref_u)):
+            opt.zero_grad(set_to_none=True)
+            _loss(v, u, x).backward()
+            if k == 10:
+                v[0].bias.grad = None
+            opt.step()
+        assert _same(ours_v, ref_v) and _same(ours_u, ref_u), f"step {k}"
+    assert 0 not in mine._flats  # the first group's step counts differ now
 
 
 @pytest.mark.parametrize("direction", ["ours_to_torch", "torch_to_ours"])
