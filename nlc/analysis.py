@@ -250,7 +250,9 @@ def _rk4_step(system: System, controller, dt: float, x: torch.Tensor, trace: boo
     per-operation overhead); the eager step otherwise
     (``trace=False``, a step the tracer cannot follow, or an ``f`` whose Python branches read
     tensor values)."""
-    if isinstance(controller, torch.nn.Module):
+    if hasattr(controller, "frozen"):
+        controller = controller.frozen()  # h(0) and the like computed once, not in every stage
+    elif isinstance(controller, torch.nn.Module):
         controller = copy.deepcopy(controller).requires_grad_(False)
     F = lambda z: system.f(z, controller(z))
 

@@ -6,6 +6,8 @@ the system's input bounds when it has them (``saturate=False`` turns that off).
 """
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 from torch import nn
@@ -63,6 +65,18 @@ class Controller(nn.Module):
             lo, hi = self.bounds.tensors(u.dtype, u.device)
             u = torch.maximum(torch.minimum(u, hi), lo)
         return u
+
+    def frozen(self) -> "Controller":
+        """A copy for evaluation only (its parameters need no gradient), with what does not
+        depend on the state computed once (:meth:`_freeze`): the same values bit for bit, fewer
+        operations per call. The summary's RK4 step runs on it (``nlc.analysis``)."""
+        c = copy.deepcopy(self).requires_grad_(False)
+        with torch.no_grad():
+            c._freeze()
+        return c
+
+    def _freeze(self):
+        """Precompute the state-independent parts of ``_raw`` (none here)."""
 
     def symbolic(self, x, ops):
         u = self._raw_symbolic(x, ops)
@@ -131,10 +145,20 @@ class MLPController(Controller):
         self.h = MLP([self.n_states, *_hidden(hidden), self.n_inputs], bias=bias, last_bias=False)
         self._centre = bias
 
+    def _h0(self, x):
+        u0 = getattr(self, "_u0", None)
+        if u0 is not None and u0.dtype == x.dtype and u0.device == x.device:
+            return u0
+        return self.h(torch.zeros(self.n_states, dtype=x.dtype, device=x.device))
+
+    def _freeze(self):
+        w = self.h.layers[0].weight
+        self._u0 = self.h(torch.zeros(self.n_states, dtype=w.dtype, device=w.device)) if self._centre else None
+
     def _raw(self, x):
         u = self.h(x)
         if self._centre:
-            u = u - self.h(torch.zeros(self.n_states, dtype=x.dtype, device=x.device))
+            u = u - self._h0(x)
         return u
 
     def _raw_symbolic(self, x, ops):
@@ -178,9 +202,18 @@ class LQRMLPController(Controller):
             J = layer.weight.to(like.dtype) @ J
         return J
 
+    def _freeze(self):
+        like = self.h.layers[0].weight
+        self._gain = self._h_gain(like) if self.keep_linearization else None
+
     def _raw(self, x):
         u = -x @ self.K.T.to(x.dtype) + self.h(x)
-        return u - x @ self._h_gain(x).T if self.keep_linearization else u
+        if not self.keep_linearization:
+            return u
+        gain = getattr(self, "_gain", None)
+        if gain is None or gain.dtype != x.dtype or gain.device != x.device:
+            gain = self._h_gain(x)
+        return u - x @ gain.T
 
     def _raw_symbolic(self, x, ops):
         gain = -self.K.detach().double().cpu().numpy()

@@ -1,4 +1,5 @@
 """Every registered controller through the same checks; LQR and the LMI against closed forms."""
+import copy
 import math
 
 import numpy as np
@@ -29,6 +30,33 @@ def test_shapes_zero_and_symbolic(name, system):
         lo, hi = sys.input_bounds.tensors()
         big = c(x * 100)
         assert ((big >= lo) & (big <= hi)).all()
+
+
+@pytest.mark.parametrize("params", [{}, {"keep_linearization": True}])
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_frozen_copy_gives_bitwise_the_same_inputs_and_needs_no_gradient(name, params, dtype):
+    """``frozen()`` (what the summary's RK4 step runs) computes ``h(0)`` and the like once: the
+    same inputs bit for bit as the controller, at trained (non-zero) weights, also after the
+    original is trained further (the copy is frozen, the original is not)."""
+    if params and name != "lqr_mlp":
+        pytest.skip("keep_linearization is an lqr_mlp option")
+    sys = systems.make("paper_eq12")
+    c = controllers.make(name, sys, **params).to(dtype)
+    gen = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for p in c.parameters():
+            p.add_(0.3 * torch.randn(p.shape, generator=gen, dtype=torch.float64).to(dtype))
+    x = sys.domain.sample(300, gen, dtype=dtype)
+    f = c.frozen()
+    assert torch.equal(f(x), c(x)) and torch.equal(f(x[:1]), c(x[:1]))
+    assert not any(p.requires_grad for p in f.parameters())
+    f64, c64 = copy.deepcopy(f).double(), copy.deepcopy(c).double()
+    assert torch.equal(f64(x.double()), c64(x.double()))  # a dtype it was not frozen at
+    with torch.no_grad():
+        for p in c.parameters():
+            p.mul_(1.5)
+    assert name == "none" or not torch.equal(f(x), c(x))
 
 
 TRAINABLE = [n for n in NAMES if any(p.requires_grad for p in controllers.make(n, systems.make("paper_eq12")).parameters())]
