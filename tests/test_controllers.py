@@ -32,15 +32,12 @@ def test_shapes_zero_and_symbolic(name, system):
         assert ((big >= lo) & (big <= hi)).all()
 
 
-@pytest.mark.parametrize("params", [{}, {"keep_linearization": True}])
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name,params", [(n, {}) for n in NAMES] + [("lqr_mlp", {"keep_linearization": True})])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_the_frozen_copy_gives_bitwise_the_same_inputs_and_needs_no_gradient(name, params, dtype):
     """``frozen()`` (what the summary's RK4 step runs) computes ``h(0)`` and the like once: the
     same inputs bit for bit as the controller, at trained (non-zero) weights, also after the
     original is trained further (the copy is frozen, the original is not)."""
-    if params and name != "lqr_mlp":
-        pytest.skip("keep_linearization is an lqr_mlp option")
     sys = systems.make("paper_eq12")
     c = controllers.make(name, sys, **params).to(dtype)
     gen = torch.Generator().manual_seed(1)
