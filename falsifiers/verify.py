@@ -672,22 +672,17 @@ class IntervalVerifier(Falsifier):
 
 
 def _candidates(problem: Problem, pts: torch.Tensor) -> torch.Tensor:
-    """``(N,)`` bool: the points where ``V' + margin + margin_rate |x|^2`` (or ``-V`` where the
-    condition asks for positivity), evaluated in the V network's dtype, is at least ``-slack``,
-    ``slack = 1000 eps (1 + |value|)``, or is not finite. The level and the excluded sets are left
-    to the interval evaluation."""
+    """``(N,)`` bool: the points where the problem's violation (:meth:`Problem.violation`),
+    evaluated in the V network's dtype, is at least ``-slack``, ``slack = 1000 eps (1 +
+    |value|)``, or is not finite. The level and the excluded sets are left to the interval
+    evaluation."""
     if not len(pts):
         return torch.zeros(0, dtype=torch.bool, device=pts.device)
     param = next(problem.vnet.parameters(), None)  # a V without parameters computes in the points' dtype
     dtype = pts.dtype if param is None else param.dtype
-    x = pts.to(dtype)
+    anywhere = replace(problem, region=replace(problem.region, level=None))
     with torch.enable_grad():
-        fx = problem.system.f(x, problem.controller(x))
-        v, vdot = problem.vnet.value_and_lie(x, fx)
-    c = problem.condition
-    est = (vdot + c.margin + c.margin_rate * (x * x).sum(-1)).detach()
-    if c.check_positivity:
-        est = torch.maximum(est, -v.detach())
+        est = anywhere.violation(pts.to(dtype)).detach()
     slack = 1000 * torch.finfo(dtype).eps * (1 + est.abs())
     return ((est >= -slack) | ~torch.isfinite(est)).to(pts.device)
 

@@ -150,7 +150,6 @@ class Adam(_Optimizer):
             torch._foreach_add_(denom, eps)
             torch._foreach_addcdiv_(params, m1, denom, step_size)
 
-
     def _flat_moments(self, gi: int, params, steps):
         """The group's moments as two flat tensors, whose slices are the parameters' ``exp_avg``
         and ``exp_avg_sq`` (so ``state_dict`` is unchanged), when the same parameters as last
@@ -163,7 +162,7 @@ class Adam(_Optimizer):
         if cached is not None and cached[0] == key:
             return cached
         self._flats.pop(gi, None)
-        if len(params) < 2 or len({(p.dtype, p.device) for p in params}) > 1 or \
+        if len(params) < 2 or not _uniform(params) or \
                 not all(p.is_contiguous() and p.grad.is_contiguous() for p in params) or \
                 len({float(s) for s in steps}) > 1:
             return None
@@ -213,18 +212,13 @@ def _grads(groups) -> list[list[torch.Tensor]]:
     return [[p.grad for p in g if p.grad is not None] for g in groups]
 
 
-def grad_norms(groups) -> list[float]:
-    """The 2-norm of the gradients of each group (a list of parameters; ``0.0`` for a group
-    without gradients), from one foreach norm of all of them."""
-    grads = _grads(groups)
-    flat = [t for g in grads for t in g]
-    if not flat:
-        return [0.0] * len(grads)
-    return _group_norms(grads, _tensor_norms(flat))
+def _uniform(tensors) -> bool:
+    """All of one device and dtype: what a single foreach operation takes."""
+    return len({(t.device, t.dtype) for t in tensors}) == 1
 
 
 def _tensor_norms(flat):
-    if len({(t.device, t.dtype) for t in flat}) == 1:
+    if _uniform(flat):
         return list(torch._foreach_norm(flat, 2.0))
     return [torch.linalg.vector_norm(t, 2.0) for t in flat]
 
@@ -239,6 +233,14 @@ def _group_norms(grads, norms) -> list[float]:
     return out
 
 
+def grad_norms(groups) -> list[float]:
+    """The 2-norm of the gradients of each group (a list of parameters; ``0.0`` for a group
+    without gradients), from one foreach norm of all of them."""
+    grads = _grads(groups)
+    flat = [t for g in grads for t in g]
+    return _group_norms(grads, _tensor_norms(flat)) if flat else [0.0] * len(grads)
+
+
 @torch.no_grad()
 def clip_grad_norm(groups, max_norm: float) -> list[float]:
     """Scale every gradient in ``groups`` (lists of parameters) by ``min(1, max_norm / (total +
@@ -249,12 +251,11 @@ def clip_grad_norm(groups, max_norm: float) -> list[float]:
     flat = [t for g in grads for t in g]
     if not flat:
         return [0.0] * len(grads)
-    if len({(t.device, t.dtype) for t in flat}) > 1:  # torch groups them by device and dtype itself
-        norms = _group_norms(grads, _tensor_norms(flat))
+    norms = _tensor_norms(flat)
+    if _uniform(flat):
+        total = torch.linalg.vector_norm(torch.stack(norms), 2.0)
+        coef = float(max_norm) / (total + 1e-6)
+        torch._foreach_mul_(flat, torch.clamp(coef, max=1.0))
+    else:  # torch groups them by device and dtype itself
         torch.nn.utils.clip_grad_norm_([p for g in groups for p in g if p.grad is not None], max_norm)
-        return norms
-    norms = list(torch._foreach_norm(flat, 2.0))
-    total = torch.linalg.vector_norm(torch.stack(norms), 2.0)
-    coef = float(max_norm) / (total + 1e-6)
-    torch._foreach_mul_(flat, torch.clamp(coef, max=1.0))
     return _group_norms(grads, norms)

@@ -142,26 +142,26 @@ def test_lqr_on_paper_eq12_is_hurwitz():
     assert np.linalg.eigvals(A - B @ K).real.max() < 0
 
 
+def _lqr_closed_loop(system: str) -> np.ndarray:
+    """``A - B K``: the system's linearisation closed by LQR (Hurwitz)."""
+    A, B = systems.make(system).linearize()
+    return A - B @ lqr(A, B)[0]
+
+
 @pytest.mark.parametrize("system", ["paper_eq12", "inverted_pendulum", "rigid_body"])
 def test_lmi_matches_scipy_lyapunov(system):
-    sys = systems.make(system)
-    A, B = sys.linearize()
-    K, _ = lqr(A, B)
-    Acl = A - B @ K
+    Acl = _lqr_closed_loop(system)
     P = lyapunov_lmi(Acl)
-    P_ref = scipy.linalg.solve_continuous_lyapunov(Acl.T, -np.eye(len(A)))
+    P_ref = scipy.linalg.solve_continuous_lyapunov(Acl.T, -np.eye(len(Acl)))
     np.testing.assert_allclose(P, P_ref, rtol=1e-4, atol=1e-6)
     assert np.linalg.eigvalsh(P).min() > 0
 
 
 @pytest.mark.parametrize("system", ["paper_eq12", "inverted_pendulum", "rigid_body", "cartpole", "pvtol"])
 def test_the_closed_form_lyapunov_matrix_solves_the_equation_and_is_the_lmis_minimiser(system):
-    sys = systems.make(system)
-    A, B = sys.linearize()
-    K, _ = lqr(A, B)
-    Acl = A - B @ K
+    Acl = _lqr_closed_loop(system)
     P = lyapunov_matrix(Acl)
-    n = len(A)
+    n = len(Acl)
     assert np.array_equal(P, P.T) and np.linalg.eigvalsh(P).min() > 0
     residual = Acl.T @ P + P @ Acl + np.eye(n)
     assert np.abs(residual).max() < 1e-9 * max(1.0, np.abs(P).max() * np.abs(Acl).max())

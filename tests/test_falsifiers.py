@@ -170,12 +170,12 @@ class Shell6(systems.System):
     n_states, n_inputs = 6, 0
     domain = systems.Box((-1.0,) * 6, (1.0,) * 6)
 
-    def f(self, x, u):
-        r = x.norm(dim=-1, keepdim=True)
-        return torch.where((r > 0.03) & (r < 0.04), x, -x)
-
     def f_symbolic(self, x, u, ops):
-        raise NotImplementedError("a falsifier test system: no symbolic form")
+        # torch's f is this form too (System.f); it is discontinuous on the shell's spheres, so
+        # the premises would refuse to verify it
+        r2 = sum(xi * xi for xi in x[1:]) + x[0] * x[0]
+        s = ops.where(ops.lt(r2, 0.03 ** 2), -1.0, ops.where(ops.lt(r2, 0.04 ** 2), 1.0, -1.0))
+        return [s * xi for xi in x]
 
 
 def test_pgd_near_origin_starts_find_a_shell_around_0_that_uniform_starts_miss():
