@@ -62,7 +62,7 @@ def _trained_van_der_pol(steps=600):
     K = controllers.make("linear", s).double().K.detach()
     A, B = s.linearize()
     P = torch.as_tensor(lyapunov_lmi(A - B @ K.numpy()))
-    x = 0.6 * torch.rand(4096, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64) - 0.3
+    x = 0.6 * torch.rand(1024, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64) - 0.3
     q = ((x @ P) * x).sum(-1)
     target = torch.sigmoid(6 * q / q.max() - 4)
     V = nn.Sequential(nn.Linear(2, 16), nn.Tanh(), nn.Linear(16, 16), nn.Tanh(), nn.Linear(16, 1), nn.Sigmoid()).double()

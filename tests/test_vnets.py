@@ -214,7 +214,13 @@ def _multi_minimum_target(x):
     return r2 + torch.sin(math.pi * 1.3 * x[..., 0]) ** 2 + torch.sin(math.pi * 1.3 * x[..., 1]) ** 2
 
 
-def _fit(v, steps=400):
+# one fit for every family: 250 Adam steps leave quadratic_form with 6 spurious minima (8 at
+# 150 and 200 steps, none at 100), so the PolarNet case below sees a fit that provably bends
+# a baseline's V into several minima
+FIT_STEPS = 250
+
+
+def _fit(v, steps=FIT_STEPS):
     opt = torch.optim.Adam(v.parameters(), lr=5e-3)
     gen = torch.Generator().manual_seed(0)
     for _ in range(steps):
@@ -255,7 +261,7 @@ def test_polarnet_has_one_minimum_and_no_other_critical_point(weights):
 
 def test_baseline_fitted_to_multi_minimum_target_has_spurious_minima():
     # the same detectors find what PolarNet cannot have: they are not vacuous
-    v = _fit(build("quadratic_form", 2), steps=600)
+    v = _fit(build("quadratic_form", 2))
     box = Box((-1.0, -1.0), (1.0, 1.0))
     assert len(local_minima(v, box, points_per_axis=201, exclude_radius=0.1)) >= 1
     assert any(p.kind == "min" for p in critical_points(v, box, exclude_radius=0.1))
