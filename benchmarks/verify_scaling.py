@@ -24,22 +24,25 @@ def _rows(name, system, vnet, ctrl, settings, max_boxes):
                        coordinates=coordinates)
         wall = time.perf_counter() - t
         level = "-" if cert.level is None else f"{cert.level:.4g}"
-        frac = "-" if cert.area_fraction is None else f"{cert.area_fraction:.3f}"
+        frac = "-" if cert.area_fraction is None else f"{cert.area_fraction:.3g}"
+        volume = "-" if cert.area_fraction is None else f"{cert.area_fraction * system.domain.volume():.4g}"
         yield (f"| {name} | {system.n_states} | {relaxation} | {branching} | {coordinates} | {cert.status} | {cert.boxes:,} "
-               f"| {wall:.1f} | {level} | {frac} |")
+               f"| {wall:.1f} | {level} | {frac} | {volume} |")
 
 
 def _lqr_closed_form(name, scale, v_kind="lyapunov"):
     """``u = -Kx`` from LQR on the linearisation (``Q = R = I``) and ``V = x'Px``: ``P`` solves
     the closed loop's Lyapunov equation ``A_cl' P + P A_cl = -I`` (``"lyapunov"``), or is the
-    Riccati solution ``S``, the LQR cost-to-go (``"riccati"``)."""
+    Riccati solution ``S``, the LQR cost-to-go (``"riccati"``). ``scale``: a factor on the
+    system's box, or its half-widths (a sequence)."""
     import scipy.linalg
     import nlc.controllers as controllers
     import nlc.vnets as vnets
     import systems
     from nlc.lqr import lqr
     base = systems.make(name)
-    half = [scale * float(h) for h in base.domain.upper]
+    half = ([float(h) for h in scale] if isinstance(scale, (list, tuple))
+            else [scale * float(h) for h in base.domain.upper])
     sys_ = systems.make(name, domain=half)
     A, B = sys_.linearize()
     K, S = lqr(A, B)
@@ -59,9 +62,10 @@ def main(argv=None) -> int:
                         "(default), whitened)")
     p.add_argument("--max-boxes", type=int, default=1_000_000)
     p.add_argument("--rigid-body", action="store_true")
-    p.add_argument("--lqr", nargs="+", default=[], metavar="SYSTEM[:HALF_WIDTH]",
+    p.add_argument("--lqr", nargs="+", default=[], metavar="SYSTEM[:SCALE|:H1,H2,...]",
                    help="add the closed form u = -Kx (LQR on the linearisation, Q = R = I) with a quadratic V "
-                        "(--lqr-v), on the system's box scaled by HALF_WIDTH")
+                        "(--lqr-v), on the system's box scaled by SCALE, or on the box of half-widths H1,H2,... "
+                        "(cartpole:3.6,2.4,12,12 is Li et al.'s)")
     p.add_argument("--lqr-v", choices=["lyapunov", "riccati"], default="lyapunov",
                    help="the closed form's V: the closed loop's Lyapunov equation with Q = I (default) or "
                         "the Riccati solution")
@@ -76,8 +80,9 @@ def main(argv=None) -> int:
     from pathlib import Path
     from nlc.rundir import load_run
 
-    print("| run | n | relaxation | branching | coordinates | status | boxes | seconds | certified level | certified fraction |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| run | n | relaxation | branching | coordinates | status | boxes | seconds | certified level | certified fraction "
+          "| certified volume |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for run in a.runs:
         try:
             _, system, vnet, ctrl = load_run(run)
@@ -99,8 +104,13 @@ def main(argv=None) -> int:
             print(row, flush=True)
     for spec in a.lqr:
         name, _, scale = spec.partition(":")
-        sys_, u, v = _lqr_closed_form(name, float(scale) if scale else 1.0, a.lqr_v)
-        label = f"{name} (LQR u = -Kx, {a.lqr_v} V{', box x ' + scale if scale else ''})"
+        try:
+            factor = [float(h) for h in scale.split(",")] if "," in scale else float(scale) if scale else 1.0
+        except ValueError:
+            p.error(f"--lqr expects SYSTEM[:SCALE|:H1,H2,...] such as cartpole:0.5 or cartpole:3.6,2.4,12,12, got {spec!r}")
+        sys_, u, v = _lqr_closed_form(name, factor, a.lqr_v)
+        box = "" if not scale else f", box x {scale}" if "," not in scale else f", box of half-widths ({scale})"
+        label = f"{name} (LQR u = -Kx, {a.lqr_v} V{box})"
         for row in _rows(label, sys_, v, u, settings, a.max_boxes):
             print(row, flush=True)
     return 0

@@ -104,6 +104,8 @@ class Certificate:
     local: LocalCertificate
     level: float | None = None
     area_fraction: float | None = None
+    #: the uniform samples of the domain that ``area_fraction`` counts (:func:`sublevel_fraction`)
+    area_samples: int | None = None
     boxes: int = 0
     wall_time_s: float = 0.0
     #: points with ``V' >= 0``: those that refuted the levels tried or, on a certificate, those
@@ -516,7 +518,8 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     boundary (or, where none is positive, 0.995 of the least ``V`` sampled there), with half of
     the budget; if that is not proved, a ladder of ``level_steps - 1``
     levels that doubles up from ``2^-(level_steps - 1)`` of it, each rung with all that is
-    left, then one rung ``sqrt(2)`` above the highest proved, and the highest rung proved. The
+    left, then rungs between the highest proved and the next (``sqrt(2)`` above it, then
+    ``2^(1/4)`` or ``2^(3/4)``), and the highest rung proved. The
     rungs are fractions of the top level, whatever counterexamples the top level's search found
     first, so a serial and a split search (``executor``) certify the same level. A level above
     the sound lower bound is first proved below ``V`` on the boundary (``V > c2`` on every face,
@@ -643,13 +646,20 @@ class _Spend:
         return res
 
 
+#: halvings of the factor 2 between the highest rung proved and the one above it that failed: the
+#: rungs ``sqrt(2)``, then ``2^(1/4)`` or ``2^(3/4)`` above it (on the LQR cart-pole on Li et al.'s
+#: box the second one certified 1.19x the level, 1.41x the volume, for 12% more boxes)
+_REFINEMENTS = 2
+
+
 def _ladder(spend: _Spend, problem_at, level: float, steps: int, first, v64):
     """The level certified below a top ``level`` that failed (``first``: its result), and the
     points with ``V' >= 0`` found there (or ``None``): ``(level or None, points)``.
 
     A ladder up from far below it: each rung doubles the level and may take all that is left,
-    then one rung ``sqrt(2)`` above the highest proved. A lower sublevel set is smaller and
-    easier, so this certifies what the budget allows (a descent that gave each lower level half
+    then the factor 2 between the highest rung proved and the next is halved geometrically
+    ``_REFINEMENTS`` times (``sqrt(2)`` above it, then a quarter or three quarters of the way in
+    ``log2``). A lower sublevel set is smaller and easier, so this certifies what the budget allows (a descent that gave each lower level half
     of what the level above had left gave the lowest levels of a 4-state cart-pole fewer boxes
     than their initial ones). The rungs are fixed fractions of the top level, not placed below
     the counterexamples found: which points a search finds first depends on its order (serial
@@ -668,27 +678,54 @@ def _ladder(spend: _Spend, problem_at, level: float, steps: int, first, v64):
         if res is None or res.status != Status.VERIFIED:
             break
         proved = rung
-    if proved is not None and proved * math.sqrt(2.0) < cap:
-        # halfway (geometrically) to the rung, or the top level, that failed
-        res = spend.attempt(problem_at(proved * math.sqrt(2.0)), 1.0)
-        if res is not None and res.status == Status.VERIFIED:
-            proved = proved * math.sqrt(2.0)
+    if proved is None:
+        return None, refuted
+    base, low, high = proved, 0.0, 1.0  # log2 of the proved and the failed level over base
+    for _ in range(_REFINEMENTS):
+        mid = 0.5 * (low + high)
+        rung = base * 2.0 ** mid
+        res = spend.attempt(problem_at(rung), 1.0) if rung < cap else False
+        if res is None:
+            break  # the budget is spent
+        if res is not False and res.status == Status.VERIFIED:
+            low, proved = mid, rung
+        else:
+            high = mid
     return proved, refuted
+
+
+#: the certified set's share of the domain (:func:`sublevel_fraction`): uniform samples a round,
+#: the samples in the set that end the estimate, and the most samples drawn. A 4-state set of
+#: 5e-5 of the box holds 10 of 200,000 samples (a relative error of 30%); with 1,000 hits it is 3%
+_AREA_CHUNK, _AREA_HITS, _AREA_MAX = 200_000, 1_000, 4_000_000
+
+
+def sublevel_fraction(system, v64, c: float) -> tuple[float, int]:
+    """``(fraction, samples)``: the share of uniform samples of the domain (seed 0) with
+    ``V <= c``, drawn ``_AREA_CHUNK`` at a time until ``_AREA_HITS`` of them lie in the set or
+    ``_AREA_MAX`` were drawn. An estimate (relative standard error about ``1 / sqrt(hits)``),
+    not a bound; the first round alone is the estimate of a set of 0.5% of the box or more."""
+    gen = torch.Generator().manual_seed(0)
+    hits = total = 0
+    while True:
+        x = system.domain.sample(_AREA_CHUNK, gen)
+        with torch.no_grad():
+            hits += int((v64(x) <= c).sum())
+        total += _AREA_CHUNK
+        if hits >= _AREA_HITS or total >= _AREA_MAX:
+            return hits / total, total
 
 
 def _certified(system, v64, loc, c, top, refuted, spend) -> Certificate:
     """The certificate of ``{V <= c}``; ``refuted``: the points where ``V' >= 0`` was found at
     the ``top`` level, above ``c`` (the set is true but held below them)."""
-    gen = torch.Generator().manual_seed(0)
-    x = system.domain.sample(200_000, gen)
-    with torch.no_grad():
-        frac = float((v64(x) <= c).double().mean())
+    frac, samples = sublevel_fraction(system, v64, c)
     held = "" if refuted is None else (f"; held below {len(refuted)} points with V' >= 0 found at the "
                                         f"top level {top:.4g}")
     return Certificate(certified=True, status="certified",
                        reason="local quadratic certificate + V' < 0 proved on the sublevel set outside the local "
                               "ellipsoid" + held,
-                       local=loc, level=c, area_fraction=frac, boxes=spend.boxes,
+                       local=loc, level=c, area_fraction=frac, area_samples=samples, boxes=spend.boxes,
                        wall_time_s=time.perf_counter() - spend.t0, counterexamples=refuted)
 
 

@@ -96,7 +96,7 @@ class LoopConfig:
         _integer("loop.jitter_copies", self.jitter_copies, minimum=0)
         _integer("loop.pretrain_steps", self.pretrain_steps, minimum=0)
         from .fields import FIELDS
-        allowed = ["lqr", "norm", *(f"field:{k}" for k in FIELDS)]
+        allowed = ["lqr", "cost_to_go", "norm", *(f"field:{k}" for k in FIELDS)]
         if self.pretrain_target not in allowed:
             raise ConfigError(f"loop.pretrain_target must be one of {allowed}, got {self.pretrain_target!r}")
         for k in ("lr_v", "grad_clip"):

@@ -67,25 +67,14 @@ def pretrain_v(system, vnet, ctrl, config: RunConfig, gen: torch.Generator) -> f
     """Fit V by MSE to a quadratic before the loop (Wei et al. 2023 fit 0.1 ||x||^2).
 
     ``pretrain_target="lqr"``: ``x^T P x`` with ``P`` the Lyapunov matrix of the closed
-    loop linearised at the origin (``nlc.lqr.lyapunov_matrix``), scaled to ``max = 1`` on the
-    box corners; ``"norm"``: ``0.1 ||x||^2``. Returns the final MSE.
+    loop linearised at the origin (``A^T P + P A = -I``, ``nlc.lqr.lyapunov_matrix``);
+    ``"cost_to_go"``: the linearised closed loop's quadratic cost to go with unit weights,
+    ``A^T P + P A = -(I + K^T K)`` with ``K = -du/dx`` at 0 (for an LQR gain with ``Q = R = I``
+    that is the Riccati solution); each scaled to ``max = 1`` on the box corners; ``"norm"``:
+    ``0.1 ||x||^2``. Returns the final MSE.
     """
-    import numpy as np
-    from .lqr import lyapunov_matrix
-
     dtype = next(vnet.parameters()).dtype
-    if config.loop.pretrain_target == "lqr":
-        x0 = torch.zeros(system.n_states, dtype=torch.float64)
-        c64 = copy.deepcopy(ctrl).double()
-        A = torch.autograd.functional.jacobian(lambda z: system.f(z, c64(z)), x0).numpy()
-        try:
-            P = lyapunov_matrix(A)
-        except Exception:  # the linearised closed loop is not Hurwitz: fall back to the norm
-            P = 0.1 * np.eye(system.n_states)
-        corner = np.array(system.domain.upper)
-        P = P / max(float(corner @ P @ corner), 1e-12)
-    else:
-        P = 0.1 * np.eye(system.n_states)
+    P = pretrain_matrix(system, ctrl, config.loop.pretrain_target)
     P = torch.tensor(P, dtype=dtype)
     if config.loop.pretrain_target.startswith("field:"):
         from .fields import field
@@ -104,3 +93,28 @@ def pretrain_v(system, vnet, ctrl, config: RunConfig, gen: torch.Generator) -> f
         opt.step()
         err = float(loss.detach())
     return err
+
+
+def pretrain_matrix(system, ctrl, target: str):
+    """The ``P`` of the pre-training's quadratic ``x^T P x`` for ``target`` (``"lqr"``,
+    ``"cost_to_go"``, anything else: ``0.1 I``), scaled so that ``max = 1`` on the box's corners;
+    ``0.1 I`` too where the linearised closed loop is not Hurwitz."""
+    import numpy as np
+    from .lqr import lyapunov_matrix
+
+    n = system.n_states
+    if target not in ("lqr", "cost_to_go"):
+        return 0.1 * np.eye(n)
+    x0 = torch.zeros(n, dtype=torch.float64)
+    c64 = copy.deepcopy(ctrl).double()
+    A = torch.autograd.functional.jacobian(lambda z: system.f(z, c64(z)), x0).numpy()
+    Q = np.eye(n)
+    if target == "cost_to_go":
+        K = -torch.autograd.functional.jacobian(lambda z: c64(z[None])[0], x0).numpy().reshape(-1, n)
+        Q = Q + K.T @ K
+    try:
+        P = lyapunov_matrix(A, Q)
+    except Exception:  # the linearised closed loop is not Hurwitz: fall back to the norm
+        return 0.1 * np.eye(n)
+    corner = np.array(system.domain.upper)
+    return P / max(float(corner @ P @ corner), 1e-12)

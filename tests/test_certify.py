@@ -379,13 +379,17 @@ def test_the_grown_ellipsoid_stops_short_of_the_closed_loops_other_equilibria():
     assert tr.converged.all()
 
 
-def test_a_level_that_fails_is_followed_by_a_ladder_up_from_far_below():
+@pytest.mark.parametrize("divisor,tail", [
+    (5, [(0.5, "verified"), (0.75, "unknown")]),   # sqrt(2) above the highest rung proved, 2^(3/4) not
+    (6, [(0.5, "unknown"), (0.25, "verified")]),  # sqrt(2) not, 2^(1/4)
+])
+def test_a_level_that_fails_is_followed_by_a_ladder_up_from_far_below(divisor, tail):
     """When the top level (below V's bound on the boundary) is not proved, the levels tried
     double up from 1/32 of it, every rung with all of the budget left (the halving descent it
     replaced gave the lowest levels too few boxes on a 4-state cart-pole), the first failure
-    ends the ladder, one rung sqrt(2) above the highest proved is tried, and the certificate is
-    the highest rung proved. The verifier here answers ``unknown`` above a fifth of the top
-    level (an answer that is always sound)."""
+    ends the ladder, the factor 2 above the highest rung proved is halved twice in log2
+    (``2^tail`` above it), and the certificate is the highest rung proved. The verifier here
+    answers ``unknown`` above ``1 / divisor`` of the top level (an answer that is always sound)."""
     from falsifiers import Status
     from falsifiers.base import Result
     from falsifiers.verify import IntervalVerifier
@@ -396,7 +400,7 @@ def test_a_level_that_fails_is_followed_by_a_ladder_up_from_far_below():
     class Cautious(IntervalVerifier):
         def _run(self, problem, warm_starts=None):
             level = problem.region.level
-            if not calls or level > calls[0][0] / 5:  # the top level is not searched at all
+            if not calls or level > calls[0][0] / divisor:  # the top level is not searched at all
                 res = Result(Status.UNKNOWN, torch.zeros(0, 2), torch.zeros(0), {"boxes": 1, "stop_reason": "max_boxes"})
             else:
                 res = super()._run(problem, warm_starts)
@@ -407,9 +411,11 @@ def test_a_level_that_fails_is_followed_by_a_ladder_up_from_far_below():
     levels = [lv for lv, _ in calls]
     top = levels[0]
     assert levels[1:] == [pytest.approx(top / 2 ** k, rel=1e-12) for k in (5, 4, 3, 2)] + \
-        [pytest.approx(top * 2 ** 0.5 / 8, rel=1e-12)]
-    assert [st for _, st in calls[1:]] == [Status.VERIFIED] * 3 + [Status.UNKNOWN, Status.VERIFIED]
-    assert cert.certified and cert.level == pytest.approx(top * 2 ** 0.5 / 8, rel=1e-12)
+        [pytest.approx(top * 2 ** e / 8, rel=1e-12) for e, _ in tail]
+    status = {"verified": Status.VERIFIED, "unknown": Status.UNKNOWN}
+    assert [st for _, st in calls[1:]] == [Status.VERIFIED] * 3 + [Status.UNKNOWN] + [status[k] for _, k in tail]
+    best = max(e for e, k in tail if k == "verified")
+    assert cert.certified and cert.level == pytest.approx(top * 2 ** best / 8, rel=1e-12)
     _certified_set_converges(sys_, v, u, cert.level, samples=100_000, keep=100, least=20, t_final=20.0)
 
 
@@ -456,3 +462,27 @@ def test_serial_and_split_searches_certify_the_same_level_with_counterexamples(t
     assert serial.certified and split.certified
     assert serial.counterexamples is not None and split.counterexamples is not None
     assert split.level == serial.level < 0.25  # V(0.5, 0) = 0.25: the equilibrium is outside
+
+
+@pytest.mark.parametrize("share", [5e-5, 2e-3, 0.02])
+def test_the_certified_share_of_the_box_matches_an_ellipsoids_volume(share):
+    """``sublevel_fraction`` against the closed form: ``{x^T P x <= c}`` in 4 states has the
+    volume ``pi^2 / 2 c^2 / sqrt(det P)``. A set of 5e-5 of the box holds about 10 of the first
+    200,000 samples (30% error); the estimate keeps sampling until 1,000 lie in it."""
+    import math
+    from nlc.certificate import sublevel_fraction
+
+    s = systems.make("cartpole", domain=[3.6, 2.4, 12, 12])
+    gen = np.random.default_rng(0)
+    M = gen.normal(size=(4, 4))
+    D = np.diag(1 / np.asarray(s.domain.upper))  # an ellipsoid shaped like the box
+    P = D @ (M @ M.T + 4 * np.eye(4)) @ D
+    v = vnets.make("quadratic", 4, P=P.tolist()).double()
+    Pv = torch.func.hessian(lambda z: v(z[None])[0])(torch.zeros(4, dtype=torch.float64)).detach().numpy() / 2
+    box = float(np.prod(np.asarray(s.domain.upper) * 2))
+    c = math.sqrt(share * box * math.sqrt(np.linalg.det(Pv)) * 2 / math.pi ** 2)
+    bound = np.sqrt(c * np.diag(np.linalg.inv(Pv)))  # the ellipsoid's bounding box: inside the domain
+    assert (bound < np.asarray(s.domain.upper)).all()
+    frac, samples = sublevel_fraction(s, v, c)
+    assert frac == pytest.approx(share, rel=0.1)
+    assert (samples > 200_000) == (share * 200_000 < 1_000)

@@ -136,6 +136,29 @@ def test_the_origin_term_trains_and_is_validated(tmp_path):
             RunConfig.from_dict({"loss": bad})
 
 
+@pytest.mark.parametrize("name", ["paper_eq12", "inverted_pendulum", "cartpole", "pvtol"])
+def test_pretraining_quadratics_solve_their_lyapunov_equations(name):
+    """``lqr``: ``A^T P + P A = -I``; ``cost_to_go``: under the LQR gain (``Q = R = I``) the
+    Riccati solution (scipy's ``solve_continuous_are``); both scaled to 1 on the box's corner."""
+    import numpy as np
+    import scipy.linalg
+    from nlc.risk import pretrain_matrix
+
+    s = systems.make(name)
+    u = controllers.make("linear", s).double()
+    A, B = (np.asarray(m, float) for m in s.linearize())
+    corner = np.asarray(s.domain.upper, float)
+    S = scipy.linalg.solve_continuous_are(A, B, np.eye(s.n_states), np.eye(s.n_inputs))
+    P = pretrain_matrix(s, u, "cost_to_go")
+    assert np.allclose(P, S / (corner @ S @ corner), rtol=1e-5, atol=1e-9)
+    A_cl = A - B @ u.K.detach().numpy()
+    L = pretrain_matrix(s, u, "lqr")
+    assert corner @ L @ corner == pytest.approx(1.0, rel=1e-12)
+    lhs = A_cl.T @ L + L @ A_cl
+    assert np.allclose(lhs, -np.eye(s.n_states) * (-lhs[0, 0]), rtol=1e-5, atol=1e-9 * abs(lhs).max())
+    assert np.array_equal(pretrain_matrix(s, u, "norm"), 0.1 * np.eye(s.n_states))
+
+
 def test_sublevel_risk_counts_only_the_points_below_the_level():
     sys_ = systems.make("paper_eq12")
     v = vnets.make("quadratic", 2).double()
