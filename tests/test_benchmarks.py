@@ -346,10 +346,43 @@ def test_regions_table_reads_the_cells_and_counts_those_reaching_a_reference(tmp
     (tmp_path / "cells.jsonl").write_text("\n".join(json.dumps(c) for c in cells) + "\n")
     assert regions.main([str(tmp_path), "--reference", "25"]) == 0
     out = capsys.readouterr().out.splitlines()
-    assert out[2] == "| a__s0 | certified | 30 | 0.300 | 0.600 | 0.50 | 12,345 | 12 |"
+    assert out[2] == "| a__s0 | certified | 30 | 0.3 | 0.600 | 0.50 | 12,345 | 12 |"
     assert out[3] == "| b__s1 | unknown | - | - | 0.500 | - | - | 3 |"
     assert out[-1] == "1 of 2 cells certify a volume >= 25."
     assert regions.main([str(tmp_path / "missing")]) == 2
+
+
+@pytest.mark.parametrize("vnet", ["quadratic", "mlp"])
+def test_regions_exact_volume_is_the_ellipsoids_and_only_for_a_quadratic_v(tmp_path, vnet):
+    """``ellipsoid_volume`` of a saved cell: ``pi^2 / 2 c^2 / sqrt(det P)`` for ``x^T P x`` in 4
+    states (P given, so the closed form is independent of the Hessian the code takes), against
+    the share of 2,000,000 uniform samples; ``None`` for a V that is no quadratic form."""
+    import math
+    import numpy as np
+    from benchmarks.regions import ellipsoid_volume
+    from nlc.components import build
+    from nlc.config import RunConfig
+
+    P = np.diag([1 / 3.6 ** 2, 1 / 2.4 ** 2, 1 / 144, 1 / 144]) * 4
+    params = {"P": P.tolist()} if vnet == "quadratic" else {}
+    config = RunConfig.from_dict({"system": {"name": "cartpole", "params": {"domain": [3.6, 2.4, 12, 12]}},
+                                  "vnet": {"name": vnet, "params": params},
+                                  "controller": {"name": "linear", "params": {}}})
+    system, v, u, _ = build(config)
+    (tmp_path / "config.json").write_text(json.dumps(config.to_dict()))
+    torch.save(v.state_dict(), tmp_path / "vnet.pt")
+    torch.save(u.state_dict(), tmp_path / "controller.pt")
+    got = ellipsoid_volume(tmp_path, 1.0)
+    if vnet != "quadratic":
+        assert got is None
+        return
+    closed = math.pi ** 2 / 2 / math.sqrt(np.linalg.det(P))
+    assert got == pytest.approx(closed, rel=1e-5)  # P is stored in float32
+    x = system.domain.sample(2_000_000, torch.Generator().manual_seed(0), dtype=torch.float64)
+    with torch.no_grad():
+        share = float((v.double()(x) <= 1.0).double().mean())
+    assert share * system.domain.volume() == pytest.approx(got, rel=0.01)
+    assert ellipsoid_volume(tmp_path, 4.1) is None  # that ellipsoid leaves the box
 
 
 def test_fossil_problems_run_on_fossils_boxes_and_tabulate(tmp_path, capsys):
