@@ -650,13 +650,19 @@ class _Spend:
 #: rungs ``sqrt(2)``, then ``2^(1/4)`` or ``2^(3/4)`` above it (on the LQR cart-pole on Li et al.'s
 #: box the second one certified 1.19x the level, 1.41x the volume, for 12% more boxes)
 _REFINEMENTS = 2
+#: the lowest rung the ladder goes down to below the points with ``V' >= 0`` found, as a power
+#: of 2 under the top level (the LQR cart-pole's Lyapunov V on Li et al.'s box, whose rungs
+#: from 2^-5 of the top level up all hold such points, is certified at level 0.1012 that way)
+_DEEPEST = 20
 
 
 def _ladder(spend: _Spend, problem_at, level: float, steps: int, first, v64):
     """The level certified below a top ``level`` that failed (``first``: its result), and the
     points with ``V' >= 0`` found there (or ``None``): ``(level or None, points)``.
 
-    A ladder up from far below it: each rung doubles the level and may take all that is left,
+    A ladder up from far below it: its lowest rung is ``2^-(steps - 1)`` of the top level, or
+    (where points with ``V' >= 0`` were found above that) the first rung ``2^-k`` below all of
+    them, down to ``2^-_DEEPEST``; each rung doubles the level and may take all that is left,
     then the factor 2 between the highest rung proved and the next is halved geometrically
     ``_REFINEMENTS`` times (``sqrt(2)`` above it, then a quarter or three quarters of the way in
     ``log2``). A lower sublevel set is smaller and easier, so this certifies what the budget allows (a descent that gave each lower level half
@@ -670,16 +676,29 @@ def _ladder(spend: _Spend, problem_at, level: float, steps: int, first, v64):
     if refuted is not None:
         with torch.no_grad():
             cap = float(v64(refuted).min())
-    proved = None
-    for rung in [level / 2 ** k for k in range(steps - 1, 0, -1)]:
+    # the lowest rung: 2^-(steps - 1) of the top level, or the first rung below every point found
+    # with V' >= 0 (down to 2^-_DEEPEST of it; a rung refuted there sends the search lower)
+    k = steps - 1
+    while True:
+        while not level / 2 ** k < cap and k < _DEEPEST:
+            k += 1
+        rung = level / 2 ** k
+        res = spend.attempt(problem_at(rung), 1.0) if rung < cap else None
+        if res is not None and res.status == Status.VERIFIED:
+            break
+        if res is None or res.status != Status.COUNTEREXAMPLES or not len(res.points) or k >= _DEEPEST:
+            return None, refuted
+        refuted = res.points if refuted is None else torch.cat([refuted, res.points.to(refuted)])
+        with torch.no_grad():
+            cap = min(cap, float(v64(res.points).min()))
+    proved = rung
+    for rung in [level / 2 ** j for j in range(k - 1, 0, -1)]:
         if not rung < cap:
             break
         res = spend.attempt(problem_at(rung), 1.0)
         if res is None or res.status != Status.VERIFIED:
             break
         proved = rung
-    if proved is None:
-        return None, refuted
     base, low, high = proved, 0.0, 1.0  # log2 of the proved and the failed level over base
     for _ in range(_REFINEMENTS):
         mid = 0.5 * (low + high)
@@ -718,10 +737,10 @@ def sublevel_fraction(system, v64, c: float) -> tuple[float, int]:
 
 def _certified(system, v64, loc, c, top, refuted, spend) -> Certificate:
     """The certificate of ``{V <= c}``; ``refuted``: the points where ``V' >= 0`` was found at
-    the ``top`` level, above ``c`` (the set is true but held below them)."""
+    the ``top`` level or the ladder's rungs, above ``c`` (the set is true but held below them)."""
     frac, samples = sublevel_fraction(system, v64, c)
     held = "" if refuted is None else (f"; held below {len(refuted)} points with V' >= 0 found at the "
-                                        f"top level {top:.4g}")
+                                        f"top level {top:.4g} and the rungs refuted below it")
     return Certificate(certified=True, status="certified",
                        reason="local quadratic certificate + V' < 0 proved on the sublevel set outside the local "
                               "ellipsoid" + held,

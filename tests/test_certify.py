@@ -448,6 +448,43 @@ def test_a_certificate_held_below_counterexamples_carries_them():
     assert plain.certified and plain.counterexamples is None and plain.level > cert.level
 
 
+@pytest.mark.parametrize("refute_rungs", [False, True])
+def test_the_ladder_goes_below_its_first_rung_when_points_with_v_dot_nonnegative_lie_under_it(refute_rungs):
+    """Points with ``V' >= 0`` at a hundredth of the top level: every rung of the fixed ladder
+    (from 1/32 of the top level up) holds one. The ladder starts at the first rung below the
+    least V found, 2^-7 of the top level, whether that point came with the top level's search
+    or (``refute_rungs``) each rung's own search finds one just inside its set and sends the
+    ladder one rung lower; then 2^(1/4) above it is proved (sqrt(2) is refuted or skipped)."""
+    from falsifiers import Status
+    from falsifiers.base import Result
+    from falsifiers.verify import IntervalVerifier
+
+    sys_, v, u, _ = _lqr_pair()
+    tops, direction = [], torch.tensor([[1.0, 0.3]], dtype=torch.float64)
+
+    def point(value):
+        with torch.no_grad():
+            return (value / float(v(direction))) ** 0.5 * direction
+
+    class Refuting(IntervalVerifier):
+        def _run(self, problem, warm_starts=None):
+            level = problem.region.level
+            if not tops:
+                tops.append(level)
+            top = tops[0]
+            if level == top or (level > top / 100 and refute_rungs):
+                x = point(0.99 * level if refute_rungs else top / 100)
+                return Result(Status.COUNTEREXAMPLES, x, torch.ones(1), {"boxes": 1})
+            if level > top / 100:
+                return Result(Status.UNKNOWN, torch.zeros(0, 2), torch.zeros(0), {"boxes": 1, "stop_reason": "max_boxes"})
+            return super()._run(problem, warm_starts)
+
+    cert = certify(sys_, v, u, annulus_verifier=Refuting(max_boxes=200_000))
+    assert cert.certified and cert.level == pytest.approx(tops[0] * 2 ** -7 * 2 ** 0.25, rel=1e-12)
+    assert len(cert.counterexamples) == (3 if refute_rungs else 1)  # the top level's, then 1/32's and 1/64's
+    _certified_set_converges(sys_, v, u, cert.level, samples=100_000, keep=50, least=10, t_final=20.0)
+
+
 def test_serial_and_split_searches_certify_the_same_level_with_counterexamples(threaded_executor):
     """V = |x|^2 on a system with a second equilibrium at (0.5, 0): the top level is refuted,
     and the two searches find different counterexamples first (serial 0.22583 and split

@@ -127,10 +127,13 @@ def _quadratic_decreases_on_ball(system, ctrl, loc, n=40_000):
 
 
 # -- 1. input saturation ------------------------------------------------------------------------
-@pytest.mark.parametrize("a,b,K,status", [(0.05, 0.2, [[-1.0, 0.0], [-1.0, 0.0]], "counterexamples"),
+@pytest.mark.parametrize("a,b,K,status", [(0.05, 0.2, [[-1.0, 0.0], [-1.0, 0.0]], "held"),
                                           (0.1, 0.3, [[-1.0, 0.0], [-1.0, 0.0]], "certified"),
-                                          (0.02, 0.5, [[-2.0, 0.0], [-1.5, 0.0]], "counterexamples")])
+                                          (0.02, 0.5, [[-2.0, 0.0], [-1.5, 0.0]], "held")])
 def test_saturation_is_a_kink_not_a_smooth_hessian(a, b, K, status):
+    """``held``: the top level's set reaches the saturated loop's spurious equilibrium and is
+    refuted by points proved to have ``V' >= 0``, below the ladder's first rung; the ladder goes
+    below them, and the set it certifies holds on samples and leaves the equilibrium out."""
     sys_ = Saturated(a, b)
     u = controllers.make("linear", sys_, K=K).double()
     loc = local_certificate(sys_, u)
@@ -138,13 +141,15 @@ def test_saturation_is_a_kink_not_a_smooth_hessian(a, b, K, status):
     assert loc.rho <= a / abs(K[0][0]) * 1.0001  # the first switch bounds the smooth ball
     v = vnets.make("quadratic", 2).double()
     cert = certify(sys_, v, u, max_boxes=200_000)  # a box budget: the same verdict on any machine
-    assert cert.status == status, cert.reason
+    assert cert.status == "certified", cert.reason
     x_eq = (2 * b - 2 * a)  # the stable spurious equilibrium of the saturated loop, at x1 = x_eq
-    if status == "certified":
-        assert _holds_on_samples(sys_, v, u, cert) and cert.level < x_eq ** 2  # it lies outside {V <= c}
-    else:  # the full sublevel set reaches it: refuted by points proved to have V' >= 0
-        assert len(cert.counterexamples) and (Problem(sys_, v, u, Region(sys_.domain, 0.0), Condition())
-                                              .violation(cert.counterexamples) >= 0).all()
+    assert _holds_on_samples(sys_, v, u, cert) and cert.level < x_eq ** 2  # it lies outside {V <= c}
+    if status == "held":  # the full sublevel set reaches it: refuted by points proved to have V' >= 0
+        assert "held below" in cert.reason
+        pts = cert.counterexamples
+        assert len(pts) and (Problem(sys_, v, u, Region(sys_.domain, 0.0), Condition()).violation(pts) >= 0).all()
+        with torch.no_grad():
+            assert float(v(pts).min()) > cert.level
 
 
 def test_paper_appendix_high_gain_local_certificate_holds_on_its_ball():
@@ -235,18 +240,23 @@ def test_mean_value_form_is_not_used_across_a_kink():
     assert float(upper) >= float(prob.violation(x).max())
 
 
-@pytest.mark.parametrize("q,status", [(0.0, "certified"), (15.0, "counterexamples")])
-def test_hinge_certificates_hold_on_samples(q, status):
+@pytest.mark.parametrize("q,held", [(0.0, False), (15.0, True)])
+def test_hinge_certificates_hold_on_samples(q, held):
+    """A V with a kink (declared by its where) is certified, and it holds on samples. With
+    ``x2' += 15 x1^2`` the top level is refuted by points where ``V' >= 0`` is true, and the
+    level certified is below them."""
     sys_ = Stable(q=q)
     u = controllers.make("linear", sys_, K=[[0.0, 0.0]]).double()
     v = Hinge().double()
     cert = certify(sys_, v, u, max_boxes=200_000)  # a box budget: the same verdict on any machine
-    assert cert.status == status, cert.reason
-    if status == "certified":  # a V with a kink (declared by its where) is certified, and it holds
-        assert _holds_on_samples(sys_, v, u, cert)
-    else:  # x2' gains 15 x1^2: refuted by points where V' >= 0 is true
+    assert cert.status == "certified", cert.reason
+    assert _holds_on_samples(sys_, v, u, cert)
+    assert ("held below" in cert.reason) == held
+    if held:
         prob = Problem(sys_, v, u, Region(sys_.domain, 0.0), Condition())
         assert len(cert.counterexamples) and (prob.violation(cert.counterexamples).detach() >= 0).all()
+        with torch.no_grad():
+            assert float(v(cert.counterexamples).min()) > cert.level
 
 
 def test_discontinuous_where_in_v_is_refused():
