@@ -211,7 +211,7 @@ def reanalyse(out: Path) -> list[str]:
     and controller of every finished cell under ``out``, rewriting those two entries of its
     summary (a cell that ran before a detector fix then counts like the others). Returns one
     line per cell whose counts changed; figures are left as they were drawn."""
-    from nlc.report import detect
+    from nlc.report import detect, equilibrium_dicts
     from nlc.rundir import RUN_FILES, atomic_write_text, load_run
 
     changed = []
@@ -223,7 +223,7 @@ def reanalyse(out: Path) -> list[str]:
         cfg, system, vnet, ctrl = load_run(d)
         eqs, crit = detect(cfg, system, vnet, ctrl)
         before = (len(s.get("spurious_equilibria") or []), len(s.get("critical_points") or []))
-        s["spurious_equilibria"] = [p.as_dict() for p in eqs]
+        s["spurious_equilibria"] = equilibrium_dicts(vnet, eqs)
         s["critical_points"] = [p.as_dict() for p in crit]
         if (len(eqs), len(crit)) != before:
             changed.append(f"{d.name}: equilibria {before[0]} -> {len(eqs)}, critical points {before[1]} -> {len(crit)}")

@@ -78,6 +78,16 @@ ANALYSIS_KEYS = ("spurious_equilibria", "critical_points", "converged_fraction",
                  "roa_area_fraction_estimate", "simulated_roa_fraction", "simulated_roa_samples")
 
 
+def equilibrium_dicts(vnet, eqs) -> list[dict]:
+    """The summary's entries of the closed loop's other equilibria, each with ``V`` there: a
+    sublevel set of V that holds one cannot be certified, so the least of them caps the
+    certified level (path tracking's saddles at ``theta = +-pi``, benchmarks/README.md)."""
+    p = next(vnet.parameters())
+    with torch.no_grad():
+        return [e.as_dict() | {"V": float(vnet(torch.tensor([e.x], dtype=p.dtype, device=p.device))[0])}
+                for e in eqs]
+
+
 def summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall, certified_level=None) -> dict:
     summary = {
         "status": status, "iterations": len(history), "wall_time_s": wall,
@@ -102,7 +112,7 @@ def summarise(config, system, vnet, ctrl, history, status, wall, run_path, stall
     level, area = analysis.estimate_roa_level(vnet, system, ctrl, n_samples=50_000,
                                               exclude_radius=config.loop.exclude_radius)
     summary.update({
-        "spurious_equilibria": [p.as_dict() for p in eqs],
+        "spurious_equilibria": equilibrium_dicts(vnet, eqs),
         "critical_points": [p.as_dict() for p in crit],
         "converged_fraction": traj.converged_fraction,
         "n_trajectories": int(len(x0)),

@@ -23,6 +23,20 @@ def test_scalar_fig1_spurious_equilibria_with_zero_controller():
     assert kinds[round(P, 4)] == "unstable" and kinds[round(Q, 4)] == "stable"  # f' = -P(P-Q) > 0 at P
 
 
+def test_the_summarys_equilibria_carry_v_there():
+    """``equilibrium_dicts``: each entry is the detector's with ``V(x)`` added (here ``V = 2 x^2``
+    at the scalar system's two other equilibria P and Q)."""
+    import nlc.vnets as vnets
+    from nlc.report import equilibrium_dicts
+    sys = systems.make("scalar_fig1")
+    u = controllers.make("linear", sys, K=[[0.0]]).double()
+    eqs = closed_loop_equilibria(sys, u)
+    v = vnets.make("quadratic", 1, P=[[2.0]]).double()
+    got = equilibrium_dicts(v, eqs)
+    assert [{k: d[k] for k in d if k != "V"} for d in got] == [e.as_dict() for e in eqs]
+    assert [d["V"] for d in got] == pytest.approx([2 * e.x[0] ** 2 for e in eqs], rel=1e-6)  # P in float32
+
+
 def test_no_spurious_equilibria_under_strong_feedback():
     sys = systems.make("scalar_fig1")
     u = controllers.make("linear", sys, K=[[5.0]]).double()

@@ -69,6 +69,7 @@ def test_synthesis_quick_grid_writes_tables_and_skips_finished_cells(tmp_path, c
     again = json.loads(summ.read_text())
     for key in ("spurious_equilibria", "critical_points"):
         assert [p["x"] for p in again[key]] == pytest.approx([p["x"] for p in original[key]], abs=1e-9)
+    assert [p["V"] for p in again["spurious_equilibria"]] == pytest.approx([p["V"] for p in original["spurious_equilibria"]])
     assert again["status"] == original["status"]
     assert synthesis.main(["--reanalyse", "--out", str(tmp_path / "nowhere")]) == 2
 
