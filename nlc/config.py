@@ -80,6 +80,10 @@ class LoopConfig:
     final_check_factor: int = 4
     grad_clip: float = 10.0
     pretrain_steps: int = 500
+    #: the cegis loop's pre-training quadratic (``nlc.risk.pretrain_v``): "lqr" (the linearised
+    #: closed loop's Lyapunov matrix, ``Q = I``), "cost_to_go" (``Q = I + K^T K``: the Riccati
+    #: solution under an LQR gain, whose certified set on the cart-pole in Li et al.'s box is 30x
+    #: the Lyapunov matrix's), "norm" or "field:NAME"
     pretrain_target: str = "lqr"
     #: where V must decrease: "box" (the domain minus the ball) or "sublevel" (only inside
     #: ``{V <= level_fraction * min V on the domain boundary}``, re-estimated every iteration: the
