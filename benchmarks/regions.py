@@ -32,7 +32,6 @@ def ellipsoid_volume(cell_dir: Path, level: float) -> float | None:
     """The volume of ``{V <= level}`` where the cell's V is ``x^T P x`` (its Hessian at 0 over 2
     reproduces V at 256 states of the box to 1e-9) and the ellipsoid's bounding box lies in the
     domain; ``None`` otherwise (no networks on disk, or another V)."""
-    import copy
     import math
 
     import torch
@@ -41,9 +40,9 @@ def ellipsoid_volume(cell_dir: Path, level: float) -> float | None:
     if not (cell_dir / "vnet.pt").is_file():
         return None
     _, system, vnet, _ = load_run(cell_dir)
-    v = copy.deepcopy(vnet).double()
+    v = vnet.double()
     n = system.n_states
-    P = torch.func.hessian(lambda z: v(z[None])[0])(torch.zeros(n, dtype=torch.float64)).detach() / 2
+    P = v.value_grad_hessian(torch.zeros(1, n, dtype=torch.float64))[2][0] / 2
     x = system.domain.sample(256, torch.Generator().manual_seed(0), dtype=torch.float64)
     with torch.no_grad():
         vx = v(x)

@@ -671,27 +671,28 @@ def _ladder(spend: _Spend, problem_at, level: float, steps: int, first, v64):
     the counterexamples found: which points a search finds first depends on its order (serial
     or split), and the level certified must be a function of the claim alone. A rung whose set
     holds a proved counterexample is false, so a sound search would refute it: it is not tried."""
-    refuted = first.points if first.status == Status.COUNTEREXAMPLES and len(first.points) else None
-    cap = math.inf
-    if refuted is not None:
+    def least(pts):  # the least V at the points
         with torch.no_grad():
-            cap = float(v64(refuted).min())
+            return float(v64(pts).min())
+
+    refuted = first.points if first.status == Status.COUNTEREXAMPLES and len(first.points) else None
+    cap = math.inf if refuted is None else least(refuted)
     # the lowest rung: 2^-(steps - 1) of the top level, or the first rung below every point found
-    # with V' >= 0 (down to 2^-_DEEPEST of it; a rung refuted there sends the search lower)
+    # with V' >= 0 (down to 2^-_DEEPEST of it; a rung refuted there sends it lower)
     k = steps - 1
     while True:
-        while not level / 2 ** k < cap and k < _DEEPEST:
+        while not level / 2 ** k < cap:
+            if k >= _DEEPEST:
+                return None, refuted
             k += 1
-        rung = level / 2 ** k
-        res = spend.attempt(problem_at(rung), 1.0) if rung < cap else None
+        res = spend.attempt(problem_at(level / 2 ** k), 1.0)
         if res is not None and res.status == Status.VERIFIED:
             break
-        if res is None or res.status != Status.COUNTEREXAMPLES or not len(res.points) or k >= _DEEPEST:
+        if res is None or res.status != Status.COUNTEREXAMPLES or not len(res.points):
             return None, refuted
         refuted = res.points if refuted is None else torch.cat([refuted, res.points.to(refuted)])
-        with torch.no_grad():
-            cap = min(cap, float(v64(res.points).min()))
-    proved = rung
+        cap = min(cap, least(res.points))
+    proved = level / 2 ** k
     for rung in [level / 2 ** j for j in range(k - 1, 0, -1)]:
         if not rung < cap:
             break
@@ -703,10 +704,13 @@ def _ladder(spend: _Spend, problem_at, level: float, steps: int, first, v64):
     for _ in range(_REFINEMENTS):
         mid = 0.5 * (low + high)
         rung = base * 2.0 ** mid
-        res = spend.attempt(problem_at(rung), 1.0) if rung < cap else False
+        if not rung < cap:  # its set holds a point with V' >= 0
+            high = mid
+            continue
+        res = spend.attempt(problem_at(rung), 1.0)
         if res is None:
             break  # the budget is spent
-        if res is not False and res.status == Status.VERIFIED:
+        if res.status == Status.VERIFIED:
             low, proved = mid, rung
         else:
             high = mid
@@ -739,8 +743,8 @@ def _certified(system, v64, loc, c, top, refuted, spend) -> Certificate:
     """The certificate of ``{V <= c}``; ``refuted``: the points where ``V' >= 0`` was found at
     the ``top`` level or the ladder's rungs, above ``c`` (the set is true but held below them)."""
     frac, samples = sublevel_fraction(system, v64, c)
-    held = "" if refuted is None else (f"; held below {len(refuted)} points with V' >= 0 found at the "
-                                        f"top level {top:.4g} and the rungs refuted below it")
+    held = "" if refuted is None else (f"; held below {len(refuted)} points with V' >= 0 found at or below "
+                                        f"the top level {top:.4g}")
     return Certificate(certified=True, status="certified",
                        reason="local quadratic certificate + V' < 0 proved on the sublevel set outside the local "
                               "ellipsoid" + held,
