@@ -52,6 +52,9 @@ def main(argv=None) -> int:
                    help="the certificate's budget (default the verifier's, as nlc.verify: the cart-pole example's "
                         "top level needs about 200,000 of the half it gets)")
     p.add_argument("--no-certify", action="store_true", help="time the bounds only")
+    p.add_argument("--fills", type=int, nargs="+", default=None,
+                   help="certify once per fill (IntervalVerifier's; default the verifier's): a bound on a GPU "
+                        "costs little per box, so fuller batches may pay more there")
     a = p.parse_args(argv)
     import torch
     from falsifiers import search_device
@@ -82,16 +85,21 @@ def main(argv=None) -> int:
                 first, diff = rows, "-"
             else:
                 diff = f"{max(_difference(u, f) for (_, _, u), (_, _, f) in zip(rows, first)):.1e}"
-            tail = "- | - | - | -"
-            if not a.no_certify:
+            if a.no_certify:
+                print(f"| {name} | {device} | {cells} | {diff} | - | - | - | - |", flush=True)
+                continue
+            for fill in a.fills or [None]:
                 synchronize(device)
                 t = time.perf_counter()
                 budget = {} if a.max_boxes is None else {"max_boxes": a.max_boxes}
+                if fill is not None:
+                    budget["fill"] = fill
                 cert = certify(system, vnet, ctrl, device=device, **budget)
                 synchronize(device)
                 level = "-" if cert.level is None else f"{cert.level:.6g}"
                 tail = f"{cert.status} | {level} | {cert.boxes:,} | {time.perf_counter() - t:.1f}"
-            print(f"| {name} | {device} | {cells} | {diff} | {tail} |", flush=True)
+                label = device if fill is None else f"{device}, fill {fill}"
+                print(f"| {name} | {label} | {cells} | {diff} | {tail} |", flush=True)
     return 0
 
 

@@ -356,7 +356,7 @@ class Affine:
         a = None
         if self.a is not None:
             ad = _value_dim(axis) % self.a.dim()
-            a = torch.matmul(W, self.a.movedim(ad, -2)).movedim(-2, ad)
+            a = torch.matmul(self.a.movedim(ad, -1), W.T).movedim(-1, ad)  # one mm over every box and slope
         k = W.shape[1] + 1
         iv = self.interval().linear_along(weight, bias, axis)
         return _make(out_c.movedim(-1, axis), a, out_e.movedim(-1, axis), self.h, err.movedim(-1, axis), k, iv)

@@ -50,6 +50,8 @@ __all__ = ["DEFAULT_MAX_BOXES", "RELAXATIONS", "Relaxation", "register_relaxatio
 _JET = JetOps()
 #: the verifier's default budget of boxes (a run that needs more says so: ``unknown``, ``max_boxes``)
 DEFAULT_MAX_BOXES = 1_000_000
+#: :class:`IntervalVerifier`'s ``fill``: the batch its splits aim at where the tree is narrow
+DEFAULT_FILL = 256
 
 
 def _closed_loop(problem: Problem, x):
@@ -318,6 +320,7 @@ class _Budget:
     batch: int
     min_width: float
     max_points: int
+    fill: int = 0  # split undecided boxes into up to this many children a batch (0: bisect once)
 
 
 def _frame(region, device=None):
@@ -356,6 +359,34 @@ def bisect(lo, hi, axis):
     hi_left[rows, axis] = mid
     lo_right[rows, axis] = mid
     return torch.cat([lo, lo_right]), torch.cat([hi_left, hi])
+
+
+def _times(k: int, fill: int) -> int:
+    """How many bisections each of ``k`` undecided boxes gets: one, or more while their
+    children stay within ``fill`` (at most 8)."""
+    t = 1
+    while t < 8 and k << (t + 1) <= fill:
+        t += 1
+    return t
+
+
+def _split(lo, hi, key, min_w, times: int):
+    """Each box ``[lo, hi]`` bisected ``times`` times, each time along the side of greatest
+    ``key`` (``(B, n)``), which halves on a side that was split (a width, or an estimate of
+    what the side's width adds to the bound). The children tile their box exactly."""
+    for i in range(times):
+        axis = torch.argmax(key, dim=-1)
+        lo, hi = bisect(lo, hi, axis)
+        if i + 1 == times:
+            break
+        rows = torch.arange(len(axis), device=key.device)
+        key = key.clone()
+        key[rows, axis] = key[rows, axis] * 0.5
+        key = torch.cat([key, key])
+        key = torch.where(hi - lo > min_w, key, -math.inf)
+        if not bool(torch.isfinite(key.max(-1).values).all()):
+            break  # a child at the minimum width on every side
+    return lo, hi
 
 
 def _initial_boxes(region, k: int, device=None):
@@ -444,7 +475,7 @@ def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
                 known = torch.isfinite(score).all(-1, keepdim=True)
                 key = torch.where(known, score + 1e-12 * key, key)
                 key = torch.where(width > min_w, key, -math.inf)  # a side at the minimum width stays
-            stack.append(bisect(lo, hi, torch.argmax(key, dim=-1)))
+            stack.append(_split(lo, hi, key, min_w, _times(len(lo), b.fill)))
     stats = {"boxes": processed, "evaluations": processed, "proved_boxes": proved, "max_proved_bound": worst,
              "wall_time_s": time.perf_counter() - t0}
     return _outcome(stop_reason, [torch.stack([a, c], 1) for a, c in stack], unknown, found, found_val, stats,
@@ -499,9 +530,12 @@ def branch_and_bound(region, decide, confirm=None, settings=None, device=None) -
     :class:`nlc.cluster.DaskExecutor`), the frontier is dealt out in rounds: each round splits
     the undecided boxes into ``4 x workers`` pieces, each worker runs this same search on its
     piece with an equal share of what is left of the budget, and the boxes its share did not
-    decide go back into the next round's frontier. Every box is bounded and split exactly as in
-    the serial search (its fate depends on it alone), so a search that completes processes the
-    same boxes and gives the same verdict; with counterexamples the points found may differ.
+    decide go back into the next round's frontier. With ``fill=0`` every box is bounded and split
+    exactly as in the serial search (its fate depends on it alone), so a search that completes
+    processes the same boxes and gives the same verdict; with counterexamples the points found
+    may differ. With ``fill > 0`` how many pieces a box is split into depends on how many boxes
+    are undecided beside it, so the pieces' box counts differ from the serial search's (each
+    verdict is sound either way).
 
     ``device``: where the boxes are made, bounded and split (``decide`` and ``confirm`` get
     tensors on it; the result's tensors are on it too).
@@ -510,7 +544,7 @@ def branch_and_bound(region, decide, confirm=None, settings=None, device=None) -
     t0 = time.perf_counter()
     lo, hi = _initial_boxes(region, s.initial_splits, device)
     executor = getattr(s, "executor", None)
-    budget = lambda boxes, secs: _Budget(boxes, secs, s.batch, s.min_width, s.max_points)
+    budget = lambda boxes, secs: _Budget(boxes, secs, s.batch, s.min_width, s.max_points, getattr(s, "fill", 0))
     if executor is None:
         return _serial(region, decide, confirm, budget(s.max_boxes, s.time_limit), lo, hi)
     workers = max(1, int(getattr(executor, "workers", 1)))
@@ -578,13 +612,20 @@ class IntervalVerifier(Falsifier):
             centred form sensitivity needs up to 1.3x fewer.
         executor: run the search on several processes (see :func:`branch_and_bound`):
             ``nlc.cluster.DaskExecutor`` on a local or a remote Dask cluster; ``None``: serial.
+        fill: where fewer boxes are undecided than this, each is split into up to ``fill / k``
+            pieces at once (``k`` undecided, up to 8 bisections each) instead of two, so that
+            the next batch is about ``fill`` boxes; 0 bisects once. A bound costs a fixed
+            overhead per operation plus a share per box, and a narrow tree (the 2-state
+            certificates are 20-30 levels deep and at most a few hundred boxes wide) pays the
+            overhead at every level: more boxes in fewer, fuller batches. Measured in
+            ``benchmarks/README.md`` ("Fuller batches"); the verdicts' soundness does not depend on it.
     """
 
     sound = True
 
     def __init__(self, max_boxes: int = DEFAULT_MAX_BOXES, time_limit: float | None = None, batch: int = 8192,
                  min_width: float = 1e-7, initial_splits: int = 8, relaxation: str = "affine",
-                 max_points: int = 512, branching: str = "widest", executor=None):
+                 max_points: int = 512, branching: str = "widest", executor=None, fill: int = DEFAULT_FILL):
         self.max_boxes = _positive("interval max_boxes", max_boxes)
         self.time_limit = None if time_limit is None else _positive("interval time_limit", time_limit, float)
         self.batch = _positive("interval batch", batch)
@@ -598,6 +639,9 @@ class IntervalVerifier(Falsifier):
         if executor is not None and not callable(getattr(executor, "map", None)):
             raise ParameterError(f"interval executor must have a map(fn, items) method, got {type(executor).__name__}")
         self.executor = executor
+        if int(fill) != fill or fill < 0:
+            raise ParameterError(f"interval fill must be an integer >= 0, got {fill!r}")
+        self.fill = int(fill)
 
     def _run(self, problem: Problem, warm_starts=None) -> Result:
         region = problem.region

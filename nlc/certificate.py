@@ -47,7 +47,7 @@ from falsifiers import Condition, Problem, Region, Result, Status, search_device
 from falsifiers.affine import AFFINE, Affine
 from falsifiers.interval import INTERVAL, Interval, Jet, JetOps, nan_to
 from falsifiers.coords import Coordinates
-from falsifiers.verify import DEFAULT_MAX_BOXES, IntervalVerifier, bisect, bound_value, grid_cells
+from falsifiers.verify import DEFAULT_FILL, DEFAULT_MAX_BOXES, IntervalVerifier, bisect, bound_value, grid_cells
 from nlc_registry import ParameterError
 from systems import Box
 from .lqr import LMIError, lyapunov_matrix
@@ -436,7 +436,7 @@ class SublevelHull:
 
 
 def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxation: str, branching: str,
-                    executor=None, factor: float = 32.0, device=None) -> tuple[np.ndarray, float, float, int]:
+                    executor=None, factor: float = 32.0, device=None, fill: int = DEFAULT_FILL) -> tuple[np.ndarray, float, float, int]:
     """The local ellipsoid grown by branch and bound on the quadratic ``W = x^T P x`` itself.
 
     Shell by shell (``gamma`` times ``factor`` each: 32, about 5.7 in radius; measured against 4,
@@ -483,7 +483,7 @@ def _grow_ellipsoid(system, c64, loc: LocalCertificate, max_boxes: int, relaxati
         r_excl = r0 if proved is None else math.sqrt(proved * _SAFETY / p_norm) * (1 - 1e-9)
         region = Region(system.domain, r_excl, level=g, transform=transform, exclude_ellipsoid=excluded)
         res = IntervalVerifier(max_boxes=max_boxes - used, relaxation=relaxation, branching=branching,
-                               executor=executor)(Problem(system, W, c64, region, Condition()))
+                               executor=executor, fill=fill)(Problem(system, W, c64, region, Condition()))
         used += res.stats.get("boxes", 0)
         if res.status != Status.VERIFIED:
             break
@@ -511,7 +511,7 @@ def whitening_form(v64, loc: LocalCertificate, n: int) -> np.ndarray:
 def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int = DEFAULT_MAX_BOXES,
             level_steps: int = 6, annulus_verifier=None, relaxation: str = "affine",
             branching: str = "widest", executor=None, coordinates: str = "auto",
-            grow: bool | None = None, device="cpu") -> Certificate:
+            grow: bool | None = None, device="cpu", fill: int = DEFAULT_FILL) -> Certificate:
     """Certify asymptotic stability of the origin with region of attraction ``{V <= c2}``.
 
     The certified level ``c2``: first just below a sound lower bound of ``V`` on the domain
@@ -543,6 +543,10 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
     took the whole budget; in 2-D the shells cost more boxes than they save (measured in
     ``benchmarks/README.md``, "The verifier at 4 and 6 states").
 
+    ``fill``: where the tree is narrow, split each undecided box into enough pieces that a batch
+    holds about ``fill`` boxes (``IntervalVerifier``'s ``fill``; 0 bisects once): fewer, fuller
+    bounds, the same verdicts. On a device where a bound costs little per box, more pays.
+
     ``device``: the torch device every branch and bound runs on (``"cpu"``, ``"cuda"``,
     ``"cuda:1"``, ...): the boxes, the networks' float64 copies and every bound live there. The
     premises, the local certificate and the samples stay on the CPU, and the verdict is the
@@ -561,8 +565,10 @@ def certify(system, vnet, ctrl, time_limit: float | None = None, max_boxes: int 
         grow = system.n_states >= 4
     if annulus_verifier is not None and not getattr(annulus_verifier, "sound", False):
         raise ParameterError(f"certify needs a sound verifier for the annulus, got {type(annulus_verifier).__name__}")
+    if isinstance(fill, bool) or not isinstance(fill, int) or fill < 0:
+        raise ParameterError(f"certify fill must be an int >= 0, got {fill!r}")
     settings = CertifySettings(time_limit, max_boxes, level_steps, annulus_verifier, relaxation, branching, executor,
-                               coordinates, grow, search_device(device))
+                               coordinates, grow, search_device(device), fill)
     report = {}
     cert = _certify(system, vnet, ctrl, settings, report)
     cert.coordinates = coordinates
@@ -585,6 +591,7 @@ class CertifySettings:
     coordinates: str
     grow: bool
     device: torch.device = torch.device("cpu")
+    fill: int = DEFAULT_FILL
 
 
 class _Spend:
@@ -613,7 +620,7 @@ class _Spend:
             return None
         self.stopped_by = None
         return IntervalVerifier(max_boxes=max(1, int((s.max_boxes - self.boxes) * share)), time_limit=t,
-                                relaxation=s.relaxation, branching=s.branching, executor=s.executor)
+                                relaxation=s.relaxation, branching=s.branching, executor=s.executor, fill=s.fill)
 
     def attempt(self, problem: Problem, share: float):
         """Step 2 at the problem's level: ``V > level`` on the domain boundary, then ``V' < 0``
@@ -802,7 +809,8 @@ def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
     # E grown shell by shell on x^T P x itself (a fifth of the budget); the ball skipped around
     # 0 lies in it (p_norm r^2 < gamma)
     P_e, gamma_e, r_ball, spend.boxes = _grow_ellipsoid(system, cd, loc, max(1, s.max_boxes // 5) if s.grow else 0,
-                                                        s.relaxation, s.branching, s.executor, device=s.device)
+                                                        s.relaxation, s.branching, s.executor, device=s.device,
+                                                        fill=s.fill)
     loc.grown_gamma, loc.grown_P = gamma_e, np.asarray(P_e).tolist()
     ellipsoid = (tuple(map(tuple, np.asarray(P_e))), gamma_e)
     # the top level: below a sound minimum of V on the boundary, which proves the boundary for

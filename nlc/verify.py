@@ -25,8 +25,18 @@ import json
 import sys
 from pathlib import Path
 
-from falsifiers.verify import DEFAULT_MAX_BOXES, RELAXATIONS
+from falsifiers.verify import DEFAULT_FILL, DEFAULT_MAX_BOXES, RELAXATIONS
 from .cli import EXIT_NOT_CERTIFIED, EXIT_OK, EXIT_RUNTIME, Parser, fail
+
+
+def _count(text):
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return v
 
 
 def _positive(kind):
@@ -65,6 +75,9 @@ def parser() -> argparse.ArgumentParser:
                    help="how a box is bounded (default affine: the linear relaxation)")
     p.add_argument("--branching", choices=("widest", "sensitivity"), default="widest",
                    help="which side of a box is split (default widest)")
+    p.add_argument("--fill", type=_count, default=DEFAULT_FILL,
+                   help=f"where few boxes are undecided, split each into enough pieces to bound about FILL "
+                        f"boxes at once (default {DEFAULT_FILL}; 0 bisects once; more pays on a GPU)")
     p.add_argument("--coordinates", choices=("auto", "state", "whitened"), default="auto",
                    help="split boxes of the state or of z = L^T x, with L L^T the local certificate's P "
                         "(default auto: the state up to 3 states, whitened above)")
@@ -117,7 +130,7 @@ def _run_dir(args) -> int:
             executor = DaskExecutor.local(args.jobs)
         cert = certify(system, vnet, ctrl, time_limit=args.time_limit, max_boxes=args.max_boxes,
                        relaxation=args.relaxation, branching=args.branching, executor=executor,
-                       coordinates=args.coordinates, device=args.device)
+                       coordinates=args.coordinates, device=args.device, fill=args.fill)
     except UsageError as e:
         return fail(str(e))
     except (RunFailure, OSError) as e:
@@ -206,7 +219,7 @@ def _external(args) -> int:
         if not band:
             cert = certify(system, vnet, ctrl, time_limit=args.time_limit, max_boxes=args.max_boxes,
                            relaxation=args.relaxation, branching=args.branching, coordinates=args.coordinates,
-                           device=args.device)
+                           device=args.device, fill=args.fill)
             return _report(cert, args)
         cert = certify_band(system, vnet, ctrl, args.band[0], args.band[1], box=system.domain,
                             max_boxes=args.max_boxes, relaxation=args.relaxation, time_limit=args.time_limit,

@@ -297,12 +297,21 @@ def test_nlc_verify_json_and_budgets(tmp_path, capsys):
     assert verify_main([str(tmp_path), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["status"] == "certified" and out["boxes"] > 0 and out["stopped_by"] is None
+    full = out
     assert verify_main([str(tmp_path), "--json", "--max-boxes", "100"]) == 1
     out = json.loads(capsys.readouterr().out)
     assert out["status"] == "unknown" and out["stopped_by"] == "max_boxes"
     for bad in (["--max-boxes", "0"], ["--max-boxes", "x"], ["--time-limit", "-1"]):
         assert verify_main([str(tmp_path), *bad]) == 2
         assert "expected a positive" in capsys.readouterr().err
+    assert verify_main([str(tmp_path), "--fill", "-1"]) == 2
+    assert "expected an integer >= 0" in capsys.readouterr().err
+    # bisected once or split to fill the batches: the same level (the same rungs are proved)
+    assert verify_main([str(tmp_path), "--json", "--fill", "0"]) == 0
+    once = json.loads(capsys.readouterr().out)
+    assert once["status"] == "certified" and once["level"] == full["level"]
+    with pytest.raises(ValueError, match="fill"):
+        certify(*_lqr_pair()[:3], fill=-2)
 
 
 def test_nlc_verify_scheduler_errors(tmp_path, capsys):

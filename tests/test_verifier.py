@@ -357,19 +357,78 @@ def test_parallel_search_on_a_local_cluster_gives_the_serial_verdict_and_boxes(t
     prob = _linear_quadratic(box=0.3)
     from tests.test_falsifiers import _problem
     bad = _problem(threshold=1e-7)
-    serial = falsifiers.make("interval")(prob)
+    serial = falsifiers.make("interval", fill=0)(prob)
     serial_bad = falsifiers.make("interval")(bad)
     ex = threaded_executor
-    par = falsifiers.make("interval", executor=ex)(prob)
+    par = falsifiers.make("interval", executor=ex, fill=0)(prob)
+    par_filled = falsifiers.make("interval", executor=ex)(prob)
     par_bad = falsifiers.make("interval", executor=ex)(bad)
     small = falsifiers.make("interval", executor=ex, max_boxes=10, initial_splits=2)(prob)
-    assert serial.status == par.status == Status.VERIFIED
+    assert serial.status == par.status == par_filled.status == Status.VERIFIED
+    # bisected once, every box's fate is its own: the same boxes; with fill the pieces split
+    # differently (their batches are narrower), the verdict is the same
     assert par.stats["boxes"] == serial.stats["boxes"] and par.stats["workers"] == 2
     assert serial_bad.status == par_bad.status == Status.COUNTEREXAMPLES
     assert (bad.violation(par_bad.points).detach() >= 0).all()
     assert small.status == Status.UNKNOWN and small.stats["stop_reason"] == "max_boxes"
     with pytest.raises(ValueError, match="executor"):
         falsifiers.make("interval", executor=object())
+
+
+# -- fuller batches (IntervalVerifier's fill) --------------------------------------------------
+@pytest.mark.parametrize("times,score", [(1, False), (3, False), (5, True), (8, True)])
+def test_split_tiles_each_box_exactly(times, score):
+    from falsifiers.verify import _split
+    gen = GEN(times)
+    lo = torch.rand(7, 3, generator=gen, dtype=torch.float64) - 1
+    hi = lo + torch.rand(7, 3, generator=gen, dtype=torch.float64) * torch.tensor([1.0, 0.1, 3.0], dtype=torch.float64)
+    key = torch.rand(7, 3, generator=gen, dtype=torch.float64) if score else (hi - lo)
+    clo, chi = _split(lo, hi, key, torch.full((3,), 1e-9, dtype=torch.float64), times)
+    assert len(clo) == 7 * 2 ** times
+    parent = torch.arange(7).repeat(2 ** times)  # bisect keeps the children of box i at i mod B
+    assert (clo >= lo[parent]).all() and (chi <= hi[parent]).all() and (chi > clo).all()
+    vol = (chi - clo).prod(-1)
+    assert torch.allclose(torch.zeros(7, dtype=torch.float64).index_add(0, parent, vol), (hi - lo).prod(-1))
+    # every sampled point of a box lies in one of its children (the split covers it)
+    x = lo[parent[:7]] + (hi - lo)[parent[:7]] * torch.rand(7, 3, generator=gen, dtype=torch.float64)
+    inside = ((clo[None] <= x[:, None]) & (x[:, None] <= chi[None])).all(-1) & (parent[None] == torch.arange(7)[:, None])
+    assert inside.any(-1).all()
+
+
+def test_split_without_score_halves_the_widest_side_in_turn():
+    from falsifiers.verify import _split
+    lo, hi = torch.zeros(1, 2, dtype=torch.float64), torch.tensor([[4.0, 1.0]], dtype=torch.float64)
+    clo, chi = _split(lo, hi, hi - lo, torch.full((2,), 1e-9, dtype=torch.float64), 3)
+    # 4 x 1 -> 2 x 1 -> 1 x 1 -> 0.5 x 1 (a tie goes to the first axis, as argmax's does)
+    assert torch.equal(chi - clo, torch.tensor([[0.5, 1.0]] * 8, dtype=torch.float64))
+    assert sorted(clo[:, 0].tolist()) == [0.5 * i for i in range(8)]
+
+
+def test_times_fills_a_narrow_batch_and_bisects_a_wide_one_once():
+    from falsifiers.verify import _times
+    assert _times(1000, 256) == 1 and _times(100, 0) == 1
+    assert _times(64, 256) == 2 and _times(1, 256) == 8 and _times(3, 256) == 6
+
+
+def test_fill_gives_the_same_verdicts_in_fewer_batches(monkeypatch):
+    import falsifiers.verify as fv
+    from tests.test_falsifiers import _problem
+    sizes = []
+    orig = fv.bound_violation
+    monkeypatch.setattr(fv, "bound_violation", lambda p, lo, hi, *a, **k: (sizes.append(len(lo)), orig(p, lo, hi, *a, **k))[1])
+    runs = {}
+    for fill in (0, 256):
+        sizes.clear()
+        ok = falsifiers.make("interval", fill=fill)(_linear_quadratic())
+        bad = falsifiers.make("interval", fill=fill)(_problem(threshold=1e-7))
+        runs[fill] = (ok, bad, len(sizes))
+    for fill, (ok, bad, _) in runs.items():
+        assert ok.status == Status.VERIFIED, fill
+        assert bad.status == Status.COUNTEREXAMPLES, fill
+        assert (_problem(threshold=1e-7).violation(bad.points).detach() >= 0).all()
+    assert runs[256][2] < runs[0][2]
+    with pytest.raises(ValueError, match="fill"):
+        falsifiers.make("interval", fill=-1)
 
 
 # -- whitened coordinates (falsifiers.coords) ---------------------------------------------------
