@@ -57,7 +57,7 @@ def synchronize(device):
         torch.cuda.synchronize(device)
 
 
-def _certify(system, vnet, ctrl, relaxation: str, max_boxes: int, levels: bool):
+def _certify(system, vnet, ctrl, relaxation: str, max_boxes: int, levels: bool, fill=None):
     import falsifiers.verify as fv
     from nlc.certificate import certify
 
@@ -71,7 +71,8 @@ def _certify(system, vnet, ctrl, relaxation: str, max_boxes: int, levels: bool):
     fv.bound_violation = counted  # the verifier's decide calls it through the module
     try:
         t = time.perf_counter()
-        cert = certify(system, vnet, ctrl, max_boxes=max_boxes, relaxation=relaxation)
+        cert = certify(system, vnet, ctrl, max_boxes=max_boxes, relaxation=relaxation,
+                       **({} if fill is None else {"fill": fill}))
         wall = time.perf_counter() - t
     finally:
         fv.bound_violation = original
@@ -91,25 +92,32 @@ def main(argv=None) -> int:
     p.add_argument("--no-certify", action="store_true", help="time the bounds only")
     p.add_argument("--levels", action="store_true", help="print the batch sizes of the certificate's searches")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--fills", type=int, nargs="+", default=None,
+                   help="certify once per fill (the verifier's fuller batches; default its default), in turn, "
+                        "--rounds times")
+    p.add_argument("--rounds", type=int, default=1, help="with --fills: how many times to go through them")
     a = p.parse_args(argv)
     import torch
     from nlc.rundir import load_run
 
     torch.set_num_threads(a.threads)
     head = " | ".join(f"B = {b}: ms, boxes/s" for b in a.batches)
-    print(f"| run | states | {head} | certificate | boxes | s | boxes/s | bound calls |")
-    print("|" + " --- |" * (7 + len(a.batches)))
+    print(f"| run | states | {head} | fill | certificate | boxes | s | boxes/s | bound calls |")
+    print("|" + " --- |" * (8 + len(a.batches)))
     for d in a.run_dirs:
         _, system, vnet, ctrl = load_run(d)
         v64, c64 = copy.deepcopy(vnet).double(), copy.deepcopy(ctrl).double()
         rows = bound_rows(system, v64, c64, a.relaxation, a.width, a.reps, a.batches)
         cells = " | ".join(f"{dt * 1e3:.0f}, {b / dt:,.0f}" for b, dt, _ in rows)
+        name = d.rstrip('/').split('/')[-1]
         if a.no_certify:
-            tail = "- | - | - | - | -"
-        else:
-            cert, wall, sizes = _certify(system, vnet, ctrl, a.relaxation, a.max_boxes, a.levels)
+            print(f"| {name} | {system.n_states} | {cells} | - | - | - | - | - | - |")
+            continue
+        for fill in (a.fills or [None]) * (a.rounds if a.fills else 1):
+            cert, wall, sizes = _certify(system, vnet, ctrl, a.relaxation, a.max_boxes, a.levels, fill)
             tail = f"{cert.status} | {cert.boxes:,} | {wall:.1f} | {cert.boxes / wall:,.0f} | {len(sizes)}"
-        print(f"| {d.rstrip('/').split('/')[-1]} | {system.n_states} | {cells} | {tail} |")
+            print(f"| {name} | {system.n_states} | {cells} | {'default' if fill is None else fill} | {tail} |",
+                  flush=True)
     return 0
 
 

@@ -143,8 +143,7 @@ def local_certificate(system, ctrl, splits: int | None = None, radii: int = 30) 
     in all, 16 per axis in 2-D, 3 in 6-D, so that second-order jets stay affordable)."""
     c64 = copy.deepcopy(ctrl).cpu().double()
     n = system.n_states
-    x0 = torch.zeros(n, dtype=torch.float64)
-    A = torch.autograd.functional.jacobian(lambda z: system.f(z, c64(z)), x0).numpy()
+    A = system.linearize_closed_loop(c64)
     eig = np.linalg.eigvals(A)
     if eig.real.max() >= 0:
         return LocalCertificate(False, f"the closed loop linearised at 0 is not Hurwitz (eigenvalues {np.round(eig, 4).tolist()}): "

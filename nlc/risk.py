@@ -105,11 +105,11 @@ def pretrain_matrix(system, ctrl, target: str):
     n = system.n_states
     if target not in ("lqr", "cost_to_go"):
         return 0.1 * np.eye(n)
-    x0 = torch.zeros(n, dtype=torch.float64)
     c64 = copy.deepcopy(ctrl).double()
-    A = torch.autograd.functional.jacobian(lambda z: system.f(z, c64(z)), x0).numpy()
+    A = system.linearize_closed_loop(c64)
     Q = np.eye(n)
     if target == "cost_to_go":
+        x0 = torch.zeros(n, dtype=torch.float64)
         K = -torch.autograd.functional.jacobian(lambda z: c64(z[None])[0], x0).numpy().reshape(-1, n)
         Q = Q + K.T @ K
     try:

@@ -176,6 +176,13 @@ class System(abc.ABC):
         a, b = torch.autograd.functional.jacobian(self.f, (x0, u0))
         return a.detach().numpy().copy(), b.detach().numpy().copy()
 
+    def linearize_closed_loop(self, controller, dtype=torch.float64) -> np.ndarray:
+        """``d/dx f(x, u(x))`` at ``x = 0`` by autograd, for a callable ``controller`` that maps
+        ``(*, n)`` states to ``(*, m)`` inputs in ``dtype`` (a float64 copy of a network, say)."""
+        x0 = torch.zeros(self.n_states, dtype=dtype)
+        a = torch.autograd.functional.jacobian(lambda z: self.f(z, controller(z)), x0)
+        return a.detach().numpy().copy()
+
     def closed_loop(self, x: torch.Tensor, controller) -> torch.Tensor:
         """``f(x, u(x))``, ``(*, n) -> (*, n)``."""
         return self.f(x, controller(x))

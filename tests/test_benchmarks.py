@@ -262,7 +262,13 @@ def test_verify_throughput_prints_a_row_per_run(capsys):
     assert len(lines) == 3 and lines[0].count("|") == lines[2].count("|")
     cols = [c.strip() for c in lines[2].strip("|").split("|")]
     assert cols[0] == "paper_eq12__cegis__polarnet__s0" and cols[1] == "2"
-    assert cols[4] in ("certified", "unknown") and int(cols[5].replace(",", "")) > 0
+    assert cols[4] == "default" and cols[5] in ("certified", "unknown") and int(cols[6].replace(",", "")) > 0
+    # one certificate row per fill, with that fill's own box count and bound calls
+    assert verify_throughput.main([card, "--batches", "4", "--reps", "1", "--max-boxes", "300",
+                                   "--fills", "0", "64"]) == 0
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in capsys.readouterr().out.strip().splitlines()[2:]]
+    assert [r[3] for r in rows] == ["0", "64"]
+    assert int(rows[0][-1]) > int(rows[1][-1])  # bisected once: more calls of the bound
 
 
 def test_bound_tightness_prints_a_row_per_run_and_a_sound_bound(capsys):
@@ -292,6 +298,10 @@ def test_gpu_check_compares_devices_and_refuses_a_missing_one(capsys):
     assert len(lines) == 5 and all(line.count("|") == lines[1].count("|") for line in lines[1:])
     cols = [c.strip() for c in lines[4].strip("|").split("|")]
     assert cols[:2] == ["card", "cpu"] and cols[4] == "0.0e+00"
+    assert gpu_check.main(["--devices", "cpu", "--runs", "card", "--batches", "8", "--reps", "1", "--max-boxes", "100",
+                           "--fills", "64"]) == 0
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in capsys.readouterr().out.strip().splitlines()[3:]]
+    assert [r[1] for r in rows] == ["cpu, fill 64"] and rows[0][-4] in ("certified", "unknown")
     assert gpu_check.main(["--devices", "tpu"]) == 3
     assert "'cpu', 'cuda' or 'cuda:N'" in capsys.readouterr().err
     if not torch.cuda.is_available():

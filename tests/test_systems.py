@@ -157,6 +157,18 @@ def test_linearisation_matches_central_finite_differences(name):
     assert B.shape == (n, m)
 
 
+@pytest.mark.parametrize("name", systems.names())
+def test_closed_loop_linearisation_is_a_plus_b_k_under_a_linear_input(name):
+    """``linearize_closed_loop`` (the local certificate's and the pre-training's A) against the
+    chain rule: ``A + B K`` for ``u = K x + 0.1 (K x)^2`` (whose square has no slope at 0)."""
+    sys_ = systems.make(name)
+    A, B = sys_.linearize()
+    n, m = sys_.n_states, sys_.n_inputs
+    K = torch.randn(m, n, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    ctrl = lambda x: x @ K.T + 0.1 * (x @ K.T) ** 2
+    np.testing.assert_allclose(sys_.linearize_closed_loop(ctrl), A + B @ K.numpy(), rtol=1e-12, atol=1e-12)
+
+
 AUTONOMOUS = [n for n in systems.names() if systems.make(n).n_inputs == 0]
 
 
