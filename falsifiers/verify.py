@@ -41,8 +41,8 @@ import torch
 
 from nlc_registry import ParameterError
 from .base import Falsifier, Problem, Result, Status, register
-from .affine import AFFINE, AFFINE_JET, Affine, dot
-from .interval import INTERVAL, Interval, Jet, JetOps, nan_to
+from .affine import AFFINE, AFFINE_JET, Affine, _frame as _affine_frame, _pad, dot
+from .interval import _EPS, _TINY, INTERVAL, Interval, Jet, JetOps, _up, nan_to
 
 __all__ = ["DEFAULT_MAX_BOXES", "RELAXATIONS", "Relaxation", "register_relaxation", "relaxation_named",
            "IntervalVerifier", "bound_violation", "bound_value", "bound_quadratic", "branch_and_bound", "BranchAndBound"]
@@ -91,7 +91,9 @@ class Relaxation:
 
     ``violation(problem, lo, hi) -> (upper, value, sens)``: ``(B,)`` upper bounds of ``V' +
     margin + margin_rate ||x||^2`` on the boxes ``[lo, hi]`` (``(B, n)``, float64; ``inf``, never
-    ``nan``, where nothing is known), an :class:`Interval` enclosing ``V`` there, and ``(B, n)``
+    ``nan``, where nothing is known) or, where the region has a ``level`` or an ``inner_level``,
+    on the part of each box in that band of V (what the search must prove there; a bound on the
+    whole box is one too), an :class:`Interval` enclosing ``V`` there, and ``(B, n)``
     per-axis estimates of what a split along that axis takes off the bound (``nan`` where
     unknown), which ``branching="sensitivity"`` splits along. ``value(problem, lo, hi) ->
     Interval``: an enclosure of ``V`` alone. Both must be sound for every box: ``tests/test_verifier.py`` checks every registered
@@ -212,10 +214,54 @@ def _affine_violation(problem: Problem, lo, hi):
     return out, V.v
 
 
+def band_upper(vdot: Affine, V: Affine, level: float | None, inner: float | None) -> torch.Tensor:
+    """``(B,)`` upper bounds of the model ``vdot`` on the part of each box where ``inner <= V <=
+    level`` (``None``: no such side), by the models' shared slope axes.
+
+    Both models are ``c + a . d +- e`` over one extended box ``|d_j| <= w_j`` (the state's
+    half-widths, then the symbols' 1s, :meth:`Affine.track`), and at a point ``x`` both hold with
+    the same ``d(x)``. So ``V(x) <= level`` puts ``d(x)`` in the half-space ``a_V . d <= t1``,
+    ``t1 = level - c_V + e_V`` (and ``V >= inner`` in ``-a_V . d <= t2``, ``t2 = c_V + e_V -
+    inner``), and the largest ``a . d`` on the box within them is at most, for every ``mu``
+    (weak duality of that linear program), ``g(mu) = mu t1 (mu >= 0) or -mu t2 (mu < 0) + sum_j
+    w_j |a_j - mu a_V_j|``. ``g`` is convex and piecewise linear, its kinks at ``mu = a_j /
+    a_V_j``: its least value over those and 0 (``mu = 0`` is the unconstrained bound), rounded
+    up, plus ``c + e``. Where the box sits across a level set with ``V' >= 0`` just outside it,
+    this proves the box's inside part, which the bound on the whole box cannot."""
+    m = max(vdot.a.shape[-1] if vdot.a is not None else 0, V.a.shape[-1] if V.a is not None else 0)
+    if vdot.a is None or V.a is None or m == 0:
+        return torch.full_like(vdot.c, math.inf)
+    a = _pad(vdot.a, m)
+    b = torch.broadcast_to(_pad(V.a, m), a.shape)
+    w = _frame_widths(vdot.h, m)
+    inf = torch.full_like(V.c, math.inf)
+    t1 = inf if level is None else _up(_up(float(level) - V.c) + V.e)
+    t2 = inf if inner is None else _up(_up(V.c - float(inner)) + V.e)
+    safe = torch.where(b != 0, b, torch.ones_like(b))
+    mu = torch.cat([torch.zeros_like(a[..., :1]), torch.where(b != 0, a / safe, torch.zeros_like(a))], -1)  # (B, m + 1)
+    mu = torch.where(torch.isfinite(mu), mu, torch.zeros_like(mu))
+    side = torch.where(mu >= 0, mu * t1[..., None], -mu * t2[..., None])
+    side = torch.where(mu == 0, torch.zeros_like(side), side)  # 0 * inf: no constraint is used
+    terms = (a[..., None, :] - mu[..., None] * b[..., None, :]).abs() * w[..., None, :]
+    scale = (a.abs()[..., None, :] + (mu[..., None] * b[..., None, :]).abs()) * w[..., None, :]
+    # each term's rounding is within 3 eps of its scale, the sum's within (m + 2) eps of the total
+    g = side + terms.sum(-1) + (m + 6) * _EPS * (scale.sum(-1) + side.abs()) + _TINY
+    best = torch.nan_to_num(g, nan=math.inf).min(-1).values
+    return nan_to(_up(_up(_up(vdot.c + vdot.e) + best) * (1 + 4 * _EPS) + _TINY), math.inf)
+
+
+def _frame_widths(h, m: int):
+    """The half-widths of ``m`` slope axes of a batch of boxes with half-widths ``h``."""
+    return _affine_frame(h).widths(h, m)
+
+
 @register_relaxation("affine", _affine_value, "linear relaxation: V, grad V and F as first-order Taylor models")
 def _affine_bounds(problem: Problem, lo, hi):
     vdot, V = _affine_violation(problem, lo, hi)
     upper = nan_to(vdot.hi, math.inf)
+    region = problem.region
+    if region.level is not None or region.inner_level is not None:
+        upper = torch.minimum(upper, band_upper(vdot, V, region.level, region.inner_level))
     value = V.interval()
     sens = vdot.sensitivity()
     wide = ~torch.isfinite(upper)

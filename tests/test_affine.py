@@ -436,3 +436,52 @@ def test_tracking_polarnet_layers_tightens_a_4_state_lyapunov_derivative():
     plain, _ = _affine_violation(Problem(sys_, Untracked(v), u, prob.region, Condition()), lo, hi)
     assert int((plain.hi < 0).sum()) <= 19  # 15 of 32
     assert float(((plain.hi - plain.lo) / (true.max(1).values - true.min(1).values)).median()) > 5.5  # 6.99
+
+
+# -- the bound on a level band (falsifiers.verify.band_upper) ------------------------------------
+@pytest.mark.parametrize("seed", range(6))
+def test_band_bound_is_the_linear_program_optimum_rounded_up(seed):
+    """``max a . d + c + e`` over ``|d_j| <= w_j`` (the state's half-widths, then symbols of
+    half-width 1) with ``inner <= c_V + b . d +- e_V <= level``, against scipy's LP solver: the
+    dual's least kink is the optimum, so the bound is at or just above it, and at most the
+    bound on the whole box."""
+    from scipy.optimize import linprog
+    from falsifiers.verify import band_upper
+    gen = torch.Generator().manual_seed(seed)
+    B, n, k = 5, 3, 2  # two symbols beyond the state's three axes
+    h = torch.rand(B, n, generator=gen, dtype=torch.float64) + 0.1
+    rnd = lambda *s: torch.randn(*s, generator=gen, dtype=torch.float64)
+    V = Affine(rnd(B), rnd(B, n + k), torch.rand(B, generator=gen, dtype=torch.float64) * 0.1, h)
+    vdot = Affine(rnd(B), rnd(B, n + k), torch.rand(B, generator=gen, dtype=torch.float64) * 0.1, h)
+    level = float(V.c.mean()) + 0.3
+    inner = level - 1.0 if seed % 2 else None
+    up = band_upper(vdot, V, level, inner)
+    w = torch.cat([h, torch.ones(B, k, dtype=torch.float64)], -1)
+    for i in range(B):
+        a, b = vdot.a[i].numpy(), V.a[i].numpy()
+        A_ub, b_ub = [b], [level - float(V.c[i]) + float(V.e[i])]
+        if inner is not None:
+            A_ub.append(-b)
+            b_ub.append(float(V.c[i]) + float(V.e[i]) - inner)
+        lp = linprog(-a, A_ub=A_ub, b_ub=b_ub, bounds=[(-x, x) for x in w[i].tolist()], method="highs")
+        whole = float(vdot.c[i] + vdot.e[i] + (vdot.a[i].abs() * w[i]).sum())
+        if lp.status == 2:  # the band misses the box: nothing to bound
+            continue
+        exact = -lp.fun + float(vdot.c[i] + vdot.e[i])
+        assert exact - 1e-12 <= float(up[i]) <= exact + 1e-9 * (1 + abs(exact)), (i, float(up[i]), exact)
+        assert float(up[i]) <= whole + 1e-9 * (1 + abs(whole))
+
+
+def test_band_bound_in_exact_closed_form():
+    """``max d1 + d2`` on the unit square with ``d1 <= t``: ``1 + t`` for ``t`` in ``[-1, 1]``,
+    2 (the whole square) above; rounded up by no more than a few ulps."""
+    from falsifiers.verify import band_upper
+    h = torch.ones(3, 2, dtype=torch.float64)
+    zero = torch.zeros(3, dtype=torch.float64)
+    V = Affine(zero, torch.tensor([[1.0, 0.0]] * 3, dtype=torch.float64), zero, h)  # V = d1
+    vdot = Affine(zero, torch.ones(3, 2, dtype=torch.float64), zero, h)  # V' = d1 + d2
+    for level, want in ((-0.5, 0.5), (0.25, 1.25), (3.0, 2.0)):
+        up = band_upper(vdot, V, level, None)
+        assert (up >= want).all() and (up <= want + 1e-12).all(), (level, up)
+    up = band_upper(vdot, V, 0.5, -0.25)  # -0.25 <= d1 <= 0.5
+    assert (up >= 1.5).all() and (up <= 1.5 + 1e-12).all()

@@ -104,12 +104,22 @@ def test_violation_bounds_enclose_sampled_values(system, vnet, ctrl):
     xf = x.reshape(-1, n)
     vio = prob.violation(xf).detach().reshape(500, 150)
     val = v(xf).detach().reshape(500, 150)
+    # the band {inner <= V <= level}: a bound there need only hold at the samples inside it
+    # (of V's positive values: an untrained mlp V is negative in places)
+    inner, level = (float(q) for q in torch.quantile(val[val > 0], torch.tensor([0.3, 0.6], dtype=torch.float64)))
+    band = Problem(sys_, v, u, Region(sys_.domain, 0.1, level=level, inner_level=inner), prob.condition)
+    within = (val >= inner + 1e-9) & (val <= level - 1e-9)
     for relaxation in RELAXATIONS:
         upper, V = bound_violation(prob, lo, hi, relaxation)
         assert (vio <= upper[:, None]).all(), relaxation
         assert ((val >= V.lo[:, None]) & (val <= V.hi[:, None])).all(), relaxation
         Vb = bound_value(prob, lo, hi, relaxation)
         assert ((val >= Vb.lo[:, None]) & (val <= Vb.hi[:, None])).all(), relaxation
+        up_band, _ = bound_violation(band, lo, hi, relaxation)
+        assert (up_band <= upper).all(), relaxation
+        assert ((vio <= up_band[:, None]) | ~within).all(), relaxation
+        if relaxation == "affine" and vnet != "quadratic":
+            assert (up_band < upper).any()  # the band's own bound (band_upper) was used
 
 
 def _linear_quadratic(box=0.1, radius=0.01):
