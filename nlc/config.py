@@ -141,6 +141,9 @@ class RunConfig:
     verify_relaxation: str = "affine"
     #: which side of a box the verifier splits: ``widest`` or ``sensitivity``
     verify_branching: str = "widest"
+    #: where fewer boxes are undecided, the verifier splits each so that a batch holds about
+    #: this many (``falsifiers.verify.IntervalVerifier``'s ``fill``; 0 bisects once)
+    verify_fill: int = 256
     loss: LossConfig = LossConfig()
     loop: LoopConfig = LoopConfig()
     trainer: ComponentConfig = ComponentConfig("cegis")
@@ -181,6 +184,7 @@ class RunConfig:
             raise ConfigError(f"verify_relaxation must be a relaxation's name, got {self.verify_relaxation!r}")
         if self.verify_branching not in ("widest", "sensitivity"):
             raise ConfigError(f"verify_branching must be 'widest' or 'sensitivity', got {self.verify_branching!r}")
+        _integer("verify_fill", self.verify_fill, minimum=0)
         if self.verify_time_limit is not None:
             _number("verify_time_limit", self.verify_time_limit, minimum=0.0, strict=True)
         if not isinstance(self.analysis, bool) or not isinstance(self.figures, bool):

@@ -592,7 +592,8 @@ def _certify(config, system, vnet, ctrl):
         annulus = falsifiers.make("dreal", **({"timeout": config.verify_time_limit} if config.verify_time_limit else {}))
     return certify(system, vnet, ctrl, time_limit=config.verify_time_limit, max_boxes=config.verify_max_boxes,
                    annulus_verifier=annulus, coordinates=config.verify_coordinates,
-                   relaxation=config.verify_relaxation, branching=config.verify_branching, device=config.device)
+                   relaxation=config.verify_relaxation, branching=config.verify_branching, device=config.device,
+                   fill=config.verify_fill)
 
 
 def _run_recipe(config, system, vnet, ctrl, falsifier, region, condition, gen, run_path, bar, started) -> RunResult:

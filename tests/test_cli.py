@@ -314,12 +314,22 @@ def test_an_unstabilisable_linearisation_says_which_mode(tmp_path):
     assert "cannot be stabilised" in p.stderr and "eigenvalue(s) 1 of A" in p.stderr
 
 
-def test_the_verifier_settings_of_a_run_are_checked_before_it_starts(tmp_path, capsys):
+def test_the_verifier_settings_of_a_run_are_checked_before_it_starts(tmp_path, capsys, monkeypatch):
     assert main(["--system", "paper_eq12", "--set", "verify_relaxation=crown", "--out", str(tmp_path), *TINY]) == 2
     err = capsys.readouterr().err
     assert "verify_relaxation" in err and "affine" in err and not list(tmp_path.iterdir())  # nothing written
     assert main(["--system", "paper_eq12", "--set", "verify_branching=best", "--out", str(tmp_path), *TINY]) == 2
     assert "verify_branching must be 'widest' or 'sensitivity'" in capsys.readouterr().err
+    assert main(["--system", "paper_eq12", "--set", "verify_fill=-1", "--out", str(tmp_path), *TINY]) == 2
+    assert "verify_fill must be >= 0" in capsys.readouterr().err
+    from falsifiers.verify import DEFAULT_FILL
+    from nlc.config import RunConfig
+    assert RunConfig().verify_fill == DEFAULT_FILL  # the run's default is the verifier's
+    import nlc.loop as loop
+    seen = {}
+    monkeypatch.setattr(loop, "certify", lambda *a, **k: seen.update(k))
+    loop._certify(RunConfig(verify_fill=0, verify_branching="sensitivity"), None, None, None)
+    assert seen["fill"] == 0 and seen["branching"] == "sensitivity"  # what the run's verifier is given
 
 
 def test_no_analysis_skips_the_summary_analysis_and_says_so(tmp_path, capsys):
