@@ -145,11 +145,14 @@ def _slopes(a, shape):
     return torch.broadcast_to(a, (*shape, a.shape[-1]))
 
 
-def _make(c, a, e, h, err, k: int = 2, iv=None):
+def _make(c, a, e, h, err, k: int = 2, iv=None, lin=None):
     """The model with ``e`` enlarged by the rounding of ``c`` and ``a`` (at most ``(k + 2) eps``
-    of ``err``, the magnitudes they were computed from) and rounded up."""
+    of ``err``, the magnitudes they were computed from) and rounded up. ``lin``: ``_lin(a, h)``
+    where the caller computed it already (kept, so that the model does not compute it again)."""
     e = (e + err * ((k + 2) * _EPS)) * (1 + (k + 4) * _EPS) + _TINY
-    return Affine(c, a, e, h, iv)
+    out = Affine(c, a, e, h, iv)
+    out._lin = lin
+    return out
 
 
 def _value_dim(dim: int) -> int:
@@ -394,8 +397,8 @@ class Affine:
         c = self.c * k
         a = None if self.a is None else self.a * (k.unsqueeze(-1) if k.dim() else k)
         e = self.e * k.abs()
-        err = c.abs() + _lin(a, self.h)
-        return _make(c, a, e, self.h, err, 1, self.interval() * k)
+        la = _lin(a, self.h)
+        return _make(c, a, e, self.h, c.abs() + la, 1, self.interval() * k, la)
 
     def __mul__(self, other):
         if isinstance(other, Jet):
@@ -431,8 +434,8 @@ class Affine:
         c = self.c * self.c + q
         a = None if self.a is None else (2.0 * self.c).unsqueeze(-1) * self.a
         e = 2.0 * self.c.abs() * self.e + q
-        err = c + _lin(a, self.h)
-        return _make(c, a, e, self.h, err, 3, INTERVAL.square(self.interval()))
+        la = _lin(a, self.h)
+        return _make(c, a, e, self.h, c + la, 3, INTERVAL.square(self.interval()), la)
 
     def __truediv__(self, other):
         if isinstance(other, (Affine, Interval)):
@@ -442,8 +445,8 @@ class Affine:
             raise ZeroDivisionError("affine division by zero")
         c = self.c / k
         a = None if self.a is None else self.a / k
-        err = c.abs() + _lin(a, self.h)
-        return _make(c, a, self.e / abs(k), self.h, err, 1, self.interval() / k)
+        la = _lin(a, self.h)
+        return _make(c, a, self.e / abs(k), self.h, c.abs() + la, 1, self.interval() / k, la)
 
     # -- the linearisation of a unary function -----------------------------------------------------
     def unary(self, f_c: Interval, alpha: torch.Tensor, deriv: Interval, fallback: Interval,
@@ -478,7 +481,8 @@ class Affine:
         c = mid + shift
         a = None if self.a is None else alpha.unsqueeze(-1) * self.a
         e = rad + alpha.abs() * self.e + r_rad
-        out = _make(c, a, e, self.h, _lin(a, self.h) + c.abs() + mid.abs(), 3, fallback)
+        la = _lin(a, self.h)
+        out = _make(c, a, e, self.h, la + c.abs() + mid.abs(), 3, fallback, la)
         fb = lift(fallback, self.h)
         # where the line is far wider than the interval enclosure (a wide range of a steep
         # function) or unbounded, the interval enclosure is kept; elsewhere the line, whose
@@ -767,8 +771,8 @@ class AffineOps:
         half = 0.5 * t
         c = s * x.c + half
         a = None if x.a is None else s.unsqueeze(-1) * x.a
-        err = (s * x.c).abs() + half + _lin(a, x.h)
-        return _make(c, a, x.e + half, x.h, err, 2, INTERVAL.abs(x.interval()))
+        la = _lin(a, x.h)
+        return _make(c, a, x.e + half, x.h, (s * x.c).abs() + half + la, 2, INTERVAL.abs(x.interval()), la)
 
     def square(self, x):
         return self._in(x)._square()
