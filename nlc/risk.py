@@ -98,7 +98,9 @@ def pretrain_v(system, vnet, ctrl, config: RunConfig, gen: torch.Generator) -> f
 def pretrain_matrix(system, ctrl, target: str):
     """The ``P`` of the pre-training's quadratic ``x^T P x`` for ``target`` (``"lqr"``,
     ``"cost_to_go"``, anything else: ``0.1 I``), scaled so that ``max = 1`` on the box's corners;
-    ``0.1 I`` too where the linearised closed loop is not Hurwitz."""
+    where the linearised closed loop is not Hurwitz (an untrained controller, as the card's), the
+    identity scaled the same way (``I / |corner|^2``: 0.5 I on the card's square), as it has
+    been since the pre-training's first version."""
     import numpy as np
     from .lqr import lyapunov_matrix
 
@@ -115,6 +117,6 @@ def pretrain_matrix(system, ctrl, target: str):
     try:
         P = lyapunov_matrix(A, Q)
     except Exception:  # the linearised closed loop is not Hurwitz: fall back to the norm
-        return 0.1 * np.eye(n)
+        P = 0.1 * np.eye(n)
     corner = np.array(system.domain.upper)
     return P / max(float(corner @ P @ corner), 1e-12)

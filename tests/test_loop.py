@@ -157,6 +157,13 @@ def test_pretraining_quadratics_solve_their_lyapunov_equations(name):
     lhs = A_cl.T @ L + L @ A_cl
     assert np.allclose(lhs, -np.eye(s.n_states) * (-lhs[0, 0]), rtol=1e-5, atol=1e-9 * abs(lhs).max())
     assert np.array_equal(pretrain_matrix(s, u, "norm"), 0.1 * np.eye(s.n_states))
+    # an open loop that is not Hurwitz: the identity, scaled to 1 on the corner like the others
+    # (what the card's untrained controller gets; an unscaled 0.1 I changed the card's run)
+    none = controllers.make("none", s).double()
+    if np.linalg.eigvals(A).real.max() >= 0:
+        for target in ("lqr", "cost_to_go"):
+            F = pretrain_matrix(s, none, target)
+            assert np.allclose(F, np.eye(s.n_states) / (corner @ corner), rtol=1e-14), target
 
 
 def test_sublevel_risk_counts_only_the_points_below_the_level():
