@@ -247,7 +247,8 @@ def band_upper(vdot: Affine, V: Affine, level: float | None, inner: float | None
     # each term's rounding is within 3 eps of its scale, the sum's within (m + 2) eps of the total
     g = side + terms.sum(-1) + (m + 6) * _EPS * (scale.sum(-1) + side.abs()) + _TINY
     best = torch.nan_to_num(g, nan=math.inf).min(-1).values
-    return nan_to(_up(_up(_up(vdot.c + vdot.e) + best) * (1 + 4 * _EPS) + _TINY), math.inf)
+    # each sum rounded up by one ulp (a scaling by 1 + eps would move a negative bound down)
+    return nan_to(_up(_up(vdot.c + vdot.e) + best), math.inf)
 
 
 def _frame_widths(h, m: int):

@@ -485,3 +485,13 @@ def test_band_bound_in_exact_closed_form():
         assert (up >= want).all() and (up <= want + 1e-12).all(), (level, up)
     up = band_upper(vdot, V, 0.5, -0.25)  # -0.25 <= d1 <= 0.5
     assert (up >= 1.5).all() and (up <= 1.5 + 1e-12).all()
+    # a negative bound (what proves V' < 0) is rounded up too, not scaled away from 0
+    low = Affine(torch.full((3,), -3.0, dtype=torch.float64), vdot.a, zero, h)
+    for level, want in ((-0.5, -2.5), (0.25, -1.75), (3.0, -1.0)):
+        up = band_upper(low, V, level, None)
+        assert (up >= want).all() and (up <= want + 1e-12).all(), (level, up)
+    # far from 0 with small slopes: -2^20 + 1.25 * 2^-10, exact in float64
+    far = Affine(torch.full((3,), -2.0 ** 20, dtype=torch.float64), vdot.a * 2.0 ** -10, zero, h)
+    want = -2.0 ** 20 + 1.25 * 2.0 ** -10
+    up = band_upper(far, V, 0.25, None)
+    assert (up >= want).all() and (up <= want + 1e-9).all(), up
