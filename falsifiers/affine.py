@@ -518,7 +518,7 @@ def lift(x, h, like=None) -> Affine:
     return Affine(c, None, torch.zeros_like(c), h)
 
 
-def dot(xs, ys) -> Affine:
+def dot(xs, ys, box_qp: bool = False) -> Affine:
     """``sum_i xs[i] * ys[i]`` with the products' quadratic parts bounded together.
 
     Each product ``(c + a.d + E)(k + b.d + F)`` is ``c k + (c b + k a).d + (a.d)(b.d)`` plus
@@ -527,6 +527,12 @@ def dot(xs, ys) -> Affine:
     off-diagonal by ``|M_jk + M_kj| h_j h_k``). Where the products' quadratic parts cancel
     (``grad V . F`` near a quadratic V: ``M`` is the symmetric part of ``P A``, that is
     ``-Q / 2``) that bound is far below the products' bounds summed, which it never exceeds.
+
+    ``box_qp``: also bound the upper end of the state's linear part and the form together,
+    ``max a . d + d^T M d`` over the box (:func:`falsifiers.boxqp.box_qp_max`), and keep the
+    lower of that and the other bounds: bounded apart, the form's extreme counts at a corner
+    where the linear part is at its other end (what the decrease condition's search needs;
+    measured in ``benchmarks/README.md``).
     """
     h = next((z.h for z in (*xs, *ys) if isinstance(z, Affine) and z.h is not None), None)
     if h is None or len(xs) != len(ys) or not xs:
@@ -574,15 +580,38 @@ def dot(xs, ys) -> Affine:
     q_lo = diag.clamp(max=0.0).sum(-1) - off
     q_hi = diag.clamp(min=0.0).sum(-1) + off
     mid = 0.5 * (q_lo + q_hi)
-    c = c + mid
-    e = e + 0.5 * (q_hi - q_lo)
     # rounding: every sum above has at most n^2 + 2n terms, each at most quad or err in size;
     # _make adds (k + 2) eps of err and scales e by 1 + (k + 4) eps
-    err = err + quad * (n * n + 4) + mid.abs()
-    out = _make(c, a, e, h, err, n * n + 4 * n + 8, iv)
+    k = n * n + 4 * n + 8
+    out = _make(c + mid, a, e + 0.5 * (q_hi - q_lo), h, err + quad * (n * n + 4) + mid.abs(), k, iv)
     out.form = (diag, m, hh)  # the quadratic form's terms, for sensitivity() (only a split estimate)
     out._range = _joint_range(out, diag, torch.abs(a[..., :n]) * hb)
+    if box_qp:
+        # the same model without the form's range: c + a . d + d^T M d within +-e0, the form's
+        # rounding (M's sums) still covered by quad's share
+        rest = _make(c, a, e, h, err + quad * (n * n + 4), k)
+        lo_r, hi_r = out._range
+        out._range = (lo_r, torch.fmin(hi_r, _qp_upper(rest, m, hb)))
     return out
+
+
+def _qp_upper(rest: Affine, m, hb):
+    """Upper bounds of ``rest``'s ``c + a . d + d^T m d + [-e, e]`` on the box, the state's part
+    ``a . d + d^T m d`` bounded as one (scaled to ``|t_j| <= 1``: ``a_j h_j`` and
+    ``m_jk h_j h_k``, whose roundings, one and two products, are added as ``eps`` and ``3 eps`` of
+    their magnitudes); the symbols' slopes and ``e`` by their magnitudes."""
+    from .boxqp import box_qp_max
+
+    n = hb.shape[-1]
+    shape = rest.c.shape
+    at = (rest.a[..., :n] * hb).reshape(-1, n)
+    mt = (m * (hb.unsqueeze(-1) * hb.unsqueeze(-2))).reshape(-1, n, n)
+    u = box_qp_max(at, mt).reshape(shape)
+    scaled = _EPS * at.abs().sum(-1) + 3 * _EPS * mt.abs().sum((-1, -2))
+    u = _up(u + scaled.reshape(shape) * (1 + (n * n + n + 4) * _EPS))
+    sym = _symbols_part(rest.a, n) if rest.a.shape[-1] > n else 0.0
+    tail = _up((rest.e + sym) * (1 + 2 * _EPS))
+    return nan_to(_up(_up(rest.c + u) + tail), _INF)
 
 
 def _joint_range(model: Affine, diag, lin):

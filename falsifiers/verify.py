@@ -208,7 +208,7 @@ def _affine_violation(problem: Problem, lo, hi):
     F = _closed_loop(problem, X)
     # grad V . F with the products' quadratic parts bounded together: they cancel near 0
     n = lo.shape[-1]
-    vdot = dot([V.g[..., i] for i in range(n)], [F[..., i] for i in range(n)])
+    vdot = dot([V.g[..., i] for i in range(n)], [F[..., i] for i in range(n)], box_qp=True)
     out = vdot + _margin(problem.condition, X, AFFINE)
     out.form = vdot.form  # the form's share of what a split takes off (sensitivity)
     return out, V.v
