@@ -36,10 +36,10 @@ added up in absolute value by every later operation: a linear layer multiplies i
 not ``W``, so through a deep network it grows far faster than the function does. ``track``
 turns each entry's remainder into a slope on a new axis of half-width 1, numbered in the
 batch's frame, so that later layers carry it with its sign. PolarNet calls it after each
-coupling layer (on values; a jet's derivatives keep their remainders): on the committed 4-state
-certificate the bound of ``V'`` on a whitened box of half-width 0.01 went from 21x the sampled
-range of ``V'`` to 4.8x, and the certificate from 462,020 boxes to 200,194 (``benchmarks/README.md``,
-"Remainders made symbols").
+coupling layer, on values (on the committed 4-state certificate the bound of ``V'`` on a
+whitened box of half-width 0.01 went from 21x the sampled range of ``V'`` to 4.8x, and the
+certificate from 462,020 boxes to 200,194; ``benchmarks/README.md``, "Remainders made symbols")
+and, over jets, on first derivatives (``JetOps.track``; "Derivatives' remainders made symbols").
 
 Every float operation rounds to nearest; its error is bounded by ``(k + 2) eps`` of the
 magnitudes it was computed from (``k`` terms) and added to ``e``, which is itself rounded up,

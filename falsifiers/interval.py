@@ -568,11 +568,15 @@ class JetOps:
         return Jet(self.I.clamp(a.v, lo, hi), out.g, out.h)
 
     def track(self, x):
-        """The base namespace's ``track`` on the values; the derivatives keep their remainders
-        as they are. (Tracking them too saved 8% of the boxes of the committed 4-state
-        certificate and took 2.8x the time: every derivative of every entry adds a symbol;
-        ``benchmarks/README.md``, "Remainders made symbols".)"""
-        return Jet(self.I.track(x.v), x.g, x.h)
+        """The base namespace's ``track`` on the values and on the first derivatives (each
+        entry's remainder a symbol of its own); a Hessian keeps its remainders. Tracking the
+        derivatives too took the 3-state ``nonpoly2`` PolarNet certificate from 28,636 boxes to
+        6,716 (14.0 s to 7.6 s) and the committed 4-state example from 46,640 to 37,712 (20.3 s
+        to 22.3 s): the flow's Jacobian entries otherwise add up their remainders through
+        ``|W|`` at every layer (``benchmarks/README.md``, "Derivatives' remainders made
+        symbols"; an earlier measurement, before the fuller batches and the box QP, had 8%
+        fewer boxes for 2.8x the time on the 4-state example)."""
+        return Jet(self.I.track(x.v), self.I.track(x.g), x.h)
 
     def centred(self, fn, x):
         # the zero of the vector fn is given (its length, x.v's last axis), not of the state

@@ -438,6 +438,39 @@ def test_tracking_polarnet_layers_tightens_a_4_state_lyapunov_derivative():
     assert float(((plain.hi - plain.lo) / (true.max(1).values - true.min(1).values)).median()) > 5.5  # 6.99
 
 
+def test_tracking_a_jets_derivatives_keeps_the_enclosure_and_tightens_a_polarnet_gradient():
+    """``JetOps.track`` makes the first derivatives' remainders symbols too: a 3-state PolarNet's
+    gradient on 64 boxes of half-width 0.1 encloses grad V at 4,000 samples each, and its width
+    is 1.7x the sampled range (median), against 4.0x with the values alone tracked."""
+    import nlc.vnets as vnets
+    from falsifiers.interval import JetOps
+
+    torch.manual_seed(0)
+    v = vnets.make("polarnet", 3).double()
+    with torch.no_grad():
+        for p in v.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    g = _gen(0)
+    c = (torch.rand(64, 3, generator=g, dtype=torch.float64) * 2 - 1) * 1.5
+    lo, hi = c - 0.1, c + 0.1
+
+    class ValuesOnly(JetOps):
+        def track(self, x):
+            return Jet(self.I.track(x.v), x.g, x.h)
+
+    both = v.symbolic(Jet.variables(Affine.variables(lo, hi), order=1), AFFINE_JET)
+    values = v.symbolic(Jet.variables(Affine.variables(lo, hi), order=1), ValuesOnly(AFFINE))
+    t = torch.rand(64, 4000, 3, generator=g, dtype=torch.float64)
+    pts = (lo[:, None] + (hi - lo)[:, None] * t).reshape(-1, 3).requires_grad_(True)
+    (gv,) = torch.autograd.grad(v(pts).sum(), pts)
+    gv = gv.reshape(64, 4000, 3)
+    for J in (both, values):
+        assert ((gv <= J.g.hi[:, None] + 1e-12) & (gv >= J.g.lo[:, None] - 1e-12)).all()
+    true = gv.max(1).values - gv.min(1).values
+    assert float(((both.g.hi - both.g.lo) / true).median()) < 2.2  # 1.75 measured
+    assert float(((values.g.hi - values.g.lo) / true).median()) > 3.0  # 3.98
+
+
 # -- the bound on a level band (falsifiers.verify.band_upper) ------------------------------------
 @pytest.mark.parametrize("seed", range(6))
 def test_band_bound_is_the_linear_program_optimum_rounded_up(seed):
