@@ -52,6 +52,7 @@ import math
 
 import torch
 
+from .boxqp import box_qp_max
 # the float64 rounding helpers are the interval module's: one definition of "outward"
 from .interval import _EPS, _TINY, INTERVAL, Interval, Jet, JetOps, _down, _t, _up, _weights, nan_to, sigmoid_in
 
@@ -583,13 +584,14 @@ def dot(xs, ys, box_qp: bool = False) -> Affine:
     # rounding: every sum above has at most n^2 + 2n terms, each at most quad or err in size;
     # _make adds (k + 2) eps of err and scales e by 1 + (k + 4) eps
     k = n * n + 4 * n + 8
-    out = _make(c + mid, a, e + 0.5 * (q_hi - q_lo), h, err + quad * (n * n + 4) + mid.abs(), k, iv)
+    err = err + quad * (n * n + 4)
+    out = _make(c + mid, a, e + 0.5 * (q_hi - q_lo), h, err + mid.abs(), k, iv)
     out.form = (diag, m, hh)  # the quadratic form's terms, for sensitivity() (only a split estimate)
     out._range = _joint_range(out, diag, torch.abs(a[..., :n]) * hb)
     if box_qp:
         # the same model without the form's range: c + a . d + d^T M d within +-e0, the form's
         # rounding (M's sums) still covered by quad's share
-        rest = _make(c, a, e, h, err + quad * (n * n + 4), k)
+        rest = _make(c, a, e, h, err, k)
         lo_r, hi_r = out._range
         out._range = (lo_r, torch.fmin(hi_r, _qp_upper(rest, m, hb)))
     return out
@@ -600,8 +602,6 @@ def _qp_upper(rest: Affine, m, hb):
     ``a . d + d^T m d`` bounded as one (scaled to ``|t_j| <= 1``: ``a_j h_j`` and
     ``m_jk h_j h_k``, whose roundings, one and two products, are added as ``eps`` and ``3 eps`` of
     their magnitudes); the symbols' slopes and ``e`` by their magnitudes."""
-    from .boxqp import box_qp_max
-
     n = hb.shape[-1]
     shape = rest.c.shape
     at = (rest.a[..., :n] * hb).reshape(-1, n)

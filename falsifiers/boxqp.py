@@ -35,19 +35,32 @@ from .interval import _EPS, _TINY
 __all__ = ["box_qp_max", "lagrangian_bound"]
 
 
-def _dual(lam, a, Ms):
-    """``(Phi, y, ok)`` of the dual at ``lam``: ``Phi = sum lam + a^T S^{-1} a / 4`` with
-    ``S = diag(lam) - Ms``, ``y = S^{-1} a / 2``, ``ok`` where ``S`` is positive definite."""
-    S = torch.diag_embed(lam) - Ms
+def _factor(S):
+    """``(L, ok)``: the Cholesky factor of each ``S``, the identity where ``S`` is not positive
+    definite in floating point (``ok`` false there), so that later solves stay finite."""
     L, info = torch.linalg.cholesky_ex(S)
     ok = info == 0
     eye = torch.eye(S.shape[-1], dtype=S.dtype, device=S.device).expand_as(S)
-    L = torch.where(ok[:, None, None], L, eye)
+    return torch.where(ok[:, None, None], L, eye), ok
+
+
+def _dual(lam, a, Ms):
+    """``(Phi, y, ok)`` of the dual at ``lam``: ``Phi = sum lam + a^T S^{-1} a / 4`` with
+    ``S = diag(lam) - Ms``, ``y = S^{-1} a / 2``, ``ok`` where ``S`` is positive definite."""
+    L, ok = _factor(torch.diag_embed(lam) - Ms)
     z = torch.linalg.solve_triangular(L, a.unsqueeze(-1), upper=False)
     y = 0.5 * torch.linalg.solve_triangular(L.transpose(-1, -2), z, upper=True).squeeze(-1)
     phi = lam.sum(-1) + 0.25 * (z * z).sum((-1, -2))
     phi = torch.where(ok & torch.isfinite(phi), phi, torch.full_like(phi, math.inf))
     return phi, y, ok
+
+
+def _descend(lam, phi, y, cand, a, Ms, mask):
+    """``(lam, phi, y, better)`` with ``cand`` taken where ``mask`` holds and it lowers ``Phi``."""
+    c_phi, c_y, c_ok = _dual(cand, a, Ms)
+    better = mask & c_ok & (c_phi < phi)
+    return (torch.where(better.unsqueeze(-1), cand, lam), torch.where(better, c_phi, phi),
+            torch.where(better.unsqueeze(-1), c_y, y), better)
 
 
 def _multipliers(a, Ms, iters: int):
@@ -76,19 +89,11 @@ def _multipliers(a, Ms, iters: int):
         ys = torch.where(y >= 0, y.clamp(min=1e-150), y.clamp(max=-1e-150))
         flat = (lam - 0.5 * (S @ ((1.0 - y * y) / ys).unsqueeze(-1)).squeeze(-1) / ys).clamp(min=0.0)
         flat = torch.where(torch.isfinite(flat), flat, lam)
-        f_phi, f_y, f_ok = _dual(flat, a, Ms)
-        take = f_ok & (f_phi < phi)
-        lam = torch.where(take.unsqueeze(-1), flat, lam)
-        phi = torch.where(take, f_phi, phi)
-        y = torch.where(take.unsqueeze(-1), f_y, y)
-        alpha = torch.where(take, torch.zeros_like(phi), torch.ones_like(phi))
+        lam, phi, y, took = _descend(lam, phi, y, flat, a, Ms, torch.ones_like(phi, dtype=torch.bool))
+        alpha = torch.where(took, torch.zeros_like(phi), torch.ones_like(phi))
         for _ in range(6):
             cand = lam * torch.exp(alpha.unsqueeze(-1) * step)
-            c_phi, c_y, c_ok = _dual(cand, a, Ms)
-            better = (alpha > 0) & c_ok & (c_phi < phi)
-            lam = torch.where(better.unsqueeze(-1), cand, lam)
-            phi = torch.where(better, c_phi, phi)
-            y = torch.where(better.unsqueeze(-1), c_y, y)
+            lam, phi, y, better = _descend(lam, phi, y, cand, a, Ms, alpha > 0)
             alpha = torch.where(better, torch.zeros_like(alpha), 0.5 * alpha)
             if not bool((alpha > 0).any()):
                 break
@@ -100,17 +105,14 @@ def box_qp_max(a: torch.Tensor, M: torch.Tensor, iters: int = 6) -> torch.Tensor
     ``(B, n)`` and ``M`` ``(B, n, n)`` taken as exact (see the module docstring); ``inf`` where
     no bound was found. Rounded up: never below the true maximum."""
     a, M = a.to(torch.float64), M.to(torch.float64)
-    n = a.shape[-1]
     finite = torch.isfinite(a).all(-1) & torch.isfinite(M).all(-1).all(-1)
     a = torch.where(finite[:, None], a, torch.zeros_like(a))
     M = torch.where(finite[:, None, None], M, torch.zeros_like(M))
     Ms = 0.5 * (M + M.transpose(-1, -2))
     lam = _multipliers(a, Ms, iters)
-    L, info = torch.linalg.cholesky_ex(torch.diag_embed(lam) - Ms)
-    ok = (info == 0) & finite & torch.isfinite(L).all(-1).all(-1)
-    L = torch.where(ok[:, None, None], L, torch.zeros_like(L))
-    w = torch.linalg.solve_triangular(L + torch.diag_embed((~ok)[:, None].to(L.dtype).expand(-1, n)),
-                                      0.5 * a.unsqueeze(-1), upper=False).squeeze(-1)
+    L, ok = _factor(torch.diag_embed(lam) - Ms)
+    ok = ok & finite & torch.isfinite(L).all(-1).all(-1)
+    w = torch.linalg.solve_triangular(L, 0.5 * a.unsqueeze(-1), upper=False).squeeze(-1)
     w = torch.where(torch.isfinite(w), w, torch.zeros_like(w))
     total = lagrangian_bound(a, M, lam, L, w)
     return torch.where(ok, total, torch.full_like(total, math.inf))
