@@ -53,6 +53,7 @@ import math
 import torch
 
 from .boxqp import box_qp_max
+from .sumsq import sum_squares_lower
 # the float64 rounding helpers are the interval module's: one definition of "outward"
 from .interval import _EPS, _TINY, INTERVAL, Interval, Jet, JetOps, _down, _t, _up, _weights, nan_to, sigmoid_in
 
@@ -177,6 +178,9 @@ class Affine:
         #: on a model made by :func:`dot`, its quadratic form's terms ``(diag, M, hh)``, which
         #: :meth:`sensitivity` reads (only a split estimate: no bound depends on it)
         self.form = None
+        #: on a model made by :meth:`_square`, the model squared: :meth:`sum` over its last
+        #: axis then also bounds ``sum z_i^2`` below by :func:`falsifiers.sumsq.sum_squares_lower`
+        self.square_of = None
 
     @classmethod
     def variables(cls, lo: torch.Tensor, hi: torch.Tensor) -> "Affine":
@@ -314,7 +318,14 @@ class Affine:
         lin = self.lin()
         err = (self.c.abs() + lin).sum(dim)
         a = None if self.a is None else self.a.sum(_value_dim(dim))
-        return _make(self.c.sum(dim), a, self.e.sum(dim), self.h, err, k, self.interval().sum(dim))
+        iv = self.interval().sum(dim)
+        z = self.square_of
+        if z is not None and z.a is not None and dim % self.c.dim() == self.c.dim() - 1:
+            # a sum of squares: its minimum over the box keeps |B u|^2, which the line drops
+            b = torch.broadcast_to(z.a, (*z.c.shape, z.a.shape[-1])) * _hb(z.a, z.h)
+            low = sum_squares_lower(z.c, b, torch.broadcast_to(z.e, z.c.shape))
+            iv = Interval(torch.fmax(iv.lo, low), iv.hi)
+        return _make(self.c.sum(dim), a, self.e.sum(dim), self.h, err, k, iv)
 
     def const(self, value):
         value = _t(value, self.c)
@@ -436,7 +447,9 @@ class Affine:
         a = None if self.a is None else (2.0 * self.c).unsqueeze(-1) * self.a
         e = 2.0 * self.c.abs() * self.e + q
         la = _lin(a, self.h)
-        return _make(c, a, e, self.h, c + la, 3, INTERVAL.square(self.interval()), la)
+        out = _make(c, a, e, self.h, c + la, 3, INTERVAL.square(self.interval()), la)
+        out.square_of = self
+        return out
 
     def __truediv__(self, other):
         if isinstance(other, (Affine, Interval)):
