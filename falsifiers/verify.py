@@ -646,7 +646,10 @@ class IntervalVerifier(Falsifier):
             stops is ``unknown`` with the reason ``time_limit``, which says nothing about V.
         batch: boxes bounded at once.
         min_width: boxes narrower than this (relative to the domain) are not split further.
-        initial_splits: the domain starts as this many boxes per axis.
+        initial_splits: the domain starts as this many boxes per axis (default 2: ``2^n``
+            boxes, which the search then splits where they are undecided; 8 per axis was
+            ``8^n`` boxes, 262,144 at 6 states, most of them provable whole. Measured in
+            ``benchmarks/README.md``, "Coarse starts").
         relaxation: how a box is bounded, one of :data:`RELAXATIONS`: ``"affine"`` (default,
             the linear relaxation), ``"centred"`` (the tighter of the centred and the natural
             interval forms), ``"natural"``. Measured in ``benchmarks/README.md``.
@@ -671,7 +674,7 @@ class IntervalVerifier(Falsifier):
     sound = True
 
     def __init__(self, max_boxes: int = DEFAULT_MAX_BOXES, time_limit: float | None = None, batch: int = 8192,
-                 min_width: float = 1e-7, initial_splits: int = 8, relaxation: str = "affine",
+                 min_width: float = 1e-7, initial_splits: int = 2, relaxation: str = "affine",
                  max_points: int = 512, branching: str = "widest", executor=None, fill: int = DEFAULT_FILL):
         self.max_boxes = _positive("interval max_boxes", max_boxes)
         self.time_limit = None if time_limit is None else _positive("interval time_limit", time_limit, float)

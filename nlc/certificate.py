@@ -210,9 +210,10 @@ def _spectral_bounds(A: np.ndarray, P: np.ndarray) -> tuple[float, float, float]
     return lam_q, float(eig_p.min()) - slack(P), float(eig_p.max()) + slack(P)
 
 
-def _face_cells(domain, splits: int = 8, device=None):
+def _face_cells(domain, splits: int = 2, device=None):
     """The faces of the domain box as degenerate cells (``lo_i = hi_i`` on the face's axis),
-    ``splits`` per free axis (fewer above 3 states: about 1024 a face), on ``device``."""
+    ``splits`` per free axis (at most about 1024 a face), on ``device``: the searches refine
+    them where they are undecided."""
     lo_d, hi_d = domain.tensors(torch.float64, device)
     n = len(lo_d)
     k = max(2, min(splits, int(round(1024 ** (1 / (n - 1)))))) if n > 1 else 1
@@ -221,12 +222,12 @@ def _face_cells(domain, splits: int = 8, device=None):
 
 
 def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float = 0.02,
-                          splits: int = 8, relaxation: str = "affine",
+                          splits: int = 2, relaxation: str = "affine",
                           stages: tuple = (0.9, 0.5, 0.2)) -> tuple[float, int]:
     """A sound lower bound of V on the boundary of the domain box, and the boxes it used.
 
-    Branch and bound on the faces: every face starts as ``splits`` cells per free axis (fewer
-    above 3 states: about 1024 a face). The cells are refined in stages, each splitting (along
+    Branch and bound on the faces: every face starts as ``splits`` cells per free axis
+    (:func:`_face_cells`). The cells are refined in stages, each splitting (along
     the widest free side) every cell whose lower bound is below ``(1 - tol)`` times the
     smallest V sampled at any cell's centre, for ``tol`` in ``stages`` and then ``rtol``: first
     the cells far below, then the nearer ones. The least lower bound over the current cells is

@@ -113,14 +113,21 @@ def test_without_a_positive_boundary_minimum_each_level_is_proved_on_the_faces(m
     sys_, v, u, _ = _lqr_pair()
     ref = certify(sys_, v, u, max_boxes=200_000)
     monkeypatch.setattr(nc, "_boundary_lower_bound", lambda *a, **k: (-1e-12, 7))
-    seen = []
+    seen, faces = [], []
     above = nc.BoundaryProof.above
-    monkeypatch.setattr(nc.BoundaryProof, "above", lambda self, c, m: seen.append(c) or above(self, c, m))
+
+    def counted(self, c, m):
+        seen.append(c)
+        out = above(self, c, m)
+        faces.append(out[1])
+        return out
+
+    monkeypatch.setattr(nc.BoundaryProof, "above", counted)
     cert = certify(sys_, v, u, max_boxes=200_000)
     assert ref.certified and cert.certified, cert.reason
     top = nc.sampled_boundary_minimum(sys_, v.double()) * nc._TOP
     assert seen[0] == cert.level == top and abs(cert.level - ref.level) <= 0.006 * ref.level
-    assert cert.boxes > ref.boxes - 7  # the faces' boxes in the count
+    assert sum(faces) > 0 and cert.boxes >= 7 + sum(faces)  # the faces' boxes in the count
     _certified_set_converges(sys_, v, u, cert.level, samples=20000, keep=400, least=100, t_final=30.0)
 
 
