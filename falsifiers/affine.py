@@ -320,8 +320,10 @@ class Affine:
         a = None if self.a is None else self.a.sum(_value_dim(dim))
         iv = self.interval().sum(dim)
         z = self.square_of
-        if z is not None and z.a is not None and dim % self.c.dim() == self.c.dim() - 1:
-            # a sum of squares: its minimum over the box keeps |B u|^2, which the line drops
+        last = self.c.dim() - 1
+        if z is not None and z.a is not None and last > 0 and dim % self.c.dim() == last:
+            # a sum of squares over each box's entries (never over the boxes, whose slopes are
+            # their own): its minimum keeps |B u|^2, which the line drops
             b = torch.broadcast_to(z.a, (*z.c.shape, z.a.shape[-1])) * _hb(z.a, z.h)
             low = sum_squares_lower(z.c, b, torch.broadcast_to(z.e, z.c.shape))
             iv = Interval(torch.fmax(iv.lo, low), iv.hi)

@@ -170,3 +170,16 @@ def test_a_sum_of_squares_of_models_encloses_and_is_never_below_the_line(track):
     assert (ref.min(-1).values >= new.lo).all()
     assert (new.lo >= old.lo).all() and (new.hi == old.hi).all()
     assert int((new.lo > 1.05 * old.lo + 1e-12).sum()) >= 6
+
+
+def test_a_sum_over_the_boxes_is_not_taken_for_one_box():
+    """Summing a square over the batch axis adds up boxes with slopes of their own: the
+    tightening, which assumes one shared ``u``, must not apply. Two boxes where a shared
+    ``u`` cannot reach the minimum (``z = u`` on one, ``z = -u + 0.5`` on the other: 0 with
+    their own ``u``, 0.125 with a shared one) keep the plain lower end."""
+    lo = torch.tensor([[-1.0], [-1.0]], dtype=torch.float64)
+    hi = torch.tensor([[1.0], [1.0]], dtype=torch.float64)
+    X = Affine.variables(lo, hi)
+    z = X[..., 0] * torch.tensor([1.0, -1.0], dtype=torch.float64) + torch.tensor([0.0, 0.5], dtype=torch.float64)
+    total = (z * z).sum(0)
+    assert (total.lo <= 0.0).all()
