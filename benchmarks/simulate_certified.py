@@ -4,7 +4,10 @@
 
 For each finished cell (``benchmarks.cells``) under the folders given whose summary says
 ``certified`` and whose networks are on disk: ``--samples`` states drawn uniformly from the
-domain and kept where ``V <= level`` (the certified level), simulated with the cell's controller
+domain and kept where ``V <= level`` (the certified level); where that finds too few (a 6-state
+set can be 1e-8 of the box) and V is a PolarNet, ``Psi^{-1}`` of uniform points of the ball
+``|z|^2 <= level`` instead (``{V <= level}`` is that image; the states are then not uniform in
+the set, the ``sampled`` column says which). They are simulated with the cell's controller
 (``nlc.analysis.simulate``, RK4, saturated as the system says). One markdown row per cell: how
 many converged to within ``--tol`` of the origin by ``--t-final`` s, and how many left the
 domain (none may: the certified set is forward invariant). A certificate promises convergence,
@@ -31,8 +34,8 @@ def main(argv=None) -> int:
     from nlc.rundir import RUN_FILES, load_run
 
     from benchmarks import cells
-    print(f"| cell | certified level | states | converged by {a.t_final:g} s | left the domain |")
-    print("| --- | --- | --- | --- | --- |")
+    print(f"| cell | certified level | states | sampled | converged by {a.t_final:g} s | left the domain |")
+    print("| --- | --- | --- | --- | --- | --- |")
     short = 0
     for folder in a.folders:
         for grid in cells.grids(folder):
@@ -50,16 +53,31 @@ def main(argv=None) -> int:
                         x.append(z[vnet(z) <= level])
                     if sum(len(c) for c in x) >= a.samples:
                         break
-                x = torch.cat(x)[:a.samples]
+                x, how = torch.cat(x)[:a.samples], "uniform"
+                if len(x) < a.samples and getattr(vnet, "norm_of_flow", False):
+                    x, how = _flow_states(system, vnet, level, a.samples, gen), "flow"
                 tr = simulate(system, ctrl, x, t_final=a.t_final, dt=a.dt, converge_tol=a.tol)
                 n_conv, n_left = int(tr.converged.sum()), int(tr.left.sum())
                 short += n_conv < len(x)
                 print(f"| `{Path(key).name}` ({grid.name}/{Path(key).parent.name}) | {level:.4g} | {len(x)} | "
-                      f"{n_conv} | {n_left} |", flush=True)
+                      f"{how} | {n_conv} | {n_left} |", flush=True)
     if short:
         print(f"{short} cell(s) with states not converged by {a.t_final:g} s: re-run those with a longer --t-final",
               file=sys.stderr)
     return 0
+
+
+def _flow_states(system, vnet, level: float, samples: int, gen):
+    """``samples`` states of ``{V <= level}`` as ``Psi^{-1}`` of uniform points of the ball
+    ``|z| <= sqrt(level)``, kept where they lie in the domain and ``V <= level`` in float64."""
+    import torch
+    n = system.n_states
+    z = torch.randn(4 * samples, n, generator=gen, dtype=torch.float64)
+    radius = level ** 0.5 * torch.rand(4 * samples, 1, generator=gen, dtype=torch.float64).pow(1.0 / n)
+    with torch.no_grad():
+        x = vnet.psi_inverse(z / z.norm(dim=-1, keepdim=True) * radius)
+        keep = system.domain.contains(x) & (vnet(x) <= level)
+    return x[keep][:samples]
 
 
 if __name__ == "__main__":

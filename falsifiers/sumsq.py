@@ -45,7 +45,9 @@ def dual_bound(c: torch.Tensor, b: torch.Tensor, e: torch.Tensor, y: torch.Tenso
     ``y = 0``, ``-inf`` where an input is not finite."""
     k, p = b.shape[-2], b.shape[-1]
     # s = y . c - |B^T y|_1 - |y| . e: each term's float error is below (k + p + 4) eps of the
-    # magnitudes it is computed from (sums of k or p terms, a product, two subtractions)
+    # magnitudes it is computed from (sums of k or p terms, a product, two subtractions), and
+    # b's own rounding where a caller formed it as a product (a_ij h_j, one eps) is inside the
+    # factor 2 of that budget
     yc = (y * c).sum(-1)
     lin = (y.unsqueeze(-1) * b).sum(-2).abs().sum(-1)
     rem = (y.abs() * e).sum(-1)

@@ -236,7 +236,7 @@ def test_simulate_certified_runs_the_cells_with_networks(capsys):
     argv = [str(grid), "--samples", "20", "--t-final", "120", "--dt", "0.05", "--tol", "1e-2"]
     assert simulate_certified.main(argv) == 0
     rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| `")]
-    assert rows == ["| `paper_eq12__cegis__polarnet__s0` (paper_eq12/cells) | 0.1228 | 20 | 20 | 0 |"]
+    assert rows == ["| `paper_eq12__cegis__polarnet__s0` (paper_eq12/cells) | 0.1228 | 20 | uniform | 20 | 0 |"]
 
 
 def test_verdicts_reads_a_committed_bundle(capsys):
@@ -409,3 +409,22 @@ def test_fossil_problems_run_on_fossils_boxes_and_tabulate(tmp_path, capsys):
         name, params = fossil.PROBLEMS[problem]
         box = systems.make(name, **params).domain
         assert set(box.upper) == {radius} and set(box.lower) == {-radius}, problem
+
+
+def test_simulate_certifieds_flow_states_lie_in_the_set():
+    """Where uniform samples miss a small certified set, PolarNet's are drawn as ``Psi^{-1}`` of
+    the ball: every state drawn has ``V <= level`` and lies in the domain, and they reach the
+    set's edge (the largest V among them is near the level)."""
+    import torch
+    import nlc
+    import systems
+    from benchmarks.simulate_certified import _flow_states
+    torch.manual_seed(0)
+    system = systems.make("pvtol")
+    v = nlc.vnets.make("polarnet", system.n_states).double()
+    level = 1e-4
+    x = _flow_states(system, v, level, 200, torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        values = v(x)
+    assert len(x) == 200 and bool(system.domain.contains(x).all())
+    assert float(values.max()) <= level and float(values.max()) > 0.5 * level
