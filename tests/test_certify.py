@@ -355,11 +355,12 @@ def test_whitened_coordinates_certify_the_same_level():
 
 @pytest.mark.slow
 def test_the_committed_cart_pole_polarnet_is_certified(tmp_path, capsys):
-    """The 4-state example the README names (about 60 s idle): nlc.verify with 4,000,000 boxes
-    in whitened coordinates certifies the saved PolarNet and controller (97,098 boxes; 117,658
-    with the ellipsoid's shells 4x apart instead of 32x, 200,194 before the Taylor remainder and
-    dot's joint axis bound, 462,020 before PolarNet's layers were tracked, 466,840 before the
-    local ellipsoid was grown and the c1 phase removed)."""
+    """The 4-state example the README names (about 12 s idle): nlc.verify with 4,000,000 boxes
+    in whitened coordinates certifies the saved PolarNet and controller (12,594 boxes, level
+    0.0023668; 28,330 before the coarse starts, 37,712 at 0.0023373 before the sum-of-squares
+    bound, 46,640 before the derivatives' symbols, 96,600 before the box QP, 200,194 before
+    the Taylor remainder and dot's joint axis bound, 462,020 before PolarNet's layers were
+    tracked; benchmarks/README.md has each step)."""
     import shutil
     from pathlib import Path
     src = Path(__file__).resolve().parents[1] / "benchmarks/results/examples/cartpole__cegis__polarnet__s0"
@@ -367,7 +368,7 @@ def test_the_committed_cart_pole_polarnet_is_certified(tmp_path, capsys):
     shutil.copytree(src, run)
     assert verify_main([str(run), "--max-boxes", "4000000", "--coordinates", "whitened", "--json"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert out["certified"] and out["boxes"] == 97_098 and out["level"] == pytest.approx(0.0023373, rel=1e-4)
+    assert out["certified"] and out["boxes"] == 12_594 and out["level"] == pytest.approx(0.0023668, rel=1e-4)
 
 
 def test_the_grown_ellipsoid_stops_short_of_the_closed_loops_other_equilibria():
