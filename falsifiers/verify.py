@@ -54,6 +54,15 @@ DEFAULT_MAX_BOXES = 1_000_000
 DEFAULT_FILL = 256
 
 
+def default_splits(n: int) -> int:
+    """Boxes per axis a search starts from in ``n`` states: 8 up to 3 states (at most 512 boxes),
+    2 above (``2^n``: 8 per axis is 4,096 boxes at 4 states and 262,144 at 6, most of them
+    provable whole). Measured in ``benchmarks/README.md``, "Coarse starts and the
+    sum-of-squares bound": at 4-6 states 2 per axis takes 1.4-13x fewer boxes, at 2-3 states
+    8 takes up to 3x fewer."""
+    return 8 if n <= 3 else 2
+
+
 def _closed_loop(problem: Problem, x):
     """``F(x) = f(x, u(x))`` in the namespace of ``x`` (Interval, Affine or Jet vector)."""
     if isinstance(x, Jet):
@@ -589,7 +598,8 @@ def branch_and_bound(region, decide, confirm=None, settings=None, device=None) -
     """
     s = settings or IntervalVerifier()
     t0 = time.perf_counter()
-    lo, hi = _initial_boxes(region, s.initial_splits, device)
+    k = s.initial_splits if s.initial_splits is not None else default_splits(region.domain.dim)
+    lo, hi = _initial_boxes(region, k, device)
     executor = getattr(s, "executor", None)
     budget = lambda boxes, secs: _Budget(boxes, secs, s.batch, s.min_width, s.max_points, getattr(s, "fill", 0))
     if executor is None:
@@ -646,10 +656,9 @@ class IntervalVerifier(Falsifier):
             stops is ``unknown`` with the reason ``time_limit``, which says nothing about V.
         batch: boxes bounded at once.
         min_width: boxes narrower than this (relative to the domain) are not split further.
-        initial_splits: the domain starts as this many boxes per axis (default 2: ``2^n``
-            boxes, which the search then splits where they are undecided; 8 per axis was
-            ``8^n`` boxes, 262,144 at 6 states, most of them provable whole. Measured in
-            ``benchmarks/README.md``, "Coarse starts").
+        initial_splits: the domain starts as this many boxes per axis; ``None`` (default):
+            :func:`default_splits` (8 up to 3 states, 2 above), the search then splitting the
+            boxes that are undecided.
         relaxation: how a box is bounded, one of :data:`RELAXATIONS`: ``"affine"`` (default,
             the linear relaxation), ``"centred"`` (the tighter of the centred and the natural
             interval forms), ``"natural"``. Measured in ``benchmarks/README.md``.
@@ -674,13 +683,13 @@ class IntervalVerifier(Falsifier):
     sound = True
 
     def __init__(self, max_boxes: int = DEFAULT_MAX_BOXES, time_limit: float | None = None, batch: int = 8192,
-                 min_width: float = 1e-7, initial_splits: int = 2, relaxation: str = "affine",
+                 min_width: float = 1e-7, initial_splits: int | None = None, relaxation: str = "affine",
                  max_points: int = 512, branching: str = "widest", executor=None, fill: int = DEFAULT_FILL):
         self.max_boxes = _positive("interval max_boxes", max_boxes)
         self.time_limit = None if time_limit is None else _positive("interval time_limit", time_limit, float)
         self.batch = _positive("interval batch", batch)
         self.min_width = _positive("interval min_width", min_width, float)
-        self.initial_splits = _positive("interval initial_splits", initial_splits)
+        self.initial_splits = None if initial_splits is None else _positive("interval initial_splits", initial_splits)
         self.relaxation = relaxation_named(relaxation).name
         self.max_points = _positive("interval max_points", max_points)
         if branching not in ("sensitivity", "widest"):

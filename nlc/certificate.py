@@ -47,7 +47,7 @@ from falsifiers import Condition, Problem, Region, Result, Status, search_device
 from falsifiers.affine import AFFINE, Affine
 from falsifiers.interval import INTERVAL, Interval, Jet, JetOps, nan_to
 from falsifiers.coords import Coordinates
-from falsifiers.verify import DEFAULT_FILL, DEFAULT_MAX_BOXES, IntervalVerifier, bisect, bound_value, grid_cells
+from falsifiers.verify import DEFAULT_FILL, DEFAULT_MAX_BOXES, IntervalVerifier, bisect, bound_value, default_splits, grid_cells
 from nlc_registry import ParameterError
 from systems import Box
 from .lqr import LMIError, lyapunov_matrix
@@ -210,19 +210,20 @@ def _spectral_bounds(A: np.ndarray, P: np.ndarray) -> tuple[float, float, float]
     return lam_q, float(eig_p.min()) - slack(P), float(eig_p.max()) + slack(P)
 
 
-def _face_cells(domain, splits: int = 2, device=None):
+def _face_cells(domain, splits: int | None = None, device=None):
     """The faces of the domain box as degenerate cells (``lo_i = hi_i`` on the face's axis),
-    ``splits`` per free axis (at most about 1024 a face), on ``device``: the searches refine
-    them where they are undecided."""
+    ``splits`` per free axis (``None``: ``default_splits`` of the state's dimension; at most
+    about 1024 a face), on ``device``: the searches refine them where they are undecided."""
     lo_d, hi_d = domain.tensors(torch.float64, device)
     n = len(lo_d)
+    splits = default_splits(n) if splits is None else splits
     k = max(2, min(splits, int(round(1024 ** (1 / (n - 1)))))) if n > 1 else 1
     faces = [grid_cells(lo_d, hi_d, k, fixed=(i, side), device=device) for i in range(n) for side in (lo_d[i], hi_d[i])]
     return torch.cat([f[0] for f in faces]), torch.cat([f[1] for f in faces])
 
 
 def _boundary_lower_bound(problem: Problem, max_boxes: int = 50_000, rtol: float = 0.02,
-                          splits: int = 2, relaxation: str = "affine",
+                          splits: int | None = None, relaxation: str = "affine",
                           stages: tuple = (0.9, 0.5, 0.2)) -> tuple[float, int]:
     """A sound lower bound of V on the boundary of the domain box, and the boxes it used.
 
