@@ -58,8 +58,8 @@ def default_splits(n: int) -> int:
     """Boxes per axis a search starts from in ``n`` states: 8 up to 3 states (at most 512 boxes),
     2 above (``2^n``: 8 per axis is 4,096 boxes at 4 states and 262,144 at 6, most of them
     provable whole). Measured in ``benchmarks/README.md``, "Coarse starts and the
-    sum-of-squares bound": at 4-6 states 2 per axis takes 1.4-13x fewer boxes, at 2-3 states
-    8 takes up to 3x fewer."""
+    sum-of-squares bound": at 4-6 states 2 per axis took 1.2-13x fewer boxes (PVTOL's closed
+    form a 13x higher level within the same budget), at 2-3 states 8 took up to 2.8x fewer."""
     return 8 if n <= 3 else 2
 
 
