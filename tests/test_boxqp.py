@@ -12,6 +12,8 @@ import torch
 from falsifiers.affine import AFFINE, Affine, dot
 from falsifiers.boxqp import box_qp_max, lagrangian_bound
 
+from tests.boxfaces import faces
+
 
 def _instances(n, kind, B=64, seed=0):
     g = torch.Generator().manual_seed(seed + 17 * n)
@@ -37,22 +39,16 @@ def _exact_max(a, M):
     B, n = a.shape
     Ms = 0.5 * (M + M.transpose(-1, -2))
     best = torch.full((B,), -math.inf, dtype=torch.float64)
-    for free in itertools.chain.from_iterable(itertools.combinations(range(n), k) for k in range(n + 1)):
-        fixed = [j for j in range(n) if j not in free]
-        for signs in itertools.product([-1.0, 1.0], repeat=len(fixed)):
-            t = torch.zeros(B, n, dtype=torch.float64)
-            for j, s in zip(fixed, signs):
-                t[:, j] = s
-            ok = torch.ones(B, dtype=torch.bool)
-            if free:
-                f = list(free)
-                rhs = -(a[:, f] + 2 * (Ms[:, f][:, :, fixed] @ t[:, fixed].unsqueeze(-1)).squeeze(-1))
-                sol, info = torch.linalg.solve_ex(2 * Ms[:, f][:, :, f], rhs.unsqueeze(-1))
-                sol = sol.squeeze(-1)
-                ok = (info == 0) & torch.isfinite(sol).all(-1) & (sol.abs() <= 1).all(-1)
-                t[:, f] = torch.where(ok[:, None], sol, torch.zeros_like(sol))
-            val = (a * t).sum(-1) + (t.unsqueeze(-2) @ Ms @ t.unsqueeze(-1)).squeeze(-1).squeeze(-1)
-            best = torch.where(ok, torch.maximum(best, val), best)
+    for f, fixed, t in faces(B, n):
+        ok = torch.ones(B, dtype=torch.bool)
+        if f:
+            rhs = -(a[:, f] + 2 * (Ms[:, f][:, :, fixed] @ t[:, fixed].unsqueeze(-1)).squeeze(-1))
+            sol, info = torch.linalg.solve_ex(2 * Ms[:, f][:, :, f], rhs.unsqueeze(-1))
+            sol = sol.squeeze(-1)
+            ok = (info == 0) & torch.isfinite(sol).all(-1) & (sol.abs() <= 1).all(-1)
+            t[:, f] = torch.where(ok[:, None], sol, torch.zeros_like(sol))
+        val = (a * t).sum(-1) + (t.unsqueeze(-2) @ Ms @ t.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+        best = torch.where(ok, torch.maximum(best, val), best)
     return best
 
 

@@ -13,6 +13,8 @@ import torch
 from falsifiers.affine import AFFINE, Affine
 from falsifiers.sumsq import dual_bound, sum_squares_lower
 
+from tests.boxfaces import faces
+
 
 def _instances(k, p, kind, B=48, seed=0):
     """``(c, b, e)``: ``b`` ``(B, k, p)``; ``kind`` places the minimum above 0 (``"apart"``), at
@@ -39,24 +41,17 @@ def _exact_min(c, b, e):
     Bm = torch.cat([b, torch.diag_embed(e)], -1)
     B, k, q = Bm.shape
     best = torch.full((B,), math.inf, dtype=torch.float64)
-    for r in range(min(k, q) + 1):
-        for free in itertools.combinations(range(q), r):
-            fixed = [j for j in range(q) if j not in free]
-            for signs in itertools.product([-1.0, 1.0], repeat=len(fixed)):
-                u = torch.zeros(B, q, dtype=torch.float64)
-                for j, s in zip(fixed, signs):
-                    u[:, j] = s
-                ok = torch.ones(B, dtype=torch.bool)
-                if free:
-                    f = list(free)
-                    A = Bm[:, :, f]
-                    rhs = -(c + (Bm @ u.unsqueeze(-1)).squeeze(-1))
-                    sol, info = torch.linalg.solve_ex(A.transpose(-1, -2) @ A, (A.transpose(-1, -2) @ rhs.unsqueeze(-1)))
-                    sol = sol.squeeze(-1)
-                    ok = (info == 0) & torch.isfinite(sol).all(-1) & (sol.abs() <= 1).all(-1)
-                    u[:, f] = torch.where(ok[:, None], sol, torch.zeros_like(sol))
-                val = ((c + (Bm @ u.unsqueeze(-1)).squeeze(-1)) ** 2).sum(-1)
-                best = torch.where(ok, torch.minimum(best, val), best)
+    for f, _, u in faces(B, q, max_free=k):
+        ok = torch.ones(B, dtype=torch.bool)
+        if f:
+            A = Bm[:, :, f]
+            rhs = -(c + (Bm @ u.unsqueeze(-1)).squeeze(-1))
+            sol, info = torch.linalg.solve_ex(A.transpose(-1, -2) @ A, (A.transpose(-1, -2) @ rhs.unsqueeze(-1)))
+            sol = sol.squeeze(-1)
+            ok = (info == 0) & torch.isfinite(sol).all(-1) & (sol.abs() <= 1).all(-1)
+            u[:, f] = torch.where(ok[:, None], sol, torch.zeros_like(sol))
+        val = ((c + (Bm @ u.unsqueeze(-1)).squeeze(-1)) ** 2).sum(-1)
+        best = torch.where(ok, torch.minimum(best, val), best)
     return best
 
 
