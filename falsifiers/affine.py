@@ -105,7 +105,20 @@ def _lin(a, h):
     if a is None:
         return 0.0
     m = a.shape[-1]
-    return (a.abs() * _hb(a, h)).sum(-1) * (1 + (m + 2) * _EPS) + _TINY
+    n, B = h.shape[-1], h.shape[0]
+    if a.dim() >= 2 and a.shape[0] == B and m - n >= 32:
+        # many symbols: the state's axes by one matrix-vector product a box, the symbols'
+        # (half-width 1) by a 1-norm that reads them once (2.5x less time than a product and a
+        # sum on a 6-state PolarNet's jets); any order of the m terms is within (m + 2) eps
+        s = torch.bmm(a[..., :n].abs().reshape(B, -1, n), h.unsqueeze(-1)).reshape(a.shape[:-1])
+        s = s + torch.linalg.vector_norm(a[..., n:], 1, -1)
+    elif a.dim() >= 2 and a.shape[0] == B:
+        # few: one matrix-vector product a box over all of them (the 1-norm of short rows is slow)
+        w = _frame(h).widths(h, m)
+        s = torch.bmm(a.abs().reshape(B, -1, m), w.unsqueeze(-1)).reshape(a.shape[:-1])
+    else:
+        s = (a.abs() * _hb(a, h)).sum(-1)
+    return s * (1 + (m + 2) * _EPS) + _TINY
 
 
 def _symbols_part(a, n: int):
@@ -279,16 +292,22 @@ class Affine:
                 out.append(mdl)  # not one entry per box (a constant): nothing to track
                 continue
             k = math.prod(shape[1:])
-            start = frame.size
-            frame.size += k
             B = shape[0]
+            e = torch.broadcast_to(mdl.e, shape).reshape(B, k)
+            # a symbol only for the entries with a remainder in some box: an entry that is exact
+            # everywhere (a coupling layer's kept half and its Jacobian rows) would add an axis
+            # of zeros that every later operation carries (NaN counts as a remainder)
+            rows = torch.nonzero((e != 0).any(0)).flatten()
+            if len(rows) == 0:
+                out.append(mdl)
+                continue
+            start = frame.size
+            frame.size += len(rows)
             block = torch.zeros(B, k, frame.size, dtype=torch.float64, device=h.device)
             if mdl.a is not None:
                 a = torch.broadcast_to(mdl.a, (*shape, mdl.a.shape[-1])).reshape(B, k, -1)
                 block[..., : a.shape[-1]] = a
-            e = torch.broadcast_to(mdl.e, shape).reshape(B, k)
-            diag = torch.arange(k, device=h.device)
-            block[:, diag, start + diag] = e
+            block[:, rows, start + torch.arange(len(rows), device=h.device)] = e[:, rows]
             out.append(Affine(mdl.c, block.reshape(*shape, frame.size), torch.zeros_like(mdl.c), mdl.h, mdl.iv))
         return out
 
@@ -373,7 +392,12 @@ class Affine:
         a = None
         if self.a is not None:
             ad = _value_dim(axis) % self.a.dim()
-            a = torch.matmul(self.a.movedim(ad, -1), W.T).movedim(-1, ad)  # one mm over every box and slope
+            # W times the slopes viewed as (before the axis, the axis, after it): products of
+            # contiguous matrices with a contiguous result (moving the axis last, as the values
+            # do, made the matmul and every later operation on the slopes copy them)
+            sh = self.a.shape
+            blocks = self.a.reshape(math.prod(sh[:ad]), sh[ad], math.prod(sh[ad + 1:]))
+            a = torch.matmul(W, blocks).reshape(*sh[:ad], W.shape[0], *sh[ad + 1:])
         k = W.shape[1] + 1
         iv = self.interval().linear_along(weight, bias, axis)
         return _make(out_c.movedim(-1, axis), a, out_e.movedim(-1, axis), self.h, err.movedim(-1, axis), k, iv)
@@ -427,15 +451,21 @@ class Affine:
         l1, l2 = self.lin(), o.lin()
         c = c1 * c2
         m = _axes(self, o)
-        terms = []
-        if o.a is not None:
-            terms.append(c1.unsqueeze(-1) * _pad(o.a, m))
-        if self.a is not None:
-            terms.append(c2.unsqueeze(-1) * _pad(self.a, m))
         a = None
-        if terms:
-            a = terms[0] if len(terms) == 1 else terms[0] + terms[1]
-            a = _slopes(a, c.shape)
+        if o.a is not None and self.a is not None:
+            # c1 a2 + c2 a1: the product with more axes made whole, the other added on its axes
+            # (a model with fewer axes has slopes 0 on the rest), with no padded copies
+            (ca, x), (cb, y) = sorted([(c1, o.a), (c2, self.a)], key=lambda t: -t[1].shape[-1])
+            a = ca.unsqueeze(-1) * x
+            full = (*torch.broadcast_shapes(a.shape[:-1], cb.shape, y.shape[:-1]), m)
+            if a.shape != full:
+                a = torch.broadcast_to(a, full).clone()
+            a[..., : y.shape[-1]].addcmul_(cb.unsqueeze(-1), y)
+        elif o.a is not None:
+            a = c1.unsqueeze(-1) * o.a
+        elif self.a is not None:
+            a = c2.unsqueeze(-1) * self.a
+        a = _slopes(a, c.shape)
         e = c1.abs() * o.e + c2.abs() * self.e + (l1 + self.e) * (l2 + o.e)
         err = c.abs() + c1.abs() * l2 + c2.abs() * l1
         return _make(c, a, e, h, err, 3, self.interval() * o.interval())

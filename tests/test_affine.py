@@ -11,7 +11,7 @@ import torch
 
 import nlc.vnets as vnets
 import systems
-from falsifiers.affine import AFFINE, AFFINE_JET, Affine, dot
+from falsifiers.affine import AFFINE, AFFINE_JET, Affine, _frame, dot
 from falsifiers.interval import Interval, Jet
 from systems.expr import TORCH
 from tests.networks import perturbed_networks
@@ -202,6 +202,77 @@ def test_rounding_is_outward_for_an_exact_rational_product():
         assert Fraction(float(y.lo)) <= exact <= Fraction(float(y.hi))
 
 
+@pytest.mark.parametrize("symbols", [0, 5, 31, 32, 80])
+@pytest.mark.parametrize("shape", [(), (7,), (3, 4)])
+def test_lin_is_the_exact_weighted_1_norm_rounded_up(symbols, shape):
+    """``_lin(a, h) = sum_j |a_j| w_j`` (the state's half-widths, then 1 for each symbol) is
+    at or above its exact rational value and within a few ulps of it, on both of its paths
+    (one matrix-vector product; the state's part and the symbols' 1-norm from 32 symbols on),
+    with magnitudes spread over 40 orders so that float sums round."""
+    from fractions import Fraction
+    from falsifiers.affine import _lin
+    n, B = 3, 4
+    g = _gen(symbols)
+    a = torch.randn(B, *shape, n + symbols, generator=g, dtype=torch.float64)
+    a = a * 10.0 ** torch.randint(-20, 20, a.shape, generator=g).double()
+    h = torch.rand(B, n, generator=g, dtype=torch.float64) + 0.1
+    out = _lin(a, h)
+    assert out.shape == (B, *shape)
+    flat_a, flat = a.reshape(B, -1, n + symbols), out.reshape(B, -1)
+    for b in range(B):
+        w = [Fraction(float(x)) for x in h[b]] + [Fraction(1)] * symbols
+        for k in range(flat_a.shape[1]):
+            exact = sum(abs(Fraction(float(x))) * wj for x, wj in zip(flat_a[b, k], w))
+            assert Fraction(float(flat[b, k])) >= exact
+            assert float(flat[b, k]) <= float(exact) * (1 + 1e-13) + 1e-290
+
+
+@pytest.mark.parametrize("order", ["tracked_first", "tracked_second"])
+def test_a_product_of_models_with_different_symbols_is_the_padded_formula(order):
+    """``(c1 + a1 . d)(c2 + a2 . d)`` keeps ``c1 a2 + c2 a1`` with the model of fewer axes
+    taken as 0 on the others, whichever side has more, also where one side broadcasts (one
+    entry a box against a vector); and the product encloses the function at samples."""
+    lo, hi = _boxes(2, B=5, width=0.4, seed=7)
+    X = Affine.variables(lo, hi)
+    (t,) = Affine.track([AFFINE.tanh(X * 2.0)])  # (5, 2), more axes
+    u = AFFINE.sin(X[..., 0]) + 0.3  # (5,), the state's axes only
+    uu = u.unsqueeze(-1)
+    x, y = (t, uu) if order == "tracked_first" else (uu, t)
+    p = x * y
+    m = t.a.shape[-1]
+    pad = lambda z: torch.cat([z.a, torch.zeros(*z.a.shape[:-1], m - z.a.shape[-1], dtype=torch.float64)], -1)
+    ref = x.c.unsqueeze(-1) * pad(y) + y.c.unsqueeze(-1) * pad(x)
+    assert p.a.shape == (5, 2, m)
+    assert torch.allclose(p.a, ref, rtol=1e-15, atol=1e-300)
+    pts = _points(lo, hi)
+    f = torch.tanh(2 * pts) * (torch.sin(pts[..., :1]) + 0.3)
+    _holds(p, f, lo, hi)
+
+
+@pytest.mark.parametrize("axis", [-1, -2, 0 + 1])
+def test_a_linear_map_along_any_value_axis_maps_the_slopes(axis):
+    """``linear_along`` on a jet-shaped model ``(B, 4, 3)`` along either value axis: the
+    slopes are ``W`` applied along that axis (against an explicit einsum), contiguous, and the
+    result encloses the function at samples."""
+    lo, hi = _boxes(3, B=4, width=0.3, seed=8)
+    X = Affine.variables(lo, hi)
+    (t,) = Affine.track([AFFINE.tanh(X.unsqueeze(1) * torch.tensor([[1.0], [2.0], [-1.5], [0.5]],
+                                                                    dtype=torch.float64))])  # (4, 4, 3)
+    g = _gen(9)
+    k = t.shape[axis]
+    W = torch.randn(5, k, generator=g, dtype=torch.float64)
+    b = torch.randn(5, generator=g, dtype=torch.float64)
+    y = t.linear_along(W, b, axis)
+    ad = axis % 3
+    ref = torch.movedim(torch.movedim(t.a, ad, -1) @ W.T, -1, ad)
+    assert torch.allclose(y.a, ref, rtol=1e-14, atol=1e-300) and y.a.is_contiguous()
+    pts = _points(lo, hi)
+    scale = torch.tensor([1.0, 2.0, -1.5, 0.5], dtype=torch.float64)
+    f = torch.tanh(pts[:, :, None, :] * scale[:, None])  # (B, k, 4, 3)
+    f = torch.movedim(torch.movedim(f, ad + 1, -1) @ W.T + b, -1, ad + 1)
+    _holds(y, f, lo, hi)
+
+
 def _networks():
     for name in vnets.names():
         for cname in ("mlp", "lqr_mlp", "linear"):
@@ -377,6 +448,42 @@ def test_a_tracked_remainder_cancels_with_itself_and_not_with_another():
     pts = _points(lo, hi)
     _holds(AFFINE.sin(one) * one + 0.5 * other, torch.sin(torch.tanh(2 * pts)) * torch.tanh(2 * pts)
            + 0.5 * torch.tanh(2 * pts), lo, hi)
+
+
+def test_tracking_gives_an_axis_only_to_entries_with_a_remainder():
+    """An entry exact on every box (a coupling layer's kept half) gets no symbol: the frame
+    grows by the entries with a remainder somewhere in the batch, their coefficients are
+    their remainders, the exact entry keeps its slopes, and the enclosure is the same (it
+    still cancels with itself, and is still sound at samples). A remainder on one box only
+    still gets its axis (0 on the other boxes)."""
+    lo, hi = _boxes(2, B=6, width=0.4, seed=5)
+    X = Affine.variables(lo, hi)
+    exact = X[..., :1] * 3.0 + 1.0
+    assert float(exact.e.max()) < 1e-14 and float(exact.e.max()) > 0  # rounding only...
+    exact = Affine(exact.c, exact.a, torch.zeros_like(exact.e), exact.h, exact.iv)  # ...made exact
+    curved = AFFINE.tanh(X[..., 1:] * 2.0)
+    e = curved.e.clone()
+    e[1:] = 0.0  # a remainder on the first box only
+    curved = Affine(curved.c, curved.a, e, curved.h, curved.iv)
+    both = Affine.cat_along([exact, curved], -1)
+    n0 = _frame(both.h).size
+    (t,) = Affine.track([both])
+    assert _frame(both.h).size == n0 + 1  # one axis, for the entry with a remainder
+    assert t.a.shape[-1] == n0 + 1
+    assert torch.equal(t.a[:, 0, n0], torch.zeros(6, dtype=torch.float64))  # the exact entry
+    assert torch.equal(t.a[:, 1, n0], e[:, 0])
+    assert torch.equal(t.a[:, :, :n0], both.a)
+    assert float(t.e.abs().max()) == 0.0
+    assert float(((t - t).hi - (t - t).lo).max()) < 1e-12
+    assert torch.allclose(t.radius(), both.radius(), rtol=1e-12, atol=0)
+    (none,) = Affine.track([exact])  # nothing to track: the model as it was, no new axis
+    assert none is exact and _frame(both.h).size == n0 + 1
+    # (the remainder zeroed above is not sound for tanh; the true one on every box is)
+    (sound,) = Affine.track([Affine.cat_along([exact, AFFINE.tanh(X[..., 1:] * 2.0)], -1)])
+    assert _frame(both.h).size == n0 + 2
+    pts = _points(lo, hi)
+    _holds(AFFINE.sin(sound) * sound, torch.sin(torch.cat([3 * pts[..., :1] + 1, torch.tanh(2 * pts[..., 1:])], -1))
+           * torch.cat([3 * pts[..., :1] + 1, torch.tanh(2 * pts[..., 1:])], -1), lo, hi)
 
 
 def test_symbols_of_two_batches_cannot_be_combined():
