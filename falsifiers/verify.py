@@ -136,9 +136,33 @@ def relaxation_named(name: str) -> Relaxation:
         raise ParameterError(f"relaxation must be one of {', '.join(RELAXATIONS)}, got {name!r}") from None
 
 
+#: boxes bounded in one evaluation of a relaxation on a CPU (:func:`bound_value`,
+#: :func:`bound_violation` cut a larger batch into pieces of this size and join the results):
+#: each box's bound depends on that box alone, and the relaxations' tensors grow with the
+#: boxes (a 6-state PolarNet's jets carry some 5,000 float64 entries a box), so a batch of
+#: thousands no longer fits the processor's caches. One thread, 8,192 boxes of width 0.01 (in
+#: ``benchmarks/README.md``, "Bounds in cache-sized pieces"): a 6-state PolarNet 212 boxes/s
+#: whole, 533 in pieces of 1,024; the 4-state example 722 and 1,154; the card 2,383 and 2,544.
+#: Other devices bound the batch whole.
+CPU_CHUNK = 1024
+
+
+def _pieces(lo: torch.Tensor, hi: torch.Tensor):
+    """``[(lo, hi)]`` of at most :data:`CPU_CHUNK` boxes each on a CPU; the whole batch elsewhere."""
+    if lo.device.type != "cpu" or len(lo) <= CPU_CHUNK:
+        return [(lo, hi)]
+    return list(zip(lo.split(CPU_CHUNK), hi.split(CPU_CHUNK)))
+
+
+def _join_intervals(parts) -> Interval:
+    return Interval(torch.cat([p.lo for p in parts]), torch.cat([p.hi for p in parts]))
+
+
 def bound_value(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxation: str = "affine") -> Interval:
     """An enclosure of ``V`` on the boxes ``[lo, hi]``, shape ``(B,)``, by the relaxation named."""
-    return relaxation_named(relaxation).value(problem, lo, hi)
+    value = relaxation_named(relaxation).value
+    parts = [value(problem, a, b) for a, b in _pieces(lo, hi)]
+    return parts[0] if len(parts) == 1 else _join_intervals(parts)
 
 
 def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxation: str = "affine",
@@ -156,7 +180,14 @@ def bound_violation(problem: Problem, lo: torch.Tensor, hi: torch.Tensor, relaxa
         ``(upper, V)``: ``(B,)`` upper bounds of ``V' + margin + margin_rate ||x||^2`` and the
         ``Interval`` of ``V`` on each box; ``(upper, V, sens)`` with ``sensitivity``.
     """
-    upper, value, sens = relaxation_named(relaxation).violation(problem, lo, hi)
+    violation = relaxation_named(relaxation).violation
+    parts = [violation(problem, a, b) for a, b in _pieces(lo, hi)]
+    if len(parts) == 1:
+        upper, value, sens = parts[0]
+    else:
+        upper = torch.cat([p[0] for p in parts])
+        value = _join_intervals([p[1] for p in parts])
+        sens = None if any(p[2] is None for p in parts) else torch.cat([p[2] for p in parts])
     return (upper, value, sens) if sensitivity else (upper, value)
 
 

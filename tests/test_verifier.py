@@ -131,6 +131,33 @@ def _linear_quadratic(box=0.1, radius=0.01):
     return Problem(sys_, v, u, Region(systems.Box((-box, -box), (box, box)), radius), Condition())
 
 
+@pytest.mark.parametrize("relaxation", sorted(RELAXATIONS))
+def test_a_batch_larger_than_the_cpu_piece_is_bounded_as_its_pieces_would_be(relaxation, monkeypatch):
+    """``bound_violation`` and ``bound_value`` cut a CPU batch into pieces of ``CPU_CHUNK``
+    boxes: each box's bound is its own, so the joined bounds, V's enclosures and the split
+    estimates are the whole batch's, box for box, in order (here 1,100 boxes in pieces of 256,
+    the last one short)."""
+    import falsifiers.verify as fv
+    torch.manual_seed(3)
+    sys_ = systems.make("paper_eq12")
+    prob = Problem(sys_, vnets.make("polarnet", 2).double(), controllers.make("lqr_mlp", sys_).double(),
+                   Region(sys_.domain, 0.0), Condition(margin_rate=0.01))
+    c = sys_.domain.sample(1100, GEN(6))
+    lo, hi = c - 0.02, c + 0.02
+    monkeypatch.setattr(fv, "CPU_CHUNK", 10 ** 9)
+    whole = bound_violation(prob, lo, hi, relaxation, sensitivity=True)
+    value = bound_value(prob, lo, hi, relaxation)
+    monkeypatch.setattr(fv, "CPU_CHUNK", 256)
+    assert fv._pieces(lo, hi)[-1][0].shape == (1100 - 4 * 256, 2)
+    pieces = bound_violation(prob, lo, hi, relaxation, sensitivity=True)
+    piece_value = bound_value(prob, lo, hi, relaxation)
+    assert torch.equal(whole[0], pieces[0])
+    assert torch.equal(whole[1].lo, pieces[1].lo) and torch.equal(whole[1].hi, pieces[1].hi)
+    assert torch.equal(torch.nan_to_num(whole[2], nan=-7.0), torch.nan_to_num(pieces[2], nan=-7.0))
+    assert torch.equal(value.lo, piece_value.lo) and torch.equal(value.hi, piece_value.hi)
+    assert torch.isfinite(whole[0]).all()
+
+
 def test_known_stable_case_is_verified():
     res = falsifiers.make("interval")(_linear_quadratic())
     assert res.status == Status.VERIFIED, res.message
