@@ -140,9 +140,11 @@ def relaxation_named(name: str) -> Relaxation:
 #: :func:`bound_violation` cut a larger batch into pieces of this size and join the results):
 #: each box's bound depends on that box alone, and the relaxations' tensors grow with the
 #: boxes (a 6-state PolarNet's jets carry some 5,000 float64 entries a box), so a batch of
-#: thousands no longer fits the processor's caches. One thread, 8,192 boxes of width 0.01 (in
-#: ``benchmarks/README.md``, "Bounds in cache-sized pieces"): a 6-state PolarNet 212 boxes/s
-#: whole, 533 in pieces of 1,024; the 4-state example 722 and 1,154; the card 2,383 and 2,544.
+#: thousands no longer fits the processor's caches. One thread, whole against pieces of 1,024,
+#: alternating in one process (before the slopes' arithmetic of the same round): a 6-state
+#: PolarNet on 4,096 boxes 179-229 boxes/s against 632-651, the 4-state example on 8,192
+#: 646-650 against 1,000-1,180, the card 2,961-3,119 against 2,659-2,741 (its searches bound at
+#: most a few hundred boxes at once). ``benchmarks/README.md``, "Bounds in cache-sized pieces".
 #: Other devices bound the batch whole.
 CPU_CHUNK = 1024
 
