@@ -238,6 +238,12 @@ class Result:
     #: a sound verifier's ``unknown``: the boxes it left undecided, ``(K, 2, n)`` lower/upper
     #: corners of the state (``None`` for other outcomes and other methods)
     unproved: torch.Tensor | None = None
+    #: the same boxes in the search's own coordinates (``z`` where the region has a transform,
+    #: else the state's), which the problem's bounds take; set with ``unproved``. Every box of
+    #: the region that the search did not prove is among them (a search that stops on its
+    #: budget keeps its whole frontier), so V's least lower bound on them is a level below
+    #: which the search proved the region's sublevel set (``nlc.certificate``)
+    searched: torch.Tensor | None = None
 
     @property
     def found(self) -> bool:

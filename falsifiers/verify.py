@@ -771,7 +771,7 @@ class IntervalVerifier(Falsifier):
             return Result(Status.VERIFIED, none, none[:, 0], out.stats, "every box proved")
         res = Result(Status.UNKNOWN, none, none[:, 0], out.stats,
                      f"stopped by {out.stop_reason} with {len(out.unproved)} unproved boxes")
-        res.unproved = out.unproved
+        res.unproved = res.searched = out.unproved
         if region.transform is not None and len(out.unproved):  # as boxes of the state
             xb = region.transform.x_hull(out.unproved[:, 0], out.unproved[:, 1])
             res.unproved = torch.stack([xb.lo, xb.hi], 1)

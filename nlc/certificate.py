@@ -22,6 +22,10 @@
    the boxes proved cover ``S`` minus the interior of ``E`` and are compact, so ``V' <= -d < 0``
    there, and as V is bounded below on ``D`` the trajectory enters ``E`` in finite time, where
    step 1 takes over. Nothing about V inside ``E`` is needed, and V need not be positive.
+   A level's search that stops on its budget has still proved ``V' < 0`` on every box but
+   the ones it left, so every level below V's sound lower bound on those boxes is proved too
+   (:func:`_below_unproved`; taken down to the ladder's grid of fixed fractions of the top
+   level, :func:`_on_grid`), and the ladder does not search those levels again.
 
 Before any of this, :func:`nlc.premises.check_premises` checks what the proof rests on
 (symbolic forms equal to torch on 100,000 quasi-random points, every enclosing namespace
@@ -607,6 +611,9 @@ class _Spend:
         self.boundary, self.boundary_boxes = boundary, boundary_boxes
         #: ``narrow(problem, box) -> problem``: the problem on a box that holds its sublevel set
         self.narrow = None
+        #: the top level (the grid of :func:`_on_grid`), and the highest level proved below the
+        #: undecided boxes of an attempt that stopped on its budget (:func:`_below_unproved`)
+        self.top, self.free = None, 0.0
 
     def verifier(self, share: float = 1.0):
         """The verifier of the next phase, with ``share`` of the boxes left and all the time
@@ -649,9 +656,49 @@ class _Spend:
         res = (self.s.annulus_verifier or verifier)(problem)
         self.boxes += res.stats.get("boxes", 0)
         self.last = res
+        below, used = _below_unproved(problem, res, self.s.relaxation)
+        self.boxes += used
+        if below > 0 and self.top is not None:
+            self.free = max(self.free, _on_grid(below, self.top))
         if res.status != Status.VERIFIED and res.status != Status.COUNTEREXAMPLES:
             self.stopped_by = res.stats.get("stop_reason")
         return res
+
+
+#: the stops after which a search's undecided boxes are all the boxes it did not prove (its
+#: frontier kept whole); a search that stops on counterexamples drops the batch it stopped in
+_WHOLE_FRONTIER = ("max_boxes", "time_limit", "min_width")
+
+
+def _below_unproved(problem: Problem, res, relaxation: str) -> tuple[float, int]:
+    """``(c, boxes bounded)``: a level ``c < problem.region.level`` whose sublevel set the
+    search ``res`` of ``problem`` proved although it did not finish (0.0 where there is none).
+
+    A search that stopped on its budget or at the minimum width proved ``V' < 0`` on every
+    box of the region minus its excluded sets, within ``V <= level``, except on the boxes it
+    left (``res.searched``, all of them: its frontier is kept whole). Where V's sound lower
+    bound on each of those is above ``c``, ``{V <= c}`` meets none of them, so ``V' < 0`` holds
+    on all of ``{V <= c}`` outside the excluded sets; with ``V > level > c`` on the boundary
+    (the attempt proved it first), the argument of step 2 holds at ``c``. ``c`` is V's least
+    lower bound on the boxes left, lowered by the safety factor."""
+    boxes = getattr(res, "searched", None)
+    if (res is None or res.status != Status.UNKNOWN or boxes is None or not len(boxes)
+            or res.stats.get("stop_reason") not in _WHOLE_FRONTIER):
+        return 0.0, 0
+    b = boxes.to(problem.device)
+    lows = nan_to(bound_value(problem, b[:, 0], b[:, 1], relaxation).lo, -math.inf)
+    least = min(float(lows.min()), float(problem.region.level))
+    return (least * _SAFETY if least > 0 else 0.0), len(b)
+
+
+def _on_grid(c: float, top: float) -> float:
+    """The largest ``top * 2^(-j/4)`` (``j = 0, 1, ...``) at most ``c``: a level below undecided
+    boxes is taken on the ladder's grid of fixed fractions of the top level (the rungs and
+    their refinements), so that a certified level stays one of those fractions."""
+    j = max(0, math.ceil(-4 * math.log2(c / top)))
+    while top * 2.0 ** (-j / 4) > c:
+        j += 1
+    return top * 2.0 ** (-j / 4)
 
 
 #: halvings of the factor 2 between the highest rung proved and the one above it that failed: the
@@ -678,7 +725,10 @@ def _ladder(spend: _Spend, problem_at, level: float, steps: int, first, v64):
     than their initial ones). The rungs are fixed fractions of the top level, not placed below
     the counterexamples found: which points a search finds first depends on its order (serial
     or split), and the level certified must be a function of the claim alone. A rung whose set
-    holds a proved counterexample is false, so a sound search would refute it: it is not tried."""
+    holds a proved counterexample is false, so a sound search would refute it: it is not tried.
+    A rung at or below ``spend.free`` (proved below the undecided boxes of an earlier search,
+    :func:`_below_unproved`) counts as proved without a search; the level returned is at
+    least ``spend.free``."""
     def least(pts):  # the least V at the points
         with torch.no_grad():
             return float(v64(pts).min())
@@ -693,6 +743,8 @@ def _ladder(spend: _Spend, problem_at, level: float, steps: int, first, v64):
             if k >= _DEEPEST:
                 return None, refuted
             k += 1
+        if level / 2 ** k <= spend.free:
+            break  # proved already, below the undecided boxes of a search above it
         res = spend.attempt(problem_at(level / 2 ** k), 1.0)
         if res is not None and res.status == Status.VERIFIED:
             break
@@ -704,6 +756,9 @@ def _ladder(spend: _Spend, problem_at, level: float, steps: int, first, v64):
     for rung in [level / 2 ** j for j in range(k - 1, 0, -1)]:
         if not rung < cap:
             break
+        if rung <= spend.free:
+            proved = rung
+            continue
         res = spend.attempt(problem_at(rung), 1.0)
         if res is None or res.status != Status.VERIFIED:
             break
@@ -715,6 +770,9 @@ def _ladder(spend: _Spend, problem_at, level: float, steps: int, first, v64):
         if not rung < cap:  # its set holds a point with V' >= 0
             high = mid
             continue
+        if rung <= spend.free:
+            low, proved = mid, rung
+            continue
         res = spend.attempt(problem_at(rung), 1.0)
         if res is None:
             break  # the budget is spent
@@ -722,7 +780,7 @@ def _ladder(spend: _Spend, problem_at, level: float, steps: int, first, v64):
             low, proved = mid, rung
         else:
             high = mid
-    return proved, refuted
+    return max(proved, spend.free), refuted
 
 
 #: the certified set's share of the domain (:func:`sublevel_fraction`): uniform samples a round,
@@ -842,11 +900,15 @@ def _certify(system, vnet, ctrl, s: CertifySettings, report) -> Certificate:
                                                 exclude_ellipsoid=ellipsoid), Condition())
 
     # the highest level first, with half of the budget: where it is proved (most 2-D runs) that is all
+    spend.top = level
     res = spend.attempt(problem_at(level), 0.5 if s.level_steps > 1 else 1.0)
     if res is not None and res.status == Status.VERIFIED:
         return _certified(system, v64, loc, level, level, None, spend)
+    refuted = None
     if res is not None and spend.stopped_by != "time_limit" and s.level_steps > 1:
         proved, refuted = _ladder(spend, problem_at, level, s.level_steps, res, v64)
         if proved is not None:
             return _certified(system, v64, loc, proved, level, refuted, spend)
+    if spend.free > 0:  # the ladder did not run or proved nothing of its own
+        return _certified(system, v64, loc, spend.free, level, refuted, spend)
     return _not_certified(loc, spend)

@@ -502,6 +502,82 @@ def test_the_ladder_goes_below_its_first_rung_when_points_with_v_dot_nonnegative
     _certified_set_converges(sys_, v, u, cert.level, samples=100_000, keep=50, least=10, t_final=20.0)
 
 
+def test_a_search_stopped_by_its_budget_proves_the_levels_below_its_undecided_boxes():
+    """``_below_unproved``: V = |x|^2 on a spiral whose ``V' >= 0`` only on a disc of radius
+    1e-3 about (0.5, 0.3) (V about 0.339 there), searched at level 0.9 with too few boxes to
+    finish or to reach the disc: the level given is below V on that disc (the boxes left
+    include the unsearched frontier, not only the boxes at the minimum width), below V's
+    lower bound on every box left, and a complete search proves it; a search that found the
+    disc's points, or a result without its boxes, gives none."""
+    from dataclasses import replace
+
+    import falsifiers
+    from falsifiers import Region, Status
+    from falsifiers.base import Result
+    from falsifiers.verify import bound_value
+    from nlc.certificate import _below_unproved
+    from tests.test_falsifiers import _problem
+
+    p = _problem(threshold=1e-7)
+    prob = replace(p, region=Region(p.system.domain, 0.1, level=0.9))
+    disc = torch.tensor([0.5, 0.3], dtype=torch.float64)
+    least_bad = float((disc.norm() - 2e-3) ** 2)
+    levels = []
+    for budget in (400, 800):
+        res = falsifiers.make("interval", max_boxes=budget)(prob)
+        assert res.status == Status.UNKNOWN and res.stats["stop_reason"] == "max_boxes"
+        c, used = _below_unproved(prob, res, "affine")
+        assert used == len(res.searched) > 0
+        assert 0 < c < least_bad
+        lows = bound_value(prob, res.searched[:, 0], res.searched[:, 1]).lo
+        assert c < float(lows.min())
+        assert falsifiers.make("interval", max_boxes=200_000)(replace(prob, region=replace(prob.region, level=c))).status \
+            == Status.VERIFIED
+        levels.append(c)
+    assert levels[1] > levels[0]  # more boxes, a higher level (0.282 and 0.336 measured)
+    found = falsifiers.make("interval", max_boxes=200_000)(prob)
+    assert found.status == Status.COUNTEREXAMPLES and _below_unproved(prob, found, "affine") == (0.0, 0)
+    bare = Result(Status.UNKNOWN, torch.zeros(0, 2), torch.zeros(0), {"boxes": 1, "stop_reason": "max_boxes"})
+    assert _below_unproved(prob, bare, "affine") == (0.0, 0)
+
+
+def test_a_top_level_stopped_by_its_budget_certifies_the_grid_level_below_its_undecided_boxes():
+    """The certificate when the top level's search runs out of boxes and no rung above its
+    undecided boxes is proved: the level below those boxes (0.282 on the spiral of the test
+    above, top level 1), taken down to the ladder's grid (``top 2^(-j/4)``: 0.25), with the
+    rungs at or below it not searched again; the set converges in simulation. The verifier
+    here searches the top level with 400 boxes and answers ``unknown`` (without boxes) for
+    every rung."""
+    from falsifiers import Status
+    from falsifiers.base import Result
+    from falsifiers.verify import IntervalVerifier
+    from nlc.certificate import _below_unproved
+    from tests.test_falsifiers import _problem
+
+    p = _problem(threshold=1e-7)
+    calls, free = [], []
+
+    class TopOnly(IntervalVerifier):
+        def _run(self, problem, warm_starts=None):
+            calls.append(problem.region.level)
+            if len(calls) == 1:
+                res = IntervalVerifier(max_boxes=400)._run(problem, warm_starts)
+                free.append(_below_unproved(problem, res, "affine")[0])
+                return res
+            return Result(Status.UNKNOWN, torch.zeros(0, 2), torch.zeros(0), {"boxes": 1, "stop_reason": "max_boxes"})
+
+    cert = certify(p.system, p.vnet, p.controller, annulus_verifier=TopOnly(max_boxes=200_000))
+    top = calls[0]
+    assert 0.25 * top < free[0] < 2 ** -0.75 * top
+    assert cert.certified and cert.level == pytest.approx(0.25 * top, rel=1e-12)
+    assert calls[1:] and all(lv > cert.level for lv in calls[1:])  # no rung at or below it was searched
+    # the set holds no point with V' >= 0 (the spiral's are on the disc at V = 0.339), at dense samples
+    x = p.system.domain.sample(200_000, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        x = x[(p.vnet(x) <= cert.level) & (x.norm(dim=-1) > 1e-3)]
+    assert len(x) > 10_000 and float(p.violation(x).detach().max()) < 0
+
+
 def test_serial_and_split_searches_certify_the_same_level_with_counterexamples(threaded_executor):
     """V = |x|^2 on a system with a second equilibrium at (0.5, 0): the top level is refuted,
     and the two searches find different counterexamples first (serial 0.22583 and split
