@@ -686,9 +686,34 @@ def _below_unproved(problem: Problem, res, relaxation: str) -> tuple[float, int]
             or res.stats.get("stop_reason") not in _WHOLE_FRONTIER):
         return 0.0, 0
     b = boxes.to(problem.device)
-    lows = nan_to(bound_value(problem, b[:, 0], b[:, 1], relaxation).lo, -math.inf)
+    lo, hi = b[:, 0], b[:, 1]
+    lows = nan_to(bound_value(problem, lo, hi, relaxation).lo, -math.inf)
+    used = len(lo)
+    # a depth-first search leaves wide boxes at the bottom of its stack, where V's bound is far
+    # below V: bound V alone (no V') on halves of the boxes that hold the least bound, in
+    # rounds, while ``refine`` times the boxes left allow (a half keeps its parent's bound
+    # where that is higher: it lies in the parent)
+    for _ in range(_REFINE_ROUNDS):
+        if used >= _REFINE * len(b) or not len(lo):
+            break
+        k = min(len(lo), _REFINE_BATCH)
+        worst = torch.topk(lows, k, largest=False).indices
+        keep = torch.ones(len(lo), dtype=torch.bool, device=lo.device)
+        keep[worst] = False
+        wlo, whi = lo[worst], hi[worst]
+        axis = torch.argmax(whi - wlo, dim=-1)
+        clo, chi = bisect(wlo, whi, axis)
+        parent = torch.cat([lows[worst], lows[worst]])
+        clows = torch.fmax(nan_to(bound_value(problem, clo, chi, relaxation).lo, -math.inf), parent)
+        used += len(clo)
+        lo, hi, lows = torch.cat([lo[keep], clo]), torch.cat([hi[keep], chi]), torch.cat([lows[keep], clows])
     least = min(float(lows.min()), float(problem.region.level))
-    return (least * _SAFETY if least > 0 else 0.0), len(b)
+    return (least * _SAFETY if least > 0 else 0.0), used
+
+
+#: :func:`_below_unproved`'s refinement of the boxes left: at most this many rounds, this many
+#: boxes split a round, and V bounded on at most this many times the boxes left in all
+_REFINE_ROUNDS, _REFINE_BATCH, _REFINE = 64, 4096, 8
 
 
 def _on_grid(c: float, top: float) -> float:

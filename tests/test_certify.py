@@ -527,10 +527,14 @@ def test_a_search_stopped_by_its_budget_proves_the_levels_below_its_undecided_bo
         res = falsifiers.make("interval", max_boxes=budget)(prob)
         assert res.status == Status.UNKNOWN and res.stats["stop_reason"] == "max_boxes"
         c, used = _below_unproved(prob, res, "affine")
-        assert used == len(res.searched) > 0
+        assert used >= len(res.searched) > 0
         assert 0 < c < least_bad
         lows = bound_value(prob, res.searched[:, 0], res.searched[:, 1]).lo
-        assert c < float(lows.min())
+        assert c >= float(lows.min()) * (1 - 1e-6)  # refined: never below the boxes' own bound
+        t = torch.rand(len(res.searched), 2000, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+        pts = res.searched[:, None, 0] + (res.searched[:, None, 1] - res.searched[:, None, 0]) * t
+        with torch.no_grad():
+            assert c < float(prob.vnet(pts.reshape(-1, 2)).min())  # below V on every box left
         assert falsifiers.make("interval", max_boxes=200_000)(replace(prob, region=replace(prob.region, level=c))).status \
             == Status.VERIFIED
         levels.append(c)
@@ -539,6 +543,37 @@ def test_a_search_stopped_by_its_budget_proves_the_levels_below_its_undecided_bo
     assert found.status == Status.COUNTEREXAMPLES and _below_unproved(prob, found, "affine") == (0.0, 0)
     bare = Result(Status.UNKNOWN, torch.zeros(0, 2), torch.zeros(0), {"boxes": 1, "stop_reason": "max_boxes"})
     assert _below_unproved(prob, bare, "affine") == (0.0, 0)
+
+
+def test_the_boxes_left_are_refined_for_v_alone_where_their_bound_is_loose():
+    """A wide box left by a search (``[0.3, 0.9]^2``, a perturbed 2-state PolarNet): V's bound
+    on the whole box is far below V's least value there, and bounding V on halves of the boxes
+    holding the least bound, in rounds (within 8 times the boxes left), raises the level
+    towards that least value, never above it (4,000,000 samples of the box)."""
+    from dataclasses import replace
+    from falsifiers import Region, Status
+    from falsifiers.base import Result
+    from falsifiers.verify import bound_value
+    from nlc.certificate import _below_unproved
+    from tests.test_falsifiers import _problem
+
+    torch.manual_seed(0)
+    p = _problem(threshold=1e-7)
+    v = vnets.make("polarnet", 2).double()
+    with torch.no_grad():
+        for q in v.parameters():
+            q.add_(0.3 * torch.randn_like(q))
+    prob = replace(p, vnet=v, region=Region(p.system.domain, 0.1, level=1e6))
+    box = torch.tensor([[[0.3, 0.3], [0.9, 0.9]]], dtype=torch.float64)
+    res = Result(Status.UNKNOWN, torch.zeros(0, 2), torch.zeros(0), {"boxes": 1, "stop_reason": "max_boxes"})
+    res.searched = box
+    coarse = float(bound_value(prob, box[:, 0], box[:, 1]).lo)
+    pts = 0.3 + 0.6 * torch.rand(4_000_000, 2, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    with torch.no_grad():
+        least = float(v(pts).min())
+    c, used = _below_unproved(prob, res, "affine")
+    assert coarse < c < least and c > 0.2 * least  # 0, 0.048 and 0.180 measured
+    assert 1 < used <= 3 * 8  # rounds while fewer than 8 times the boxes left were bounded
 
 
 def test_a_top_level_stopped_by_its_budget_certifies_the_grid_level_below_its_undecided_boxes():
