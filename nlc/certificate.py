@@ -693,9 +693,10 @@ def _below_unproved(problem: Problem, res, relaxation: str) -> tuple[float, int]
     # below V: bound V alone (no V') on halves of the boxes that hold the least bound, in
     # rounds, while ``refine`` times the boxes left allow (a half keeps its parent's bound
     # where that is higher: it lies in the parent)
+    budget, best, stale = _REFINE * len(b) + _REFINE_FLOOR, float(lows.min()), 0
     for _ in range(_REFINE_ROUNDS):
-        if used >= _REFINE * len(b) or not len(lo):
-            break
+        if used >= budget or stale >= 3:
+            break  # the budget is spent, or the least bound is a box's true least V (no rise thrice)
         k = min(len(lo), _REFINE_BATCH)
         worst = torch.topk(lows, k, largest=False).indices
         keep = torch.ones(len(lo), dtype=torch.bool, device=lo.device)
@@ -707,13 +708,19 @@ def _below_unproved(problem: Problem, res, relaxation: str) -> tuple[float, int]
         clows = torch.fmax(nan_to(bound_value(problem, clo, chi, relaxation).lo, -math.inf), parent)
         used += len(clo)
         lo, hi, lows = torch.cat([lo[keep], clo]), torch.cat([hi[keep], chi]), torch.cat([lows[keep], clows])
+        now = float(lows.min())
+        stale = stale + 1 if not now > best else 0
+        best = max(best, now)
     least = min(float(lows.min()), float(problem.region.level))
     return (least * _SAFETY if least > 0 else 0.0), used
 
 
 #: :func:`_below_unproved`'s refinement of the boxes left: at most this many rounds, this many
-#: boxes split a round, and V bounded on at most this many times the boxes left in all
-_REFINE_ROUNDS, _REFINE_BATCH, _REFINE = 64, 4096, 8
+#: boxes split a round, and V bounded on about this many times the boxes left (plus a floor) in
+#: all; three rounds in a row that do not raise the least bound end it. With 8 times and no early end, the
+#: ducted fan's seed 4 spent 176,758 of its 500,000 boxes there and gained nothing (a box left
+#: near the origin holds V near 0), starving the ladder
+_REFINE_ROUNDS, _REFINE_BATCH, _REFINE, _REFINE_FLOOR = 64, 4096, 2, 64
 
 
 def _on_grid(c: float, top: float) -> float:

@@ -548,8 +548,8 @@ def test_a_search_stopped_by_its_budget_proves_the_levels_below_its_undecided_bo
 def test_the_boxes_left_are_refined_for_v_alone_where_their_bound_is_loose():
     """A wide box left by a search (``[0.3, 0.9]^2``, a perturbed 2-state PolarNet): V's bound
     on the whole box is far below V's least value there, and bounding V on halves of the boxes
-    holding the least bound, in rounds (within 8 times the boxes left), raises the level
-    towards that least value, never above it (4,000,000 samples of the box)."""
+    holding the least bound, in rounds (within about twice the boxes left plus 64), raises the
+    level towards that least value, never above it (4,000,000 samples of the box)."""
     from dataclasses import replace
     from falsifiers import Region, Status
     from falsifiers.base import Result
@@ -572,8 +572,8 @@ def test_the_boxes_left_are_refined_for_v_alone_where_their_bound_is_loose():
     with torch.no_grad():
         least = float(v(pts).min())
     c, used = _below_unproved(prob, res, "affine")
-    assert coarse < c < least and c > 0.2 * least  # 0, 0.048 and 0.180 measured
-    assert 1 < used <= 3 * 8  # rounds while fewer than 8 times the boxes left were bounded
+    assert coarse < c < least and c > 0.9 * least  # 0, 0.175 and 0.180 measured
+    assert 1 < used <= 2 * (2 + 64)  # rounds while fewer than 2 x the boxes left + 64 were bounded
 
 
 def test_a_top_level_stopped_by_its_budget_certifies_the_grid_level_below_its_undecided_boxes():
