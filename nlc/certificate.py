@@ -656,7 +656,8 @@ class _Spend:
         res = (self.s.annulus_verifier or verifier)(problem)
         self.boxes += res.stats.get("boxes", 0)
         self.last = res
-        below, used = _below_unproved(problem, res, self.s.relaxation)
+        # the refinement of the boxes left may take a quarter of the budget left, the rest is the ladder's
+        below, used = _below_unproved(problem, res, self.s.relaxation, max(0, self.s.max_boxes - self.boxes) // 4)
         self.boxes += used
         if below > 0 and self.top is not None:
             self.free = max(self.free, _on_grid(below, self.top))
@@ -670,7 +671,7 @@ class _Spend:
 _WHOLE_FRONTIER = ("max_boxes", "time_limit", "min_width")
 
 
-def _below_unproved(problem: Problem, res, relaxation: str) -> tuple[float, int]:
+def _below_unproved(problem: Problem, res, relaxation: str, allowance: float = math.inf) -> tuple[float, int]:
     """``(c, boxes bounded)``: a level ``c < problem.region.level`` whose sublevel set the
     search ``res`` of ``problem`` proved although it did not finish (0.0 where there is none).
 
@@ -680,7 +681,8 @@ def _below_unproved(problem: Problem, res, relaxation: str) -> tuple[float, int]
     bound on each of those is above ``c``, ``{V <= c}`` meets none of them, so ``V' < 0`` holds
     on all of ``{V <= c}`` outside the excluded sets; with ``V > level > c`` on the boundary
     (the attempt proved it first), the argument of step 2 holds at ``c``. ``c`` is V's least
-    lower bound on the boxes left, lowered by the safety factor."""
+    lower bound on the boxes left, lowered by the safety factor, after bounding V alone on
+    halves of the boxes that hold the least bound (at most ``allowance`` bounds in all)."""
     boxes = getattr(res, "searched", None)
     if (res is None or res.status != Status.UNKNOWN or boxes is None or not len(boxes)
             or res.stats.get("stop_reason") not in _WHOLE_FRONTIER):
@@ -693,7 +695,7 @@ def _below_unproved(problem: Problem, res, relaxation: str) -> tuple[float, int]
     # below V: bound V alone (no V') on halves of the boxes that hold the least bound, in
     # rounds, while ``refine`` times the boxes left allow (a half keeps its parent's bound
     # where that is higher: it lies in the parent)
-    budget, best, stale = _REFINE * len(b) + _REFINE_FLOOR, float(lows.min()), 0
+    budget, best, stale = min(_REFINE * len(b) + _REFINE_FLOOR, allowance), float(lows.min()), 0
     for _ in range(_REFINE_ROUNDS):
         if used >= budget or stale >= 3:
             break  # the budget is spent, or the least bound is a box's true least V (no rise thrice)

@@ -257,16 +257,18 @@ def test_verify_throughput_prints_a_row_per_run(capsys):
     from benchmarks import verify_throughput
     from pathlib import Path
     card = str(Path(__file__).parents[1] / "benchmarks/results/grid/paper_eq12/cells/paper_eq12__cegis__polarnet__s0")
-    # one certificate row per fill, with that fill's own box count and bound calls
-    assert verify_throughput.main([card, "--batches", "4", "16", "--reps", "1", "--max-boxes", "300",
+    # one certificate row per fill, with that fill's own box count and bound calls (a budget the
+    # certificate completes in: under a tight one, a stopped top level's undecided boxes prove
+    # the ladder's low rungs, which are then not searched, and the calls no longer tell the fills apart)
+    assert verify_throughput.main([card, "--batches", "4", "16", "--reps", "1", "--max-boxes", "3000",
                                    "--fills", "0", "64"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 4 and lines[0].count("|") == lines[2].count("|") == lines[3].count("|")
     rows = [[c.strip() for c in line.strip("|").split("|")] for line in lines[2:]]
     assert rows[0][0] == "paper_eq12__cegis__polarnet__s0" and rows[0][1] == "2"
     assert [r[4] for r in rows] == ["0", "64"]
-    assert all(r[5] in ("certified", "unknown") and int(r[6].replace(",", "")) > 0 for r in rows)
-    assert int(rows[0][-1]) > int(rows[1][-1])  # bisected once: more calls of the bound
+    assert all(r[5] == "certified" and int(r[6].replace(",", "")) > 0 for r in rows)
+    assert int(rows[0][-1]) > int(rows[1][-1])  # bisected once: more calls of the bound (21 and 12)
 
 
 def test_bound_tightness_prints_a_row_per_run_and_a_sound_bound(capsys):
