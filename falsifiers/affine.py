@@ -455,7 +455,8 @@ class Affine:
         if o.a is not None and self.a is not None:
             # c1 a2 + c2 a1: the product with more axes made whole, the other added on its axes
             # (a model with fewer axes has slopes 0 on the rest), with no padded copies
-            (ca, x), (cb, y) = sorted([(c1, o.a), (c2, self.a)], key=lambda t: -t[1].shape[-1])
+            (ca, x), (cb, y) = ((c1, o.a), (c2, self.a)) if o.a.shape[-1] >= self.a.shape[-1] else \
+                ((c2, self.a), (c1, o.a))
             a = ca.unsqueeze(-1) * x
             full = (*torch.broadcast_shapes(a.shape[:-1], cb.shape, y.shape[:-1]), m)
             if a.shape != full:

@@ -693,7 +693,7 @@ def _below_unproved(problem: Problem, res, relaxation: str, allowance: float = m
     used = len(lo)
     # a depth-first search leaves wide boxes at the bottom of its stack, where V's bound is far
     # below V: bound V alone (no V') on halves of the boxes that hold the least bound, in
-    # rounds, while ``refine`` times the boxes left allow (a half keeps its parent's bound
+    # rounds, within the budget of _REFINE and _REFINE_FLOOR (a half keeps its parent's bound
     # where that is higher: it lies in the parent)
     budget, best, stale = min(_REFINE * len(b) + _REFINE_FLOOR, allowance), float(lows.min()), 0
     for _ in range(_REFINE_ROUNDS):
