@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import deque
 from dataclasses import dataclass, replace
 from typing import Callable, NamedTuple
 
@@ -498,52 +497,32 @@ def _needs_proof(region, lo, hi) -> torch.Tensor:
     return ~(far < region.exclude_radius) & ~missed
 
 
-def _next_batch(queue: deque, batch: int):
-    """The oldest boxes of ``queue`` (a deque of ``(lo, hi)`` chunks, oldest on the left), at most
-    ``batch`` of them, joined into one chunk; the rest of a chunk that does not fit goes back."""
-    parts = [queue.popleft()]
-    size = len(parts[0][0])
-    while queue and size < batch:
-        parts.append(queue.popleft())
-        size += len(parts[-1][0])
-    lo, hi = (parts[0] if len(parts) == 1 else (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])))
-    if len(lo) > batch:
-        queue.appendleft((lo[batch:], hi[batch:]))
-        lo, hi = lo[:batch], hi[:batch]
-    return lo, hi
-
-
 def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
-    """Branch and bound from the boxes ``[lo, hi]`` within the budget ``b``, widest first.
-
-    The undecided boxes wait in a queue, oldest (so widest) first, and each batch is the next
-    ``b.batch`` of them: the tree is searched a generation at a time. A search the budget
-    stops leaves boxes of about one size all over the region, so the level below V's bound on
-    them (``nlc.certificate``) is as high as those boxes allow; a depth-first search left its
-    widest boxes, those at the bottom of its stack, for last, and V's bound on them was 0
-    (measured in ``benchmarks/README.md``). A search within one batch a generation is the same
-    either way."""
+    """Depth-first branch and bound from the boxes ``[lo, hi]`` within the budget ``b``."""
     t0 = time.perf_counter()
     deadline = None if b.deadline_s is None else t0 + b.deadline_s
     device = lo.device
     dlo, dhi = _frame(region, device)
     n = len(dlo)
     t = region.transform
-    queue = deque([(lo, hi)] if len(lo) else [])
+    stack = [(lo, hi)] if len(lo) else []
     processed = proved = 0
     min_w = b.min_width * (dhi - dlo)
     found, found_val, unknown = [], [], []
     stop_reason = None
     worst = -math.inf
     with torch.no_grad():
-        while queue:
+        while stack:
             if processed >= b.max_boxes:
                 stop_reason = "max_boxes"
                 break
             if deadline is not None and time.perf_counter() > deadline:
                 stop_reason = "time_limit"
                 break
-            lo, hi = _next_batch(queue, b.batch)
+            lo, hi = stack.pop()
+            if len(lo) > b.batch:
+                stack.append((lo[b.batch:], hi[b.batch:]))
+                lo, hi = lo[:b.batch], hi[:b.batch]
             processed += len(lo)
             outside = _needs_proof(region, lo, hi)
             proved += int((~outside).sum())
@@ -585,10 +564,10 @@ def _serial(region, decide, confirm, b: _Budget, lo, hi) -> BranchAndBound:
                 known = torch.isfinite(score).all(-1, keepdim=True)
                 key = torch.where(known, score + 1e-12 * key, key)
                 key = torch.where(width > min_w, key, -math.inf)  # a side at the minimum width stays
-            queue.append(_split(lo, hi, key, min_w, _times(len(lo), b.fill)))
+            stack.append(_split(lo, hi, key, min_w, _times(len(lo), b.fill)))
     stats = {"boxes": processed, "evaluations": processed, "proved_boxes": proved, "max_proved_bound": worst,
              "wall_time_s": time.perf_counter() - t0}
-    return _outcome(stop_reason, [torch.stack([a, c], 1) for a, c in queue], unknown, found, found_val, stats,
+    return _outcome(stop_reason, [torch.stack([a, c], 1) for a, c in stack], unknown, found, found_val, stats,
                     b.max_points, n, device)
 
 

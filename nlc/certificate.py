@@ -691,8 +691,8 @@ def _below_unproved(problem: Problem, res, relaxation: str, allowance: float = m
     lo, hi = b[:, 0], b[:, 1]
     lows = nan_to(bound_value(problem, lo, hi, relaxation).lo, -math.inf)
     used = len(lo)
-    # the boxes left may be too wide for V's bound (the search's last generation, or a wide
-    # box near the origin): bound V alone (no V') on halves of the boxes that hold the least bound, in
+    # a depth-first search leaves wide boxes at the bottom of its stack, where V's bound is far
+    # below V: bound V alone (no V') on halves of the boxes that hold the least bound, in
     # rounds, within the budget of _REFINE and _REFINE_FLOOR (a half keeps its parent's bound
     # where that is higher: it lies in the parent)
     budget, best, stale = min(_REFINE * len(b) + _REFINE_FLOOR, allowance), float(lows.min()), 0

@@ -558,11 +558,10 @@ def _undecided_points(system, cert, config, most: int = 4096) -> torch.Tensor:
     or too wide linearisation at 0, which no box search reaches), points on spheres of 1 to 3
     times the falsifier's excluded radius, just outside the ball the falsifier does not search.
 
-    Smallest first: the boxes split furthest are where the bound failed most often; a spent
-    budget's boxes also hold wider ones (the last generation the search reached, or the
-    tree's older boxes where the search spent a budget in a few places), at points where V may
-    already decrease (with a depth-first search, whose first ``most`` boxes left were its
-    widest, a cart-pole run trained on them for 8 rounds without V changing)."""
+    Smallest first: the search is depth first, so what a spent budget leaves are the boxes it
+    split down to where the bound failed and, below them on its stack, the large boxes it never
+    reached; the first ``most`` in stack order were those large boxes, at random points where V
+    already decreased (a cart-pole run trained on them for 8 rounds without V changing)."""
     if cert.unproved is not None and len(cert.unproved):
         lo, hi = system.domain.tensors(torch.float64)
         size = ((cert.unproved[:, 1] - cert.unproved[:, 0]) / (hi - lo)).max(-1).values

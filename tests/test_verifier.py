@@ -541,36 +541,3 @@ def test_confirm_bounds_only_points_not_clearly_satisfied_and_loses_none(thresho
     every, every_values = fv.IntervalVerifier._confirm(prob, pts)
     assert len(every) > 0 and (every == torch.tensor([0.5, 0.3], dtype=torch.float64)).all(-1).any()
     assert torch.equal(found, every) and torch.equal(values, every_values)
-
-
-# -- the search's order -----------------------------------------------------------------------
-def test_the_next_batch_takes_the_oldest_boxes_and_puts_the_rest_back():
-    from collections import deque
-    from falsifiers.verify import _next_batch
-    chunks = [torch.arange(k, dtype=torch.float64)[:, None] + 100 * i for i, k in enumerate((3, 4, 10))]
-    queue = deque((c, c + 1) for c in chunks)
-    lo, hi = _next_batch(queue, 8)
-    assert torch.equal(lo, torch.cat(chunks)[:8]) and torch.equal(hi, lo + 1)
-    assert [len(c[0]) for c in queue] == [9] and torch.equal(queue[0][0], chunks[2][1:])
-    lo, hi = _next_batch(queue, 8)
-    assert torch.equal(lo, chunks[2][1:9]) and len(queue[0][0]) == 1
-
-
-@pytest.mark.parametrize("fill", [0, 64])
-def test_a_search_stopped_by_its_budget_leaves_boxes_of_about_one_size(fill):
-    """Widest first: with batches far below the tree's width nothing is proved, and what the
-    budget leaves tiles the box with boxes at most a generation apart (a depth-first search
-    left the first splits' eighths of the box at the bottom of its stack)."""
-    from falsifiers.verify import IntervalVerifier, branch_and_bound
-    region = Region(systems.Box((-1.0,) * 3, (1.0,) * 3), 0.0)
-    s = IntervalVerifier(max_boxes=600, batch=16, initial_splits=2, fill=fill)
-    out = branch_and_bound(region, lambda lo, hi: torch.zeros(len(lo), dtype=torch.bool), settings=s)
-    assert out.stop_reason == "max_boxes" and not out.complete
-    vol = (out.unproved[:, 1] - out.unproved[:, 0]).prod(-1)
-    assert float(vol.sum()) == pytest.approx(8.0, rel=1e-12)  # none lost, none twice
-    assert float(vol.max()) <= 2 ** _times_at_most(fill) * float(vol.min())
-
-
-def _times_at_most(fill):
-    from falsifiers.verify import _times
-    return _times(1, fill)
