@@ -12,6 +12,10 @@ the set, the ``sampled`` column says which). They are simulated with the cell's 
 many converged to within ``--tol`` of the origin by ``--t-final`` s, and how many left the
 domain (none may: the certified set is forward invariant). A certificate promises convergence,
 not a rate, so a row short of all converged wants a longer ``--t-final`` before it says anything.
+
+``--run RUN_DIR LEVEL`` (repeatable) does the same for a run directory and a level certified
+outside its summary, e.g. by ``python -m nlc.verify RUN_DIR --max-boxes ...`` afterwards; the
+folders are then optional.
 """
 from __future__ import annotations
 
@@ -22,7 +26,9 @@ from pathlib import Path
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.simulate_certified", description=__doc__.split("\n\n")[0])
-    p.add_argument("folders", nargs="+", help="benchmark folders (each grid's OUT)")
+    p.add_argument("folders", nargs="*", help="benchmark folders (each grid's OUT)")
+    p.add_argument("--run", nargs=2, action="append", default=[], metavar=("RUN_DIR", "LEVEL"),
+                   help="a run directory and a level certified for it outside its summary (repeatable)")
     p.add_argument("--samples", type=int, default=300, help="states simulated per cell (default 300)")
     p.add_argument("--t-final", type=float, default=60.0)
     p.add_argument("--dt", type=float, default=0.005)
@@ -36,31 +42,41 @@ def main(argv=None) -> int:
     from benchmarks import cells
     print(f"| cell | certified level | states | sampled | converged by {a.t_final:g} s | left the domain |")
     print("| --- | --- | --- | --- | --- | --- |")
-    short = 0
+    if not a.folders and not a.run:
+        p.error("give benchmark folders, --run RUN_DIR LEVEL, or both")
+    jobs = []  # (row label, run directory, level)
     for folder in a.folders:
         for grid in cells.grids(folder):
             for key, summary in cells.finished(grid).items():
                 d = grid / key
-                if not summary.get("certified") or not all((d / f).is_file() for f in RUN_FILES):
-                    continue
-                _, system, vnet, ctrl = load_run(d)
-                vnet, ctrl = vnet.double(), ctrl.double()
-                level = summary["certified_level"]
-                x, gen = [], torch.Generator().manual_seed(0)
-                for _ in range(200):  # until enough states of the certified set are drawn
-                    z = system.domain.sample(100_000, gen).double()
-                    with torch.no_grad():
-                        x.append(z[vnet(z) <= level])
-                    if sum(len(c) for c in x) >= a.samples:
-                        break
-                x, how = torch.cat(x)[:a.samples], "uniform"
-                if len(x) < a.samples and getattr(vnet, "norm_of_flow", False):
-                    x, how = _flow_states(system, vnet, level, a.samples, gen), "flow"
-                tr = simulate(system, ctrl, x, t_final=a.t_final, dt=a.dt, converge_tol=a.tol)
-                n_conv, n_left = int(tr.converged.sum()), int(tr.left.sum())
-                short += n_conv < len(x)
-                print(f"| `{Path(key).name}` ({grid.name}/{Path(key).parent.name}) | {level:.4g} | {len(x)} | "
-                      f"{how} | {n_conv} | {n_left} |", flush=True)
+                if summary.get("certified") and all((d / f).is_file() for f in RUN_FILES):
+                    jobs.append((f"`{Path(key).name}` ({grid.name}/{Path(key).parent.name})", d, summary["certified_level"]))
+    for d, level in a.run:
+        try:
+            level = float(level)
+        except ValueError:
+            p.error(f"--run {d} {level}: the level must be a number")
+        if not all((Path(d) / f).is_file() for f in RUN_FILES):
+            p.error(f"--run {d}: not a run directory with its networks ({', '.join(RUN_FILES)})")
+        jobs.append((f"`{Path(d).name}`", Path(d), level))
+    short = 0
+    for label, d, level in jobs:
+        _, system, vnet, ctrl = load_run(d)
+        vnet, ctrl = vnet.double(), ctrl.double()
+        x, gen = [], torch.Generator().manual_seed(0)
+        for _ in range(200):  # until enough states of the certified set are drawn
+            z = system.domain.sample(100_000, gen).double()
+            with torch.no_grad():
+                x.append(z[vnet(z) <= level])
+            if sum(len(c) for c in x) >= a.samples:
+                break
+        x, how = torch.cat(x)[:a.samples], "uniform"
+        if len(x) < a.samples and getattr(vnet, "norm_of_flow", False):
+            x, how = _flow_states(system, vnet, level, a.samples, gen), "flow"
+        tr = simulate(system, ctrl, x, t_final=a.t_final, dt=a.dt, converge_tol=a.tol)
+        n_conv, n_left = int(tr.converged.sum()), int(tr.left.sum())
+        short += n_conv < len(x)
+        print(f"| {label} | {level:.4g} | {len(x)} | {how} | {n_conv} | {n_left} |", flush=True)
     if short:
         print(f"{short} cell(s) with states not converged by {a.t_final:g} s: re-run those with a longer --t-final",
               file=sys.stderr)

@@ -239,6 +239,24 @@ def test_simulate_certified_runs_the_cells_with_networks(capsys):
     assert rows == ["| `paper_eq12__cegis__polarnet__s0` (paper_eq12/cells) | 0.1228 | 20 | uniform | 20 | 0 |"]
 
 
+def test_simulate_certified_takes_a_run_and_a_level_given_apart(capsys, tmp_path):
+    """``--run RUN_DIR LEVEL``: the committed card cell at its own level gives the folder's row
+    (under the run's name); a level above it draws other states, and bad input exits 2."""
+    from pathlib import Path
+    from benchmarks import simulate_certified
+    cell = Path(__file__).resolve().parents[1] / "benchmarks/results/grid/paper_eq12/cells/paper_eq12__cegis__polarnet__s0"
+    common = ["--samples", "20", "--t-final", "120", "--dt", "0.05", "--tol", "1e-2"]
+    level = json.loads((cell / "summary.json").read_text())["certified_level"]
+    assert simulate_certified.main(["--run", str(cell), repr(level), *common]) == 0
+    rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| `")]
+    assert rows == ["| `paper_eq12__cegis__polarnet__s0` | 0.1228 | 20 | uniform | 20 | 0 |"]
+    for argv in (["--run", str(cell), "high"], ["--run", str(tmp_path), "0.1"], []):
+        with pytest.raises(SystemExit) as e:
+            simulate_certified.main(argv)
+        assert e.value.code == 2
+    assert "--run" in capsys.readouterr().err
+
+
 def test_verdicts_reads_a_committed_bundle(capsys):
     from benchmarks import verdicts
     from pathlib import Path
