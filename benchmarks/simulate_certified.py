@@ -34,31 +34,33 @@ def main(argv=None) -> int:
     p.add_argument("--dt", type=float, default=0.005)
     p.add_argument("--tol", type=float, default=1e-3, help="converged: ||x(T)|| <= tol (default 1e-3)")
     a = p.parse_args(argv)
+    if not a.folders and not a.run:
+        p.error("give benchmark folders, --run RUN_DIR LEVEL, or both")
     import torch
     torch.set_num_threads(1)
     from nlc.analysis import simulate
     from nlc.rundir import RUN_FILES, load_run
 
     from benchmarks import cells
-    print(f"| cell | certified level | states | sampled | converged by {a.t_final:g} s | left the domain |")
-    print("| --- | --- | --- | --- | --- | --- |")
-    if not a.folders and not a.run:
-        p.error("give benchmark folders, --run RUN_DIR LEVEL, or both")
-    jobs = []  # (row label, run directory, level)
-    for folder in a.folders:
-        for grid in cells.grids(folder):
-            for key, summary in cells.finished(grid).items():
-                d = grid / key
-                if summary.get("certified") and all((d / f).is_file() for f in RUN_FILES):
-                    jobs.append((f"`{Path(key).name}` ({grid.name}/{Path(key).parent.name})", d, summary["certified_level"]))
-    for d, level in a.run:
+    has_networks = lambda d: all((Path(d) / f).is_file() for f in RUN_FILES)
+    runs, jobs = [], []  # (row label, run directory, level): the folders' cells, then the runs
+    for d, level in a.run:  # checked first: bad input fails before any row
         try:
             level = float(level)
         except ValueError:
             p.error(f"--run {d} {level}: the level must be a number")
-        if not all((Path(d) / f).is_file() for f in RUN_FILES):
+        if not has_networks(d):
             p.error(f"--run {d}: not a run directory with its networks ({', '.join(RUN_FILES)})")
-        jobs.append((f"`{Path(d).name}`", Path(d), level))
+        runs.append((f"`{Path(d).name}`", Path(d), level))
+    for folder in a.folders:
+        for grid in cells.grids(folder):
+            for key, summary in cells.finished(grid).items():
+                if summary.get("certified") and has_networks(grid / key):
+                    jobs.append((f"`{Path(key).name}` ({grid.name}/{Path(key).parent.name})", grid / key,
+                                 summary["certified_level"]))
+    jobs += runs
+    print(f"| cell | certified level | states | sampled | converged by {a.t_final:g} s | left the domain |")
+    print("| --- | --- | --- | --- | --- | --- |")
     short = 0
     for label, d, level in jobs:
         _, system, vnet, ctrl = load_run(d)

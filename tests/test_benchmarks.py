@@ -241,7 +241,8 @@ def test_simulate_certified_runs_the_cells_with_networks(capsys):
 
 def test_simulate_certified_takes_a_run_and_a_level_given_apart(capsys, tmp_path):
     """``--run RUN_DIR LEVEL``: the committed card cell at its own level gives the folder's row
-    (under the run's name); a level above it draws other states, and bad input exits 2."""
+    (under the run's name), and bad input (a level that is not a number, a folder without
+    networks, nothing to simulate) exits 2."""
     from pathlib import Path
     from benchmarks import simulate_certified
     cell = Path(__file__).resolve().parents[1] / "benchmarks/results/grid/paper_eq12/cells/paper_eq12__cegis__polarnet__s0"
