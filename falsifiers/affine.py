@@ -15,7 +15,10 @@ propagation, forward and with one shared slope per bound):
   with the remainder enclosed by both the mean-value form ``(f'(xi) - alpha)(z - c)`` and
   Taylor's ``(f'(c) - alpha)(z - c) + f''(xi) (z - c)^2 / 2`` (tanh, exp, sin, cos, softplus),
   ``[f']`` and ``[f'']`` by interval arithmetic on the segment from ``c`` to the range of ``z``:
-  where ``f''`` keeps its sign, Taylor's form is a quarter of the other on small boxes;
+  where ``f''`` keeps its sign, Taylor's form is a quarter of the other on small boxes; for
+  tanh the remainder is also enclosed exactly, from its values at the range's ends and at its
+  two stationary points ``+-atanh(sqrt(1 - alpha))`` (``_tanh_remainder``), which is what
+  decides on wide ranges and on ranges across 0, where ``f''`` changes sign;
 - ``abs`` across 0 uses the chord slope ``s`` and ``|z| - s z`` in ``[0, t]``; ``where`` across a
   switch uses the mean of the branches with half their (affine) difference as remainder, which
   is small because the branches agree at the switch (``nlc.premises`` checks that).
@@ -55,7 +58,7 @@ import torch
 from .boxqp import box_qp_max
 from .sumsq import sum_squares_lower
 # the float64 rounding helpers are the interval module's: one definition of "outward"
-from .interval import _EPS, _TINY, INTERVAL, Interval, Jet, JetOps, _down, _t, _up, _weights, nan_to, sigmoid_in
+from .interval import _EPS, _TINY, _TRANSCENDENTAL_ULPS as _TANH_ULPS, INTERVAL, Interval, Jet, JetOps, _down, _t, _up, _weights, nan_to, sigmoid_in
 
 __all__ = ["Affine", "AffineOps", "AFFINE", "AFFINE_JET", "dot"]
 
@@ -497,7 +500,8 @@ class Affine:
 
     # -- the linearisation of a unary function -----------------------------------------------------
     def unary(self, f_c: Interval, alpha: torch.Tensor, deriv: Interval, fallback: Interval,
-              second: Interval | None = None, deriv_c: Interval | None = None) -> "Affine":
+              second: Interval | None = None, deriv_c: Interval | None = None,
+              exact: tuple[Interval, torch.Tensor] | None = None) -> "Affine":
         """``f(self)`` from an enclosure of ``f`` at the centre value ``c``, a slope ``alpha``
         (any finite value is sound; ``f'(c)`` is best), an enclosure ``deriv`` of ``f'`` on the
         segment from ``c`` to the range (:func:`_segment`) and ``fallback``, an enclosure of
@@ -508,7 +512,10 @@ class Affine:
         enclosure of ``f''`` on the same segment) and ``deriv_c`` (of ``f'(c)``) are given,
         also by Taylor's form ``R = (f'(c) - alpha)(z - c) + f''(xi) (z - c)^2 / 2``: the
         intersection of the two, re-centred. Where ``f''`` keeps its sign that is a quarter of
-        the mean-value radius for small boxes (``|f''| rho^2 / 4`` against ``|f''| rho^2``)."""
+        the mean-value radius for small boxes (``|f''| rho^2 / 4`` against ``|f''| rho^2``).
+        ``exact``, where given, is ``(R, ok)``: an enclosure ``R`` of the remainder over the
+        whole range of the argument (from its values at the ends and at its stationary points,
+        e.g. :func:`_tanh_remainder`), trusted where ``ok``; it is intersected with the others."""
         rho = (self.lin() + self.e) * (1 + 2 * _EPS)
         dev = torch.maximum((deriv.hi - alpha).abs(), (alpha - deriv.lo).abs())
         r_hi = _up(dev * rho)
@@ -521,6 +528,10 @@ class Affine:
             q_hi = _up(_up(torch.clamp(second.hi, min=0.0) * half_sq) + t1)
             # fmax/fmin: an undefined Taylor bound (inf * 0) leaves the mean-value one
             r_lo, r_hi = torch.fmax(r_lo, q_lo), torch.fmin(r_hi, q_hi)
+        if exact is not None:
+            R, ok = exact
+            r_lo = torch.where(ok, torch.fmax(r_lo, R.lo), r_lo)
+            r_hi = torch.where(ok, torch.fmin(r_hi, R.hi), r_hi)
         shift = 0.5 * (r_lo + r_hi)
         r_rad = _up(torch.maximum(r_hi - shift, shift - r_lo))
         mid = 0.5 * (f_c.lo + f_c.hi)
@@ -536,6 +547,42 @@ class Affine:
         # slopes carry the correlation with the state that an interval loses
         worse = ~(out.radius() <= 4.0 * fb.e) | ~torch.isfinite(alpha) | torch.isnan(out.c)
         return _select(worse, fb, out) if bool(worse.any()) else out
+
+
+def _tanh_remainder(z: Interval, c: torch.Tensor, t_c: Interval, alpha: torch.Tensor):
+    """``(R, ok)``: an enclosure ``R`` of ``tanh(v) - tanh(c) - alpha (v - c)`` over every
+    ``v`` in ``z``, trusted where ``ok`` (any slope ``0 <= alpha <= 1``). The remainder is
+    smooth, so its extremes on ``z`` lie at the ends or where ``tanh'(v) = alpha``, i.e. ``v =
+    +-atanh(s)``, ``s = sqrt(1 - alpha)`` (none where ``alpha = 0``). The stationary point is
+    bracketed by two floats ``q1 < q2`` with ``tanh(q1) <= s <= tanh(q2)`` proved by
+    enclosures of tanh and of ``s``, and the remainder is enclosed on the whole bracket and on
+    its mirror image wherever they meet ``z``; an entry whose bracket is not proved (``alpha``
+    near 0, where ``atanh`` is ill-conditioned) is not ``ok``. Unlike the mean-value and
+    Taylor forms this is tight on wide ranges and on ranges across 0, where ``tanh''``
+    changes sign: there the remainder's true extremes are a third of Taylor's or less."""
+    gap = 1.0 - alpha  # exact for alpha in [1/2, 1] (Sterbenz), within eps / 2 below 1/2
+    s = torch.sqrt(torch.clamp(gap, min=0.0))
+    s_lo = torch.clamp(s - s * (4 * _EPS), min=0.0)
+    s_hi = s + s * (4 * _EPS) + _TINY
+    q = torch.atanh(s)
+    # atanh' = 1 / (1 - s^2) = 1 / alpha: the bracket's half-width covers the rounding of s and
+    # of atanh, and (tanh' = alpha there) moves tanh by 32 eps or more, which the check can see
+    pad = (32 * _EPS) * (1.0 + q + 1.0 / torch.clamp(alpha, min=1e-300))
+    q1, q2 = q - pad, q + pad
+    # the candidates' intervals [L, H] on one stacked axis: the two ends, the bracket, its mirror
+    L = torch.stack([z.lo, z.hi, q1, -q2])
+    H = torch.stack([z.lo, z.hi, q2, -q1])
+    tl, th = torch.tanh(L), torch.tanh(H)
+    wl, wh = tl.abs() * (_TANH_ULPS * _EPS) + _TINY, th.abs() * (_TANH_ULPS * _EPS) + _TINY
+    bracketed = (alpha > 0) & (tl[2] + wl[2] <= s_lo) & (th[2] - wh[2] >= s_hi) & (q1 < q2)
+    # alpha >= 0: (v - c) alpha on [L, H] is [(L - c) alpha, (H - c) alpha], each rounded outward
+    r_lo = _down(_down(tl - wl - t_c.hi) - _up(_up(H - c) * alpha))
+    r_hi = _up(_up(th + wh - t_c.lo) - _down(_down(L - c) * alpha))
+    meets = bracketed & (L[2:] <= z.hi) & (H[2:] >= z.lo)
+    lo = torch.minimum(r_lo[:2].min(0).values, torch.where(meets, r_lo[2:], _INF).min(0).values)
+    hi = torch.maximum(r_hi[:2].max(0).values, torch.where(meets, r_hi[2:], -_INF).max(0).values)
+    ok = ((alpha == 0) | bracketed) & (alpha >= 0) & (alpha <= 1) & torch.isfinite(lo) & torch.isfinite(hi)
+    return Interval(lo, hi), ok
 
 
 def _segment(x: "Affine") -> tuple[Interval, Interval, Interval]:
@@ -753,7 +800,9 @@ class AffineOps:
 
     @staticmethod
     def _tanh_model(x, tz, t_c, t, d_c, d, dd):
-        return x.unary(t_c, 1.0 - t_c.mid() ** 2, d, tz, second=dd, deriv_c=d_c)
+        alpha = 1.0 - t_c.mid() ** 2
+        return x.unary(t_c, alpha, d, tz, second=dd, deriv_c=d_c,
+                       exact=_tanh_remainder(x.interval(), x.c, t_c, alpha))
 
     @staticmethod
     def _dtanh_model(x, tz, t_c, t, d_c, d, dd):

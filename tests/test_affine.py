@@ -146,6 +146,60 @@ def test_taylor_remainder_is_about_a_quarter_of_the_mean_value_one(name):
     assert float(y.e) >= 0.9 * taylor  # and not less than the true half-band, roughly
 
 
+@pytest.mark.parametrize("centre,radius", [(0.0, 3.0), (0.7, 2.0), (-1.5, 4.0), (2.0, 0.5), (0.3, 8.0),
+                                            (-0.2, 1.2), (5.0, 3.0), (1e-3, 0.02)])
+def test_tanh_on_a_wide_range_keeps_exactly_its_distance_to_its_line(centre, radius):
+    """The remainder of tanh's line is enclosed from its values at the range's ends and at its
+    stationary points (``falsifiers.affine._tanh_remainder``): at 200,001 points of the range
+    the largest distance of tanh from the model's line is within the model's remainder (sound)
+    and the remainder is no more than 1% above it (tight: the mean-value and Taylor forms alone
+    gave 1.0-3.0x it on these ranges, where the interval ``[-1, 1]`` did not win). Leaving out
+    a stationary point, its mirror image or an end breaks the first assertion on some range."""
+    lo = torch.tensor([[centre - radius]], dtype=torch.float64)
+    hi = torch.tensor([[centre + radius]], dtype=torch.float64)
+    y = AFFINE.tanh(Affine.variables(lo, hi)[..., 0])
+    v = torch.linspace(centre - radius, centre + radius, 200_001, dtype=torch.float64)
+    slope = 0.0 if y.a is None else float(y.a[0, 0])
+    dist = float((torch.tanh(v) - (float(y.c[0]) + slope * (v - centre))).abs().max())
+    assert dist <= float(y.e[0]) + 1e-15
+    assert float(y.e[0]) <= 1.01 * dist + 1e-12
+
+
+def test_tanh_remainder_encloses_its_exact_extremes_in_high_precision():
+    """``_tanh_remainder`` against the remainder's extremes computed in 40 digits (mpmath) at the
+    ends of the range and at its stationary points ``+-atanh(sqrt(1 - alpha))``, for random
+    ranges, centres and slopes (tangents, chords, 0 and 1 among them): every trusted enclosure
+    holds the exact least and greatest value and is within 1e-12 of them. Subtracting the
+    wrong end of ``tanh(c)``'s enclosure, or rounding a product inward, fails it."""
+    import mpmath
+
+    from falsifiers.affine import _tanh_remainder
+    from falsifiers.interval import INTERVAL
+    mpmath.mp.dps = 40
+    g = _gen(11)
+    N = 1500
+    mid = torch.randn(N, generator=g, dtype=torch.float64) * 2
+    rad = torch.rand(N, generator=g, dtype=torch.float64) ** 2 * 4
+    c = mid + rad * (2 * torch.rand(N, generator=g, dtype=torch.float64) - 1)
+    z = Interval(mid - rad, mid + rad)
+    t_c = INTERVAL.tanh(Interval(c, c))
+    alpha = torch.rand(N, generator=g, dtype=torch.float64)
+    alpha[::5] = 1.0 - torch.tanh(c[::5]) ** 2
+    alpha[1::7], alpha[2::11] = 0.0, 1.0
+    R, ok = _tanh_remainder(z, c, t_c, alpha)
+    assert int(ok.sum()) > 0.95 * N
+    for i in ok.nonzero().flatten().tolist():
+        a, ci = mpmath.mpf(float(alpha[i])), mpmath.mpf(float(c[i]))
+        pts = [mpmath.mpf(float(z.lo[i])), mpmath.mpf(float(z.hi[i]))]
+        if 0 < a <= 1:
+            q = mpmath.atanh(mpmath.sqrt(1 - a))
+            pts += [p for p in (q, -q) if pts[0] <= p <= pts[1]]
+        vals = [mpmath.tanh(p) - mpmath.tanh(ci) - a * (p - ci) for p in pts]
+        low, high = min(vals), max(vals)
+        assert mpmath.mpf(float(R.lo[i])) <= low and high <= mpmath.mpf(float(R.hi[i])), i
+        assert float(low) - float(R.lo[i]) <= 1e-12 and float(R.hi[i]) - float(high) <= 1e-12, i
+
+
 def test_products_sums_linear_where_and_clamp_enclose():
     lo, hi = _boxes(2, width=0.5)
     X = Affine.variables(lo, hi)
