@@ -517,9 +517,14 @@ class Affine:
         whole range of the argument (from its values at the ends and at its stationary points,
         e.g. :func:`_tanh_remainder`), trusted where ``ok``; it is intersected with the others."""
         rho = (self.lin() + self.e) * (1 + 2 * _EPS)
-        dev = torch.maximum((deriv.hi - alpha).abs(), (alpha - deriv.lo).abs())
-        r_hi = _up(dev * rho)
-        r_lo = -r_hi
+        if exact is not None and bool(exact[1].all()):
+            # the exact enclosure everywhere: the two forms could only add rounding slack to it
+            r_lo, r_hi = exact[0].lo, exact[0].hi
+            exact = second = None
+        else:
+            dev = torch.maximum((deriv.hi - alpha).abs(), (alpha - deriv.lo).abs())
+            r_hi = _up(dev * rho)
+            r_lo = -r_hi
         if second is not None:
             t1 = torch.maximum((deriv_c.hi - alpha).abs(), (alpha - deriv_c.lo).abs())
             t1 = _up(t1 * rho)
