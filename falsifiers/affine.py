@@ -579,10 +579,13 @@ def _tanh_remainder(z: Interval, c: torch.Tensor, t_c: Interval, alpha: torch.Te
     H = torch.stack([z.lo, z.hi, q2, -q1])
     tl, th = torch.tanh(L), torch.tanh(H)
     wl, wh = tl.abs() * (_TANH_ULPS * _EPS) + _TINY, th.abs() * (_TANH_ULPS * _EPS) + _TINY
-    bracketed = (alpha > 0) & (tl[2] + wl[2] <= s_lo) & (th[2] - wh[2] >= s_hi) & (q1 < q2)
+    # tanh's enclosures on the candidates, each sum rounded outward (the differences with tanh(c)
+    # below cancel, so a rounding to nearest there could exceed one ulp of the result)
+    T_lo, T_hi = _down(tl - wl), _up(th + wh)
+    bracketed = (alpha > 0) & (_up(tl[2] + wl[2]) <= s_lo) & (_down(th[2] - wh[2]) >= s_hi) & (q1 < q2)
     # alpha >= 0: (v - c) alpha on [L, H] is [(L - c) alpha, (H - c) alpha], each rounded outward
-    r_lo = _down(_down(tl - wl - t_c.hi) - _up(_up(H - c) * alpha))
-    r_hi = _up(_up(th + wh - t_c.lo) - _down(_down(L - c) * alpha))
+    r_lo = _down(_down(T_lo - t_c.hi) - _up(_up(H - c) * alpha))
+    r_hi = _up(_up(T_hi - t_c.lo) - _down(_down(L - c) * alpha))
     meets = bracketed & (L[2:] <= z.hi) & (H[2:] >= z.lo)
     lo = torch.minimum(r_lo[:2].min(0).values, torch.where(meets, r_lo[2:], _INF).min(0).values)
     hi = torch.maximum(r_hi[:2].max(0).values, torch.where(meets, r_hi[2:], -_INF).max(0).values)
