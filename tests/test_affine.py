@@ -171,7 +171,7 @@ def test_tanh_remainder_encloses_its_exact_extremes_in_high_precision():
     ranges, centres and slopes (tangents, chords, 0 and 1 among them): every trusted enclosure
     holds the exact least and greatest value and is within 1e-12 of them. Subtracting the
     wrong end of ``tanh(c)``'s enclosure, or rounding a product inward, fails it."""
-    import mpmath
+    import mpmath  # sympy's own dependency, and sympy is one of the project's
 
     from falsifiers.affine import _tanh_remainder
     from falsifiers.interval import INTERVAL
