@@ -170,7 +170,9 @@ def test_tanh_remainder_encloses_its_exact_extremes_in_high_precision():
     ends of the range and at its stationary points ``+-atanh(sqrt(1 - alpha))``, for random
     ranges, centres and slopes (tangents, chords, 0 and 1 among them): every trusted enclosure
     holds the exact least and greatest value and is within 1e-12 of them. Subtracting the
-    wrong end of ``tanh(c)``'s enclosure, or rounding a product inward, fails it."""
+    wrong end of ``tanh(c)``'s enclosure fails it; dropping one of the other outward roundings
+    alone (of a product, of tanh's widening) does not, since the roundings after it cover an
+    ulp or two here, so those rest on the construction, not on this test."""
     import mpmath  # sympy's own dependency, and sympy is one of the project's
 
     from falsifiers.affine import _tanh_remainder
