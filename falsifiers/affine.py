@@ -564,7 +564,7 @@ def _tanh_remainder(z: Interval, c: torch.Tensor, t_c: Interval, alpha: torch.Te
     its mirror image wherever they meet ``z``; an entry whose bracket is not proved (``alpha``
     near 0, where ``atanh`` is ill-conditioned) is not ``ok``. Unlike the mean-value and
     Taylor forms this is tight on wide ranges and on ranges across 0, where ``tanh''``
-    changes sign: there the remainder's true extremes are a third of Taylor's or less."""
+    changes sign (a third of their band on a range of half-width 0.02 about 0, the test's)."""
     gap = 1.0 - alpha  # exact for alpha in [1/2, 1] (Sterbenz), within eps / 2 below 1/2
     s = torch.sqrt(torch.clamp(gap, min=0.0))
     s_lo = torch.clamp(s - s * (4 * _EPS), min=0.0)
