@@ -518,7 +518,9 @@ class Affine:
         e.g. :func:`_tanh_remainder`), trusted where ``ok``; it is intersected with the others."""
         rho = (self.lin() + self.e) * (1 + 2 * _EPS)
         if exact is not None and bool(exact[1].all()):
-            # the exact enclosure everywhere: the two forms could only add rounding slack to it
+            # the exact enclosure on every entry: the two forms are not computed (they can be
+            # tighter only by its rounding slack, a few ulps of f, on boxes so small that the
+            # remainder itself is of that order)
             r_lo, r_hi = exact[0].lo, exact[0].hi
             exact = second = None
         else:
