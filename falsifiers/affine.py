@@ -58,7 +58,7 @@ import torch
 from .boxqp import box_qp_max
 from .sumsq import sum_squares_lower
 # the float64 rounding helpers are the interval module's: one definition of "outward"
-from .interval import _EPS, _TINY, _TRANSCENDENTAL_ULPS as _TANH_ULPS, INTERVAL, Interval, Jet, JetOps, _down, _t, _up, _weights, nan_to, sigmoid_in
+from .interval import _EPS, _TINY, _TRANSCENDENTAL_ULPS, INTERVAL, Interval, Jet, JetOps, _down, _t, _up, _weights, _widen, nan_to, sigmoid_in
 
 __all__ = ["Affine", "AffineOps", "AFFINE", "AFFINE_JET", "dot"]
 
@@ -580,11 +580,14 @@ def _tanh_remainder(z: Interval, c: torch.Tensor, t_c: Interval, alpha: torch.Te
     L = torch.stack([z.lo, z.hi, q1, -q2])
     H = torch.stack([z.lo, z.hi, q2, -q1])
     tl, th = torch.tanh(L), torch.tanh(H)
-    wl, wh = tl.abs() * (_TANH_ULPS * _EPS) + _TINY, th.abs() * (_TANH_ULPS * _EPS) + _TINY
-    # tanh's enclosures on the candidates, each sum rounded outward (the differences with tanh(c)
-    # below cancel, so a rounding to nearest there could exceed one ulp of the result)
-    T_lo, T_hi = _down(tl - wl), _up(th + wh)
-    bracketed = (alpha > 0) & (_up(tl[2] + wl[2]) <= s_lo) & (_down(th[2] - wh[2]) >= s_hi) & (q1 < q2)
+    # tanh's enclosures on the candidates (the interval module's widening), each end rounded
+    # outward once more: the differences with tanh(c) below cancel, so a rounding to nearest
+    # in the widening could exceed one ulp of the result
+    T_lo, T_hi = _widen(tl, th, _TRANSCENDENTAL_ULPS)
+    T_lo, T_hi = _down(T_lo), _up(T_hi)
+    # the bracket's ends the other way: tanh(q2) at least, tanh(q1) at most
+    q2_lo, q1_hi = _widen(th[2], tl[2], _TRANSCENDENTAL_ULPS)
+    bracketed = (alpha > 0) & (_up(q1_hi) <= s_lo) & (_down(q2_lo) >= s_hi) & (q1 < q2)
     # alpha >= 0: (v - c) alpha on [L, H] is [(L - c) alpha, (H - c) alpha], each rounded outward
     r_lo = _down(_down(T_lo - t_c.hi) - _up(_up(H - c) * alpha))
     r_hi = _up(_up(T_hi - t_c.lo) - _down(_down(L - c) * alpha))
