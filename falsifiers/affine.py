@@ -499,9 +499,9 @@ class Affine:
         return _make(c, a, self.e / abs(k), self.h, c.abs() + la, 1, self.interval() / k, la)
 
     # -- the linearisation of a unary function -----------------------------------------------------
-    def unary(self, f_c: Interval, alpha: torch.Tensor, deriv: Interval, fallback: Interval,
+    def unary(self, f_c: Interval, alpha: torch.Tensor, deriv: Interval | None, fallback: Interval,
               second: Interval | None = None, deriv_c: Interval | None = None,
-              exact: tuple[Interval, torch.Tensor] | None = None) -> "Affine":
+              exact: tuple[Interval, torch.Tensor] | None = None, forms=None) -> "Affine":
         """``f(self)`` from an enclosure of ``f`` at the centre value ``c``, a slope ``alpha``
         (any finite value is sound; ``f'(c)`` is best), an enclosure ``deriv`` of ``f'`` on the
         segment from ``c`` to the range (:func:`_segment`) and ``fallback``, an enclosure of
@@ -515,7 +515,10 @@ class Affine:
         the mean-value radius for small boxes (``|f''| rho^2 / 4`` against ``|f''| rho^2``).
         ``exact``, where given, is ``(R, ok)``: an enclosure ``R`` of the remainder over the
         whole range of the argument (from its values at the ends and at its stationary points,
-        e.g. :func:`_tanh_remainder`), trusted where ``ok``; it is intersected with the others."""
+        e.g. :func:`_tanh_remainder`), trusted where ``ok``; it is intersected with the others.
+        ``forms``, where given instead of ``deriv``, ``second`` and ``deriv_c``, is a callable
+        that returns the three: it is called only where ``exact`` is not trusted everywhere, so
+        that their enclosures are not computed for nothing."""
         rho = (self.lin() + self.e) * (1 + 2 * _EPS)
         if exact is not None and bool(exact[1].all()):
             # the exact enclosure on every entry: the two forms are not computed (they can be
@@ -524,6 +527,8 @@ class Affine:
             r_lo, r_hi = exact[0].lo, exact[0].hi
             exact = second = None
         else:
+            if forms is not None:
+                deriv, second, deriv_c = forms()
             dev = torch.maximum((deriv.hi - alpha).abs(), (alpha - deriv.lo).abs())
             r_hi = _up(dev * rho)
             r_lo = -r_hi
@@ -595,6 +600,101 @@ def _tanh_remainder(z: Interval, c: torch.Tensor, t_c: Interval, alpha: torch.Te
     lo = torch.minimum(r_lo[:2].min(0).values, torch.where(meets, r_lo[2:], _INF).min(0).values)
     hi = torch.maximum(r_hi[:2].max(0).values, torch.where(meets, r_hi[2:], -_INF).max(0).values)
     ok = ((alpha == 0) | bracketed) & (alpha >= 0) & (alpha <= 1) & torch.isfinite(lo) & torch.isfinite(hi)
+    return Interval(lo, hi), ok
+
+
+#: ``3 sqrt(3) / 4``: ``1 / max |f'|`` for ``f = 1 - tanh^2`` (``f' = 2 t^3 - 2 t``, ``t = tanh``)
+_CUBIC_SCALE = 3.0 * math.sqrt(3.0) / 4.0
+_CUBIC_CONSTANTS = {}
+
+#: the width of an argument's range above which ``1 - tanh^2``'s model takes the exact remainder
+#: (:func:`_dtanh_remainder`) for the batch: it costs some 100 tensor operations a call, and on
+#: narrower ranges Taylor's form is about as tight. Measured (``benchmarks/README.md``, "The
+#: derivative's remainder enclosed exactly"): on ``nonpoly2`` the same boxes as with it
+#: everywhere and 12% less certificate time; on the card, whose bounds are mostly of narrow
+#: boxes, no box and no time either way
+_DTANH_EXACT_WIDTH = 0.2
+
+
+def _cubic_constants(device, dim: int):
+    """``(phases, sign)`` on a leading axis before ``dim`` value axes: the trigonometric formula's
+    phases ``4 pi / 3, 2 pi / 3, 0`` (its roots in increasing order) and the outward direction of
+    two brackets' four ends (two lower ends, then two upper ends), made once per device."""
+    key = (str(device), dim)
+    if key not in _CUBIC_CONSTANTS:
+        lead = lambda *v: torch.tensor(v, dtype=torch.float64, device=device).reshape(len(v), *([1] * dim))
+        _CUBIC_CONSTANTS[key] = lead(4 * math.pi / 3, 2 * math.pi / 3, 0.0), lead(-1.0, -1.0, 1.0, 1.0)
+    return _CUBIC_CONSTANTS[key]
+
+
+def _dtanh_remainder(z: Interval, c: torch.Tensor, f_c: Interval, beta: torch.Tensor):
+    """``(R, ok)``: an enclosure ``R`` of ``f(v) - f(c) - beta (v - c)``, ``f = 1 - tanh^2``,
+    over every ``v`` in ``z``, trusted where ``ok`` (``f_c`` encloses ``f(c)``; any finite slope
+    ``beta``). The remainder's derivative is ``f'(v) - beta = p(tanh v)`` with the cubic ``p(t) =
+    2 t^3 - 2 t - beta``, so its stationary points are ``v = atanh(t)`` for the real roots ``t``
+    of ``p`` in ``(-1, 1)``, and its extremes on ``z`` lie there or at the ends.
+
+    Where ``|beta| < 4 / sqrt(27)`` the cubic has three real roots, computed by the
+    trigonometric formula; each is bracketed by two floats ``t1 < t2`` at which ``p`` has
+    opposite signs, proved by ``p``'s value against its rounding error bound. Three disjoint
+    proved brackets hold all of a cubic's roots, so no stationary point is missed. A bracket's
+    image ``[q1, q2]`` in ``v`` is proved by tanh's enclosures (``tanh(q1) <= t1`` and
+    ``tanh(q2) >= t2``), and the remainder is enclosed by interval arithmetic at the ends of
+    ``z`` and on each image that meets ``z``. An entry whose brackets are not all proved
+    (``|beta|`` near ``4 / sqrt(27)``, where two roots merge) is not ``ok``. The mean-value and
+    Taylor forms lose on wide ranges and where ``f''`` changes sign (at ``tanh v = +-1/sqrt(3)``);
+    this does not."""
+    beta = _t(beta, z.lo)
+    phases, sign = _cubic_constants(beta.device, beta.dim())
+    theta = torch.acos(torch.clamp(beta * _CUBIC_SCALE, -1.0, 1.0))
+    # the roots in increasing order: in [-2/sqrt3, -1/sqrt3], in [-1/sqrt3, 1/sqrt3], and above
+    t = (2.0 / math.sqrt(3.0)) * torch.cos(theta / 3.0 - phases)
+    # p' = 6 t^2 - 2: p moves by at least 64 eps across a bracket, several times its rounding
+    pad = (64 * _EPS) * (1.0 + 1.0 / torch.clamp((6.0 * t * t - 2.0).abs(), min=1e-300))
+    ends = torch.cat([t - pad, t + pad])  # (6, ...): the brackets' lower ends, then their upper ends
+    # p at the ends in floats: five roundings, each within eps / 2 of the magnitudes, well inside err
+    p = 2.0 * ends * (ends * ends - 1.0) - beta
+    err = (6 * _EPS) * (2.0 * ends.abs() * (ends * ends + 1.0) + beta.abs()) + _TINY
+    pos, neg = p > err, p < -err
+    proved = (neg[:3] & pos[3:]) | (pos[:3] & neg[3:])
+    disjoint = (ends[3] < ends[1]) & (ends[4] < ends[2])
+    all_roots = proved.all(0) & disjoint & torch.isfinite(beta)
+    # at most two roots lie in (-1, 1): p(+-1) = -beta, so for beta >= 0 the top root is at 1 or
+    # above and for beta < 0 the bottom one below -1. That one is proved outside (its bracket
+    # beyond +-1; for beta = 0 it is 1 exactly), and the two inner brackets are kept
+    right = (beta >= 0)[None]
+    inner = torch.where(right, ends[[0, 1, 3, 4]], ends[[1, 2, 4, 5]])  # lower ends, then upper ends
+    outer = torch.where(right[0], (ends[2] >= 1.0) | (beta == 0), ends[3] <= -1.0)
+    all_roots = all_roots & outer
+    # each inner bracket's image in v where it meets (-1, 1): atanh of its ends, padded outward
+    # by atanh's conditioning 1 / (1 - t^2) and proved by tanh's enclosures; an end at or beyond
+    # +-1 is -+inf
+    inside = ((inner[2:] > -1.0) & (inner[:2] < 1.0)).repeat(2, *([1] * beta.dim()))
+    up = sign > 0
+    beyond = torch.where(up, inner >= 1.0, inner <= -1.0)
+    a = torch.where(beyond | ~inside, 0.0, inner)
+    q = torch.atanh(a)
+    q = q + sign * ((32 * _EPS) * (1.0 + q.abs() + 1.0 / (1.0 - a * a)))
+    enclosed = INTERVAL.tanh(Interval(q))
+    # an image not proved leaves the entry not ok: its root could lie outside it
+    all_roots = all_roots & (beyond | ~inside | torch.where(up, enclosed.lo >= inner, enclosed.hi <= inner)).all(0)
+    q = torch.where(beyond, torch.where(up, _INF, -_INF), q)
+    v_lo, v_hi = torch.maximum(q[:2], z.lo), torch.minimum(q[2:], z.hi)
+    meets = inside[:2] & (v_lo <= v_hi)
+    # tanh on an image that meets z, [max(q1, z.lo), min(q2, z.hi)], from the enclosures at
+    # q1, q2 and the ends (tanh increases; at an infinite end it is -+1)
+    t_end = INTERVAL.tanh(Interval(torch.stack([z.lo, z.hi])))
+    t_lo = torch.maximum(torch.where(beyond[:2], -1.0, enclosed.lo[:2]), t_end.lo[0])
+    t_hi = torch.minimum(torch.where(beyond[2:], 1.0, enclosed.hi[2:]), t_end.hi[1])
+    # the candidates on one stacked axis: the two ends, then the two images (where they meet z)
+    T = Interval(torch.cat([t_end.lo, torch.where(meets, t_lo, 0.0)]), torch.cat([t_end.hi, torch.where(meets, t_hi, 0.0)]))
+    V = Interval(torch.cat([z.lo[None], z.hi[None], torch.where(meets, v_lo, 0.0)]),
+                 torch.cat([z.lo[None], z.hi[None], torch.where(meets, v_hi, 0.0)]))
+    R = (1.0 - INTERVAL.square(T)) - f_c - (V - c) * beta
+    use = torch.cat([torch.ones_like(meets[:2]), meets])
+    lo = torch.where(use, R.lo, _INF).min(0).values
+    hi = torch.where(use, R.hi, -_INF).max(0).values
+    ok = all_roots & torch.isfinite(lo) & torch.isfinite(hi)
     return Interval(lo, hi), ok
 
 
@@ -801,36 +901,54 @@ class AffineOps:
         return lift(x, self._h(x))
 
     def _tanh_parts(self, x):
-        """What tanh's and its derivative's models share: the argument, ``tanh`` on its range,
-        at its centre and on the segment between (:func:`_segment`), ``1 - tanh^2`` at the
-        centre and on the segment, and ``-2 tanh (1 - tanh^2)`` on the segment (tanh'', the
-        derivative's slope)."""
+        """What tanh's and its derivative's models share: the argument, its range ``z``, ``tanh``
+        on the range and at the centre value ``c``, ``1 - tanh^2`` at ``c``, and (a callable,
+        evaluated once and only where a model needs its mean-value and Taylor forms) ``tanh``,
+        ``1 - tanh^2`` and ``-2 tanh (1 - tanh^2)`` on the segment from ``c`` to the range
+        (:func:`_segment`)."""
         x = self._in(x)
         z, centre, seg = _segment(x)
-        t_c, t = INTERVAL.tanh(centre), INTERVAL.tanh(seg)
-        d = 1.0 - INTERVAL.square(t)
-        return x, INTERVAL.tanh(z), t_c, t, 1.0 - INTERVAL.square(t_c), d, t * d * -2.0
+        t_c = INTERVAL.tanh(centre)
+        memo = []
+
+        def on_segment():
+            if not memo:
+                t = INTERVAL.tanh(seg)
+                d = 1.0 - INTERVAL.square(t)
+                memo.append((t, d, t * d * -2.0))
+            return memo[0]
+        return x, z, INTERVAL.tanh(z), t_c, 1.0 - INTERVAL.square(t_c), on_segment
 
     @staticmethod
-    def _tanh_model(x, tz, t_c, t, d_c, d, dd):
+    def _tanh_model(x, z, tz, t_c, d_c, on_segment):
         alpha = 1.0 - t_c.mid() ** 2
-        return x.unary(t_c, alpha, d, tz, second=dd, deriv_c=d_c,
-                       exact=_tanh_remainder(x.interval(), x.c, t_c, alpha))
+
+        def forms():
+            _, d, dd = on_segment()
+            return d, dd, d_c
+        return x.unary(t_c, alpha, None, tz, exact=_tanh_remainder(z, x.c, t_c, alpha), forms=forms)
 
     @staticmethod
-    def _dtanh_model(x, tz, t_c, t, d_c, d, dd):
+    def _dtanh_model(x, z, tz, t_c, d_c, on_segment):
         # f = 1 - t^2: f' = -2 t (1 - t^2), f'' = (1 - t^2)(6 t^2 - 2)
-        return x.unary(d_c, -2.0 * t_c.mid() * d_c.mid(), dd, 1.0 - INTERVAL.square(tz),
-                       second=d * (INTERVAL.square(t) * 6.0 - 2.0), deriv_c=t_c * d_c * -2.0)
+        beta = -2.0 * t_c.mid() * d_c.mid()
+
+        def forms():
+            t, d, dd = on_segment()
+            return dd, d * (INTERVAL.square(t) * 6.0 - 2.0), t_c * d_c * -2.0
+        wide = bool(((z.hi - z.lo) > _DTANH_EXACT_WIDTH).any())
+        return x.unary(d_c, beta, None, 1.0 - INTERVAL.square(tz),
+                       exact=_dtanh_remainder(z, x.c, d_c, beta) if wide else None, forms=forms)
 
     def tanh(self, x):
         return self._tanh_model(*self._tanh_parts(x))
 
     def dtanh(self, x):
         """``tanh'(x) = 1 - tanh(x)^2`` linearised as one function (``f' = -2 t (1 - t^2)``,
-        ``f'' = (1 - t^2)(6 t^2 - 2)``, ``t = tanh``), not as the square of tanh's model: on a
-        small box at ``t = 0.5`` its remainder is a fifth of the composition's (on wide ones,
-        where the mean-value form decides, it can be larger)."""
+        ``f'' = (1 - t^2)(6 t^2 - 2)``, ``t = tanh``), not as the square of tanh's model; its
+        remainder enclosed exactly from the ends and the stationary points
+        (:func:`_dtanh_remainder`), or where those are not proved by the mean-value and Taylor
+        forms (on a small box at ``t = 0.5`` a fifth of the composition's remainder)."""
         return self._dtanh_model(*self._tanh_parts(x))
 
     def tanh_pair(self, x):

@@ -202,6 +202,69 @@ def test_tanh_remainder_encloses_its_exact_extremes_in_high_precision():
         assert float(low) - float(R.lo[i]) <= 1e-12 and float(R.hi[i]) - float(high) <= 1e-12, i
 
 
+@pytest.mark.parametrize("centre,radius", [(0.66, 0.15), (-0.7, 0.12), (0.5, 0.4), (-0.2, 1.2), (2.0, 0.5),
+                                            (0.0, 3.0), (5.0, 3.0), (1e-3, 0.02), (-0.9, 0.3)])
+def test_dtanh_on_a_wide_range_keeps_exactly_its_distance_to_its_line(centre, radius):
+    """``1 - tanh^2``'s remainder is enclosed from its values at the range's ends and at its
+    stationary points, the roots of a cubic (``falsifiers.affine._dtanh_remainder``): at 200,001
+    points of the range the largest distance of the function from the model's line is within the
+    model's remainder (sound) and the remainder is no more than 1% above it (tight). The
+    mean-value and Taylor forms alone gave 3.2x, 2.9x and 2.3x it on the first three ranges,
+    which lie across the sign change of ``f''`` at ``tanh = -+1/sqrt(3)``; leaving out a
+    stationary point or an end breaks the first assertion on some range. (The exact remainder
+    is taken where a range is wider than ``_DTANH_EXACT_WIDTH``; the narrow range here, of
+    width 0.04, has Taylor's form, which is tight there too.)"""
+    lo = torch.tensor([[centre - radius]], dtype=torch.float64)
+    hi = torch.tensor([[centre + radius]], dtype=torch.float64)
+    y = AFFINE.dtanh(Affine.variables(lo, hi)[..., 0])
+    v = torch.linspace(centre - radius, centre + radius, 200_001, dtype=torch.float64)
+    slope = 0.0 if y.a is None else float(y.a[0, 0])
+    f = 1.0 - torch.tanh(v) ** 2
+    dist = float((f - (float(y.c[0]) + slope * (v - centre))).abs().max())
+    assert dist <= float(y.e[0]) + 1e-15
+    assert float(y.e[0]) <= 1.01 * dist + 1e-12
+
+
+def test_dtanh_remainder_encloses_its_exact_extremes_in_high_precision():
+    """``_dtanh_remainder`` against the remainder's extremes computed in 40 digits (mpmath) at
+    the ends of the range and at its stationary points ``atanh(t)`` for the roots ``t`` of ``2 t^3
+    - 2 t - beta`` in ``(-1, 1)`` (mpmath's polynomial roots), for random ranges, centres and
+    slopes (tangents, 0 and random ones up to 0.8, some beyond ``4 / sqrt(27)``, where no real
+    stationary point is left): every trusted enclosure holds the exact least and greatest
+    value and is within 1e-11 of them, and nearly every entry is trusted. Where two roots merge
+    (``|beta|`` near ``4 / sqrt(27)``) the brackets widen, which is the slack allowed."""
+    import mpmath
+
+    from falsifiers.affine import _dtanh_remainder
+    from falsifiers.interval import INTERVAL
+    mpmath.mp.dps = 40
+    g = _gen(12)
+    N = 1500
+    mid = torch.randn(N, generator=g, dtype=torch.float64) * 2
+    rad = torch.rand(N, generator=g, dtype=torch.float64) ** 2 * 4
+    c = mid + rad * (2 * torch.rand(N, generator=g, dtype=torch.float64) - 1)
+    z = Interval(mid - rad, mid + rad)
+    t_c = INTERVAL.tanh(Interval(c, c))
+    f_c = 1.0 - INTERVAL.square(t_c)
+    beta = -2.0 * t_c.mid() * f_c.mid()
+    beta[1::3] = (2 * torch.rand(N, generator=g, dtype=torch.float64)[1::3] - 1) * 0.8
+    beta[2::13] = 0.0
+    R, ok = _dtanh_remainder(z, c, f_c, beta)
+    assert int(ok.sum()) > 0.95 * N
+    f = lambda v: 1 - mpmath.tanh(v) ** 2
+    for i in ok.nonzero().flatten().tolist():
+        b, ci = mpmath.mpf(float(beta[i])), mpmath.mpf(float(c[i]))
+        pts = [mpmath.mpf(float(z.lo[i])), mpmath.mpf(float(z.hi[i]))]
+        for r in mpmath.polyroots([2, 0, -2, -b], maxsteps=200, extraprec=200):
+            if abs(mpmath.im(r)) < mpmath.mpf(10) ** -30 and -1 < mpmath.re(r) < 1:
+                p = mpmath.atanh(mpmath.re(r))
+                pts += [p] if pts[0] <= p <= pts[1] else []
+        vals = [f(p) - f(ci) - b * (p - ci) for p in pts]
+        low, high = min(vals), max(vals)
+        assert mpmath.mpf(float(R.lo[i])) <= low and high <= mpmath.mpf(float(R.hi[i])), i
+        assert float(low) - float(R.lo[i]) <= 1e-11 and float(R.hi[i]) - float(high) <= 1e-11, i
+
+
 def test_products_sums_linear_where_and_clamp_enclose():
     lo, hi = _boxes(2, width=0.5)
     X = Affine.variables(lo, hi)
