@@ -18,7 +18,9 @@ propagation, forward and with one shared slope per bound):
   where ``f''`` keeps its sign, Taylor's form is a quarter of the other on small boxes; for
   tanh the remainder is also enclosed exactly, from its values at the range's ends and at its
   two stationary points ``+-atanh(sqrt(1 - alpha))`` (``_tanh_remainder``), which is what
-  decides on wide ranges and on ranges across 0, where ``f''`` changes sign;
+  decides on wide ranges and on ranges across 0, where ``f''`` changes sign; for tanh's
+  derivative ``1 - tanh^2`` likewise from the ends and the stationary points ``atanh(t)`` at the
+  roots ``t`` of a cubic (``_dtanh_remainder``), on batches with a range wider than 0.2;
 - ``abs`` across 0 uses the chord slope ``s`` and ``|z| - s z`` in ``[0, t]``; ``where`` across a
   switch uses the mean of the branches with half their (affine) difference as remainder, which
   is small because the branches agree at the switch (``nlc.premises`` checks that).
