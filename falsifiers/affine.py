@@ -612,9 +612,8 @@ _CUBIC_CONSTANTS = {}
 #: the width of an argument's range above which ``1 - tanh^2``'s model takes the exact remainder
 #: (:func:`_dtanh_remainder`) for the batch: it costs some 100 tensor operations a call, and on
 #: narrower ranges Taylor's form is about as tight. Measured (``benchmarks/README.md``, "The
-#: derivative's remainder enclosed exactly"): on ``nonpoly2`` the same boxes as with it
-#: everywhere and 12% less certificate time; on the card, whose bounds are mostly of narrow
-#: boxes, no box and no time either way
+#: derivative's remainder enclosed exactly"): taken on every batch, it made a bound of narrow
+#: boxes 20-30% slower; with this threshold ``nonpoly2``'s five seeds take the same boxes as then
 _DTANH_EXACT_WIDTH = 0.2
 
 
@@ -947,10 +946,11 @@ class AffineOps:
 
     def dtanh(self, x):
         """``tanh'(x) = 1 - tanh(x)^2`` linearised as one function (``f' = -2 t (1 - t^2)``,
-        ``f'' = (1 - t^2)(6 t^2 - 2)``, ``t = tanh``), not as the square of tanh's model; its
-        remainder enclosed exactly from the ends and the stationary points
-        (:func:`_dtanh_remainder`), or where those are not proved by the mean-value and Taylor
-        forms (on a small box at ``t = 0.5`` a fifth of the composition's remainder)."""
+        ``f'' = (1 - t^2)(6 t^2 - 2)``, ``t = tanh``), not as the square of tanh's model. Its
+        remainder is enclosed exactly from the ends and the stationary points
+        (:func:`_dtanh_remainder`) on a batch with a range wider than :data:`_DTANH_EXACT_WIDTH`,
+        and elsewhere (or where those are not proved) by the mean-value and Taylor forms (on a
+        small box at ``t = 0.5`` a fifth of the composition's remainder)."""
         return self._dtanh_model(*self._tanh_parts(x))
 
     def tanh_pair(self, x):
