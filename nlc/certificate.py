@@ -144,7 +144,12 @@ def local_certificate(system, ctrl, splits: int | None = None, radii: int = 30) 
     """The quadratic certificate at the origin (step 1 of the module docstring).
 
     ``splits`` cells per axis bound the Hessian of F on ``[-R, R]^n`` (default: about 256 cells
-    in all, 16 per axis in 2-D, 3 in 6-D, so that second-order jets stay affordable)."""
+    in all, 16 per axis in 2-D, 3 in 6-D, so that second-order jets stay affordable). The
+    radii ``R, 0.7 R, 0.7^2 R, ...`` (``radii`` of them, ``R`` the domain's inner radius) are
+    searched for the first whose certificate radius ``rho`` reaches ``0.7 R``
+    (:func:`first_true`: 9 Hessian bounds instead of 16 on the card and on a 6-state
+    quadrotor, the same radius); where none does, every radius is tried and the largest
+    ``rho`` kept."""
     c64 = copy.deepcopy(ctrl).cpu().double()
     n = system.n_states
     A = system.linearize_closed_loop(c64)
@@ -169,17 +174,35 @@ def local_certificate(system, ctrl, splits: int | None = None, radii: int = 30) 
     At = torch.tensor(A)
     delta = float(torch.maximum((J0.lo[0] - At).abs(), (J0.hi[0] - At).abs()).pow(2).sum().sqrt()) * _UP
     R = float(min(min(-a, b) for a, b in zip(system.domain.lower, system.domain.upper)))
-    best = LocalCertificate(False, "no radius found where the quadratic certificate holds", P=P.tolist())
     splits = splits or max(2, int(round(256 ** (1 / n))))
-    for _ in range(radii):
-        lo, hi = grid_cells([-R] * n, [R] * n, splits)
-        F = _closed_loop(system, c64, Jet.variables(Interval(lo, hi), order=2))
-        H = F.h.mag()  # (B, n, n, n): |d^2 F_i / dx_j dx_k| bounds
-        M = float(H.pow(2).sum((-1, -2)).sqrt().max(0).values.pow(2).sum().sqrt()) * _UP
+    Rs = [R]  # the radii to try, largest first, each 0.7 of the one before
+    for _ in range(radii - 1):
+        Rs.append(Rs[-1] * 0.7)
+    margin = lam_q * _SAFETY - 2 * p_norm * delta * _UP
+    M_at = {}
+
+    def bound_at(k):  # M on [-R_k, R_k]^n, each radius evaluated once
+        if k not in M_at:
+            M_at[k] = _hessian_bound(system, c64, Rs[k], splits)
+        return M_at[k]
+
+    def holds(k):  # the certificate's radius reaches 0.7 R_k (the search's stopping rule)
+        M = bound_at(k)
+        return math.isfinite(M) and min(Rs[k], margin / (p_norm * M) if M > 0 else Rs[k]) * _SAFETY >= 0.7 * Rs[k]
+
+    if margin > 0:
+        k = first_true(holds, len(Rs))
+        if k is not None:
+            R, M = Rs[k], bound_at(k)
+            rho = min(R, margin / (p_norm * M) if M > 0 else R) * _SAFETY
+            return LocalCertificate(True, "quadratic certificate on the ball of radius rho", rho,
+                                    rho * math.sqrt(p_min / p_norm), P.tolist(), M, p_min * rho * rho * _SAFETY)
+    # otherwise every radius in turn (evaluated once): the largest radius found, or why none
+    best = LocalCertificate(False, "no radius found where the quadratic certificate holds", P=P.tolist())
+    for k, R in enumerate(Rs):
+        M = bound_at(k)
         if not math.isfinite(M):  # NaN too: a kink of F (saturation, abs) in the box, or an overflow
-            R *= 0.7
             continue
-        margin = lam_q * _SAFETY - 2 * p_norm * delta * _UP
         if not margin > 0:  # NaN is a refusal
             return LocalCertificate(False, "the interval Jacobian at 0 is too wide to certify", P=P.tolist())
         rho = min(R, margin / (p_norm * M) if M > 0 else R) * _SAFETY
@@ -191,8 +214,43 @@ def local_certificate(system, ctrl, splits: int | None = None, radii: int = 30) 
                                     p_min * rho * rho * _SAFETY)
         if rho >= 0.7 * R:
             break
-        R *= 0.7
     return best
+
+
+def first_true(pred, n: int) -> int | None:
+    """The least ``k < n`` with ``pred(k)`` for a predicate that is false up to some index and
+    true from there on, in about ``2 log2(k)`` calls: ``pred`` at 0, 1, 3, 7, ... (and at
+    ``n - 1``), then bisection between the last false and the first true. ``None`` where none
+    of those is true. For another predicate it returns some ``k`` with ``pred(k)`` and, unless
+    ``k = 0``, ``not pred(k - 1)``."""
+    probes, k, step = [], 0, 1
+    while k < n - 1:
+        probes.append(k)
+        k, step = k + step, 2 * step
+    probes.append(n - 1)
+    lo, hi = -1, None
+    for k in probes:
+        if pred(k):
+            hi = k
+            break
+        lo = k
+    if hi is None:
+        return None
+    while hi - lo > 1:  # pred fails at lo (or lo = -1) and holds at hi
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if pred(mid) else (mid, hi)
+    return hi
+
+
+def _hessian_bound(system, c64, R: float, splits: int) -> float:
+    """A bound (rounded up) of the norm of the closed loop's second derivative on ``[-R, R]^n``,
+    from its interval Hessian on a grid of ``splits`` cells per axis; ``inf`` or NaN where the
+    jets overflow or meet a kink."""
+    n = system.n_states
+    lo, hi = grid_cells([-R] * n, [R] * n, splits)
+    F = _closed_loop(system, c64, Jet.variables(Interval(lo, hi), order=2))
+    H = F.h.mag()  # (B, n, n, n): |d^2 F_i / dx_j dx_k| bounds
+    return float(H.pow(2).sum((-1, -2)).sqrt().max(0).values.pow(2).sum().sqrt()) * _UP
 
 
 def _spectral_bounds(A: np.ndarray, P: np.ndarray) -> tuple[float, float, float]:
