@@ -147,8 +147,8 @@ def local_certificate(system, ctrl, splits: int | None = None, radii: int = 30) 
     in all, 16 per axis in 2-D, 3 in 6-D, so that second-order jets stay affordable). The
     radii ``R, 0.7 R, 0.7^2 R, ...`` (``radii`` of them, ``R`` the domain's inner radius) are
     searched for the first whose certificate radius ``rho`` reaches ``0.7 R``
-    (:func:`first_true`: 9 Hessian bounds instead of 16 on the card and on a 6-state
-    quadrotor, the same radius); where none does, every radius is tried and the largest
+    (:func:`first_true`: 8 Hessian bounds instead of 16 on the card and 14-15 on two 6-state
+    quadrotors, the same radius); where none does, every radius is tried and the largest
     ``rho`` kept."""
     c64 = copy.deepcopy(ctrl).cpu().double()
     n = system.n_states
