@@ -610,7 +610,7 @@ _CUBIC_SCALE = 3.0 * math.sqrt(3.0) / 4.0
 _CUBIC_CONSTANTS = {}
 
 #: the width of an argument's range above which ``1 - tanh^2``'s model takes the exact remainder
-#: (:func:`_dtanh_remainder`) for the batch: it costs some 100 tensor operations a call, and on
+#: (:func:`_dtanh_remainder`) for the batch: it costs some 360 aten operations a call, and on
 #: narrower ranges Taylor's form is about as tight. Measured (``benchmarks/README.md``, "The
 #: derivative's remainder enclosed exactly"): taken on every batch, it made a bound of narrow
 #: boxes 20-30% slower; with this threshold ``nonpoly2``'s five seeds take the same boxes as then
