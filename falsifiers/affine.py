@@ -611,7 +611,9 @@ _CUBIC_CONSTANTS = {}
 
 #: the width of an argument's range above which ``1 - tanh^2``'s model takes the exact remainder
 #: (:func:`_dtanh_remainder`) for the batch: it costs some 360 aten operations a call, and on
-#: narrower ranges Taylor's form is about as tight. Measured (``benchmarks/README.md``, "The
+#: narrower ranges Taylor's form is as tight where ``f''`` keeps its sign (across its sign change
+#: it is up to 3x the exact remainder, which is small there: a range of width 0.1 at
+#: ``tanh = -1/sqrt(3)``, 3.1x). Measured (``benchmarks/README.md``, "The
 #: derivative's remainder enclosed exactly"): taken on every batch, it made a bound of narrow
 #: boxes 20-30% slower; with this threshold ``nonpoly2``'s five seeds take the same boxes as then
 _DTANH_EXACT_WIDTH = 0.2
