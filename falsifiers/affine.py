@@ -613,7 +613,7 @@ _CUBIC_CONSTANTS = {}
 #: (:func:`_dtanh_remainder`) for the batch: it costs some 360 aten operations a call, and on
 #: narrower ranges Taylor's form is as tight where ``f''`` keeps its sign (across its sign change
 #: it is up to 3x the exact remainder, which is small there: a range of width 0.1 at
-#: ``tanh = -1/sqrt(3)``, 3.1x). Measured (``benchmarks/README.md``, "The
+#: ``tanh = 1/sqrt(3)``, 3.1x). Measured (``benchmarks/README.md``, "The
 #: derivative's remainder enclosed exactly"): taken on every batch, it made a bound of narrow
 #: boxes 20-30% slower; with this threshold ``nonpoly2``'s five seeds take the same boxes as then
 _DTANH_EXACT_WIDTH = 0.2
