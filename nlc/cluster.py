@@ -13,6 +13,8 @@ a worker without the module cannot unpickle them. On a remote cluster a file giv
 """
 from __future__ import annotations
 
+import logging
+
 from nlc_registry import ParameterError, RunFailure
 
 __all__ = ["ClusterLost", "DaskExecutor"]
@@ -82,8 +84,13 @@ class DaskExecutor:
         if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
             raise ParameterError(f"--jobs expects a positive number of worker processes, got {jobs!r}")
         dd = _distributed()
+        # the workers log only what is CRITICAL: a failed search reaches the client as an
+        # exception (:meth:`map`, ClusterLost), while a worker whose heartbeat meets the
+        # scheduler already shutting down logs an ERROR with a traceback on this process's
+        # stderr after a search that succeeded (seen once in tests/test_cli.py on a loaded
+        # machine, at logging.ERROR)
         cluster = dd.LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
-                                  dashboard_address=None, silence_logs=40)
+                                  dashboard_address=None, silence_logs=logging.CRITICAL)
         return cls(dd.Client(cluster), cluster)
 
     @classmethod
