@@ -630,10 +630,10 @@ def _cubic_constants(device, dim: int):
     return _CUBIC_CONSTANTS[key]
 
 
-def _dtanh_remainder(z: Interval, c: torch.Tensor, f_c: Interval, beta: torch.Tensor):
+def _dtanh_remainder(z: Interval, c: torch.Tensor, f_c: Interval, beta: torch.Tensor, t_end: Interval | None = None):
     """``(R, ok)``: an enclosure ``R`` of ``f(v) - f(c) - beta (v - c)``, ``f = 1 - tanh^2``,
     over every ``v`` in ``z``, trusted where ``ok`` (``f_c`` encloses ``f(c)``; any finite slope
-    ``beta``). The remainder's derivative is ``f'(v) - beta = p(tanh v)`` with the cubic ``p(t) =
+    ``beta``; ``t_end``, where given, encloses tanh at ``z``'s two ends, stacked). The remainder's derivative is ``f'(v) - beta = p(tanh v)`` with the cubic ``p(t) =
     2 t^3 - 2 t - beta``, so its stationary points are ``v = atanh(t)`` for the real roots ``t``
     of ``p`` in ``(-1, 1)``, and its extremes on ``z`` lie there or at the ends.
 
@@ -686,7 +686,7 @@ def _dtanh_remainder(z: Interval, c: torch.Tensor, f_c: Interval, beta: torch.Te
     meets = inside[:2] & (v_lo <= v_hi)
     # tanh on an image that meets z, [max(q1, z.lo), min(q2, z.hi)], from the enclosures at
     # q1, q2 and the ends (tanh increases; at an infinite end it is -+1)
-    t_end = INTERVAL.tanh(Interval(torch.stack([z.lo, z.hi])))
+    t_end = INTERVAL.tanh(Interval(torch.stack([z.lo, z.hi]))) if t_end is None else t_end
     t_lo = torch.maximum(torch.where(beyond[:2], -1.0, enclosed.lo[:2]), t_end.lo[0])
     t_hi = torch.minimum(torch.where(beyond[2:], 1.0, enclosed.hi[2:]), t_end.hi[1])
     # the candidates on one stacked axis: the two ends, then the two images (where they meet z)
@@ -905,13 +905,16 @@ class AffineOps:
 
     def _tanh_parts(self, x):
         """What tanh's and its derivative's models share: the argument, its range ``z``, ``tanh``
-        on the range and at the centre value ``c``, ``1 - tanh^2`` at ``c``, and (a callable,
+        at the range's two ends (stacked) and at the centre value ``c``, ``1 - tanh^2`` at ``c``, and (a callable,
         evaluated once and only where a model needs its mean-value and Taylor forms) ``tanh``,
         ``1 - tanh^2`` and ``-2 tanh (1 - tanh^2)`` on the segment from ``c`` to the range
         (:func:`_segment`)."""
         x = self._in(x)
         z, centre, seg = _segment(x)
         t_c = INTERVAL.tanh(centre)
+        # tanh at the range's two ends: the range's enclosure is their outer ends (the same
+        # floats as INTERVAL.tanh(z)), and the derivative's exact remainder reads both
+        t_end = INTERVAL.tanh(Interval(torch.stack([z.lo, z.hi])))
         memo = []
 
         def on_segment():
@@ -920,10 +923,11 @@ class AffineOps:
                 d = 1.0 - INTERVAL.square(t)
                 memo.append((t, d, t * d * -2.0))
             return memo[0]
-        return x, z, INTERVAL.tanh(z), t_c, 1.0 - INTERVAL.square(t_c), on_segment
+        return x, z, t_end, t_c, 1.0 - INTERVAL.square(t_c), on_segment
 
     @staticmethod
-    def _tanh_model(x, z, tz, t_c, d_c, on_segment):
+    def _tanh_model(x, z, t_end, t_c, d_c, on_segment):
+        tz = Interval(t_end.lo[0], t_end.hi[1])
         alpha = 1.0 - t_c.mid() ** 2
 
         def forms():
@@ -932,7 +936,8 @@ class AffineOps:
         return x.unary(t_c, alpha, None, tz, exact=_tanh_remainder(z, x.c, t_c, alpha), forms=forms)
 
     @staticmethod
-    def _dtanh_model(x, z, tz, t_c, d_c, on_segment):
+    def _dtanh_model(x, z, t_end, t_c, d_c, on_segment):
+        tz = Interval(t_end.lo[0], t_end.hi[1])
         # f = 1 - t^2: f' = -2 t (1 - t^2), f'' = (1 - t^2)(6 t^2 - 2)
         beta = -2.0 * t_c.mid() * d_c.mid()
 
@@ -941,7 +946,7 @@ class AffineOps:
             return dd, d * (INTERVAL.square(t) * 6.0 - 2.0), t_c * d_c * -2.0
         wide = bool(((z.hi - z.lo) > _DTANH_EXACT_WIDTH).any())
         return x.unary(d_c, beta, None, 1.0 - INTERVAL.square(tz),
-                       exact=_dtanh_remainder(z, x.c, d_c, beta) if wide else None, forms=forms)
+                       exact=_dtanh_remainder(z, x.c, d_c, beta, t_end) if wide else None, forms=forms)
 
     def tanh(self, x):
         return self._tanh_model(*self._tanh_parts(x))

@@ -146,6 +146,15 @@ def test_taylor_remainder_is_about_a_quarter_of_the_mean_value_one(name):
     assert float(y.e) >= 0.9 * taylor  # and not less than the true half-band, roughly
 
 
+def _random_ranges(g, N: int):
+    """``(z, c)``: ``N`` random ranges (half-widths up to 4) and a centre value in each, for the
+    remainders' high-precision tests."""
+    mid = torch.randn(N, generator=g, dtype=torch.float64) * 2
+    rad = torch.rand(N, generator=g, dtype=torch.float64) ** 2 * 4
+    c = mid + rad * (2 * torch.rand(N, generator=g, dtype=torch.float64) - 1)
+    return Interval(mid - rad, mid + rad), c
+
+
 @pytest.mark.parametrize("centre,radius", [(0.0, 3.0), (0.7, 2.0), (-1.5, 4.0), (2.0, 0.5), (0.3, 8.0),
                                             (-0.2, 1.2), (5.0, 3.0), (1e-3, 0.02)])
 def test_tanh_on_a_wide_range_keeps_exactly_its_distance_to_its_line(centre, radius):
@@ -180,10 +189,7 @@ def test_tanh_remainder_encloses_its_exact_extremes_in_high_precision():
     mpmath.mp.dps = 40
     g = _gen(11)
     N = 1500
-    mid = torch.randn(N, generator=g, dtype=torch.float64) * 2
-    rad = torch.rand(N, generator=g, dtype=torch.float64) ** 2 * 4
-    c = mid + rad * (2 * torch.rand(N, generator=g, dtype=torch.float64) - 1)
-    z = Interval(mid - rad, mid + rad)
+    z, c = _random_ranges(g, N)
     t_c = INTERVAL.tanh(Interval(c, c))
     alpha = torch.rand(N, generator=g, dtype=torch.float64)
     alpha[::5] = 1.0 - torch.tanh(c[::5]) ** 2
@@ -240,10 +246,7 @@ def test_dtanh_remainder_encloses_its_exact_extremes_in_high_precision():
     mpmath.mp.dps = 40
     g = _gen(12)
     N = 1500
-    mid = torch.randn(N, generator=g, dtype=torch.float64) * 2
-    rad = torch.rand(N, generator=g, dtype=torch.float64) ** 2 * 4
-    c = mid + rad * (2 * torch.rand(N, generator=g, dtype=torch.float64) - 1)
-    z = Interval(mid - rad, mid + rad)
+    z, c = _random_ranges(g, N)
     t_c = INTERVAL.tanh(Interval(c, c))
     f_c = 1.0 - INTERVAL.square(t_c)
     beta = -2.0 * t_c.mid() * f_c.mid()
