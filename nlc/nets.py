@@ -8,7 +8,24 @@ from torch import nn
 
 from nlc_registry import ParameterError, positive_int
 
-__all__ = ["MLP", "check_dim", "positive_int"]
+__all__ = ["MLP", "check_dim", "positive_int", "tanh"]
+
+
+def tanh(x: torch.Tensor) -> torch.Tensor:
+    """``tanh`` for the networks' training-time passes: ``2 sigmoid(2 x) - 1`` on the CPU.
+
+    torch's CPU ``tanh`` is 3-6x slower than its ``sigmoid`` (float64, 12k-340k entries, one
+    thread; benchmarks/README.md, "tanh through sigmoid"), and every pass of training, PGD and
+    the simulations runs through a few tanh layers. The price is accuracy: an absolute error of at most
+    ~4.4e-16 against torch's ~1.1e-16, and the relative error grows as ``x -> 0`` where
+    ``tanh(x) ~ x`` (tests/test_vnets.py). ``tanh(0) = 0`` exactly, so bias-free layers still map
+    0 to 0. Nothing sound reads it: the verifier bounds the symbolic form (``systems.expr``),
+    whose tanh is torch's, and checks it against this forward to ``1e-9`` (``nlc.premises``).
+    Elsewhere (a GPU, where tanh is one fast kernel) it is ``torch.tanh``.
+    """
+    if x.device.type != "cpu":
+        return torch.tanh(x)
+    return torch.add(-1.0, torch.sigmoid(2.0 * x), alpha=2.0)
 
 
 def check_dim(x: torch.Tensor, n: int, who: str) -> None:
@@ -54,7 +71,7 @@ class MLP(nn.Module):
         for i, layer in enumerate(self.layers):
             x = self._affine(layer, x)
             if i < len(self.layers) - 1:
-                x = torch.tanh(x)
+                x = tanh(x)
         return x
 
     def jvp(self, x, dx):
@@ -63,7 +80,7 @@ class MLP(nn.Module):
             x = self._affine(layer, x)
             dx = dx @ layer.weight.T
             if i < len(self.layers) - 1:
-                x = torch.tanh(x)
+                x = tanh(x)
                 dx = torch.ops.aten.tanh_backward(dx, x)  # dx * (1 - x^2), one fused kernel
         return x, dx
 
@@ -82,7 +99,7 @@ class MLP(nn.Module):
                 d1 = d1 @ layer.weight.T
                 d2 = None if d2 is None else d2 @ layer.weight.T
                 if i < len(self.layers) - 1:
-                    y = torch.tanh(x)
+                    y = tanh(x)
                     s = torch.addcmul(torch.ones((), dtype=y.dtype, device=y.device), y, y, value=-1.0)  # tanh'
                     y1 = d1 * s
                     # tanh'' = -2 y tanh': D2 y = tanh' D2 z - 2 (y Dy_p) Dz_q

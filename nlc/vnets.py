@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from nlc_registry import ParameterError, Registry
-from .nets import MLP, check_dim, positive_int
+from .nets import MLP, check_dim, positive_int, tanh
 
 __all__ = ["VNet", "PolarNet", "MonotoneMap", "MLPV", "LyapunovNet", "QuadraticForm", "SumOfTwoETH",
            "Quadratic", "names", "make", "register"]
@@ -220,7 +220,7 @@ class MonotoneMap(nn.Module):
 
     def forward(self, x):  # (*, 1) -> (*, 1)
         w, amp = self.log_w.exp(), self.log_amp.exp()
-        t = torch.tanh(x * w + self.shift) - torch.tanh(self.shift)
+        t = tanh(x * w + self.shift) - tanh(self.shift)
         return x * self.log_slope.exp() + (t * amp).sum(-1, keepdim=True)
 
     def inverse(self, z, iters: int = 80):
@@ -462,7 +462,7 @@ class SumOfTwoETH(VNet):
         lx = x @ self._lower().T
         h = x
         for layer in self.layers:
-            h = torch.tanh(h @ layer.weight().T)
+            h = tanh(h @ layer.weight().T)
         return (lx * lx).sum(-1) + self.eps * (x * x).sum(-1) + (h * h).sum(-1)
 
     def symbolic(self, x, ops):

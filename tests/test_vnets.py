@@ -60,6 +60,24 @@ def test_value_grad_hessian_matches_autograd_per_point(name, n):
         torch.testing.assert_close(H[i], torch.autograd.functional.hessian(v, x[i]))
 
 
+def test_training_tanh_is_tanh_to_a_few_ulps():
+    # nlc.nets.tanh (2 sigmoid(2x) - 1 on the CPU) against 40-digit tanh at log-spread points of
+    # both signs, and its two exact values: tanh(0) = 0 (bias-free layers map 0 to 0) and +-1 far out
+    mpmath = pytest.importorskip("mpmath")
+    from nlc.nets import tanh
+    gen = torch.Generator().manual_seed(0)
+    mag = 10.0 ** (torch.rand(4000, generator=gen, dtype=torch.float64) * 8 - 6)  # 1e-6 .. 1e2
+    x = torch.cat([mag, -mag, torch.linspace(-25, 25, 2001, dtype=torch.float64)])
+    with mpmath.workdps(40):
+        ref = torch.tensor([float(mpmath.tanh(mpmath.mpf(float(v)))) for v in x], dtype=torch.float64)
+    err = (tanh(x) - ref).abs()
+    assert float(err.max()) <= 2 * 2.0 ** -52  # 4.4e-16: sigmoid's rounding doubled, then one add
+    assert float((torch.tanh(x) - ref).abs().max()) <= 2.0 ** -53  # the reference is right
+    assert tanh(torch.zeros(3, dtype=torch.float64)).eq(0).all()
+    assert tanh(torch.tensor([-40.0, 40.0], dtype=torch.float64)).tolist() == [-1.0, 1.0]
+    assert float((tanh(x.float()).double() - ref).abs().max()) <= 4 * 2.0 ** -23  # float32 too
+
+
 @pytest.mark.parametrize("k", [1, 2])
 def test_mlp_jet2_matches_autograd(k):
     from nlc.nets import MLP
