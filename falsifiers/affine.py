@@ -88,6 +88,20 @@ class _Frame:
         return torch.cat([h, self._ones[m]], -1)
 
 
+def _broadcast_shapes(*shapes) -> torch.Size:
+    """``torch.broadcast_shapes`` on the shapes' tuples, in Python: torch 2.13's imports
+    ``torch.fx.experimental.symbolic_shapes`` and with it sympy on its first call, 0.8 s of a
+    process that no other part of a certificate needs (tests/test_affine.py compares the two)."""
+    out = [1] * max((len(s) for s in shapes), default=0)
+    for s in shapes:
+        for i, d in enumerate(s, len(out) - len(s)):
+            if d != 1:
+                if out[i] != 1 and out[i] != d:
+                    raise RuntimeError(f"shapes {[tuple(t) for t in shapes]} do not broadcast (axis {i - len(out)})")
+                out[i] = d
+    return torch.Size(out)
+
+
 def _frame(h) -> _Frame:
     """The frame of the boxes with half-widths ``h`` (made on first use)."""
     f = getattr(h, "_affine_frame", None)
@@ -463,7 +477,7 @@ class Affine:
             (ca, x), (cb, y) = ((c1, o.a), (c2, self.a)) if o.a.shape[-1] >= self.a.shape[-1] else \
                 ((c2, self.a), (c1, o.a))
             a = ca.unsqueeze(-1) * x
-            full = (*torch.broadcast_shapes(a.shape[:-1], cb.shape, y.shape[:-1]), m)
+            full = (*_broadcast_shapes(a.shape[:-1], cb.shape, y.shape[:-1]), m)
             if a.shape != full:
                 a = torch.broadcast_to(a, full).clone()
             a[..., : y.shape[-1]].addcmul_(cb.unsqueeze(-1), y)
@@ -748,7 +762,7 @@ def dot(xs, ys, box_qp: bool = False) -> Affine:
     if h is None or len(xs) != len(ys) or not xs:
         raise ValueError("dot needs two equally long, non-empty lists with at least one affine model")
     xs, ys = [lift(x, h) for x in xs], [lift(y, h) for y in ys]
-    shape = torch.broadcast_shapes(*[z.c.shape for z in (*xs, *ys)])
+    shape = _broadcast_shapes(*[z.c.shape for z in (*xs, *ys)])
     n = h.shape[-1]
     mm = max(n, _axes(*xs, *ys))
 
@@ -869,7 +883,7 @@ def _join(items, axis, fn):
     ref = next(i for i in items if isinstance(i, Affine))
     h = next((i.h for i in items if isinstance(i, Affine) and i.h is not None), None)
     items = [lift(i, h) for i in items]
-    shape = torch.broadcast_shapes(*[i.c.shape for i in items]) if fn is torch.stack else None
+    shape = _broadcast_shapes(*[i.c.shape for i in items]) if fn is torch.stack else None
     if fn is torch.stack:
         cs = [torch.broadcast_to(i.c, shape) for i in items]
         es = [torch.broadcast_to(i.e, shape) for i in items]
@@ -1056,7 +1070,7 @@ class AffineOps:
         diff = (A - B).mag()
         mix = (A + B) * 0.5
         mix = Affine(mix.c, mix.a, _up((mix.e + 0.5 * diff) * (1 + 4 * _EPS)), mix.h, A.interval().hull(B.interval()))
-        shape = torch.broadcast_shapes(A.c.shape, B.c.shape, surely.shape)
+        shape = _broadcast_shapes(A.c.shape, B.c.shape, surely.shape)
         s = torch.broadcast_to(surely, shape)
         p = torch.broadcast_to(possibly, shape)
         return _select(s, _bcast_model(A, shape), _select(p, _bcast_model(mix, shape), _bcast_model(B, shape)))

@@ -200,7 +200,10 @@ class Problem:
             if getattr(self.vnet, "cheap_hessian", False):
                 v0, g, H = self.vnet.value_grad_hessian(x)
                 fx = self.system.f(x, self.controller(x))
-                (jf_g,) = torch.autograd.grad(fx, x, grad_outputs=g)
+                # J_f^T grad V as the gradient of a scalar: the same numbers as grad_outputs=g
+                # (the product's backward multiplies g by 1), without the import of sympy that
+                # torch's first grad_outputs check costs a process (0.8 s, benchmarks/README.md)
+                (jf_g,) = torch.autograd.grad((fx * g).sum(), x)
                 fx = fx.detach()
                 dvdot = (H @ fx.unsqueeze(-1)).squeeze(-1) + jf_g
                 # values exact, x-gradients exact (not parameter gradients): the condition below

@@ -757,3 +757,42 @@ def test_band_bound_in_exact_closed_form():
     want = -2.0 ** 20 + 1.25 * 2.0 ** -10
     up = band_upper(far, V, 0.25, None)
     assert (up >= want).all() and (up <= want + 1e-9).all(), up
+
+
+def test_broadcast_shapes_is_torchs():
+    # falsifiers.affine._broadcast_shapes against torch.broadcast_shapes on every pair and triple of
+    # a set of shapes with 0-, 1- and n-sized axes of up to 3 dimensions, errors included
+    import itertools
+    from falsifiers.affine import _broadcast_shapes
+    shapes = [(), (1,), (0,), (3,), (1, 3), (4, 1), (4, 3), (2, 1, 1), (2, 4, 3), (0, 3), (1, 0), (5, 1, 3)]
+    for combo in itertools.chain(itertools.product(shapes, repeat=2), itertools.product(shapes, repeat=3)):
+        try:
+            want = torch.broadcast_shapes(*combo)
+        except RuntimeError:
+            with pytest.raises(RuntimeError, match="do not broadcast"):
+                _broadcast_shapes(*combo)
+            continue
+        assert _broadcast_shapes(*combo) == want, combo
+
+
+def test_a_2_state_search_and_its_bounds_do_not_import_sympy():
+    # torch imports sympy (0.5-0.8 s) on the first autograd.grad with grad_outputs and the first
+    # torch.broadcast_shapes; PGD's step and the affine bounds use neither (a fresh interpreter)
+    import subprocess
+    import sys
+    code = (
+        "import sys, torch, nlc.vnets, nlc.controllers, systems, falsifiers\n"
+        "from falsifiers.base import Problem, Region\n"
+        "from falsifiers.affine import AFFINE, Affine\n"
+        "from falsifiers.interval import Interval\n"
+        "s = systems.make('paper_eq12'); v = nlc.vnets.make('polarnet', 2).double()\n"
+        "u = nlc.controllers.make('mlp', s).double()\n"
+        "p = Problem(s, v, u, Region(s.domain, exclude_radius=0.1))\n"
+        "out, g = p.violation_and_grad(torch.rand(64, 2, dtype=torch.float64))\n"
+        "lo = torch.rand(8, 2, dtype=torch.float64) - 1; x = Affine.variables(lo, lo + 0.1)\n"
+        "y = v.symbolic(x, AFFINE)\n"
+        "assert g.shape == (64, 2)\n"
+        "print('sympy' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
