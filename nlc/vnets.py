@@ -49,6 +49,14 @@ def parameters(name: str) -> dict:
     return {k: v for k, v in _REGISTRY.parameters(name).items() if k != "n_states"}
 
 
+#: rows of a CPU forward without autograd evaluated at a time (more than twice as many are split):
+#: a hidden layer of 200,000 states and width 12 is 19 MB, out of the caches, and the card's V on
+#: 200,000 states took 552-748 ms at once against 136-148 ms in pieces of 8,192 (benchmarks/README.md,
+#: "V in cache-sized pieces"). The numbers are the same up to the rounding of matrix products,
+#: whose blocking depends on the number of rows anyway (tests/test_vnets.py: 1e-13)
+FORWARD_CHUNK = 8192
+
+
 class VNet(nn.Module):
     """Base class: subclasses implement ``_forward`` (torch) and ``symbolic`` (namespace)."""
 
@@ -79,6 +87,10 @@ class VNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         check_dim(x, self.n_states, type(self).__name__)
+        if (x.dim() == 2 and len(x) > 2 * FORWARD_CHUNK and x.device.type == "cpu"
+                and not torch.is_grad_enabled()):
+            # V is a function of each row alone: the same function, in cache-sized pieces
+            return torch.cat([self._forward(part) for part in x.split(FORWARD_CHUNK)])
         return self._forward(x)
 
     def _forward(self, x):

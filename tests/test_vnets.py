@@ -31,6 +31,28 @@ def test_shapes_and_zero(name, n):
 
 
 @pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("n", DIMS)
+def test_a_large_forward_in_pieces_is_the_same_function(name, n, monkeypatch):
+    # VNet.forward splits a large no-grad CPU batch into FORWARD_CHUNK rows: every family's V is
+    # a function of each row alone, so the pieces give the one-call numbers up to the rounding of
+    # matrix products, whose blocking (and so their order of summation) depends on the rows
+    v = build(name, n)
+    for chunk, rows in ((vnets.FORWARD_CHUNK, 2 * vnets.FORWARD_CHUNK + 5), (7, 50)):
+        monkeypatch.setattr(vnets, "FORWARD_CHUNK", chunk)
+        x = torch.randn(rows, n, dtype=torch.float64)
+        calls = []
+        monkeypatch.setattr(v, "_forward", lambda z: calls.append(len(z)) or type(v)._forward(v, z))
+        with torch.no_grad():
+            got = v(x)
+            assert calls == [chunk] * (rows // chunk) + [rows % chunk]
+            torch.testing.assert_close(got, type(v)._forward(v, x), rtol=1e-13, atol=1e-15)
+        with torch.enable_grad():
+            calls.clear()
+            v(x)
+            assert calls == [rows]  # with autograd on, one call as before
+
+
+@pytest.mark.parametrize("name", NAMES)
 def test_gradient_matches_finite_differences(name):
     v = build(name, 2)
     x = torch.randn(16, 2, dtype=torch.float64)
