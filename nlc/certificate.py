@@ -147,7 +147,7 @@ def local_certificate(system, ctrl, splits: int | None = None, radii: int = 30) 
     in all, 16 per axis in 2-D, 3 in 6-D, so that second-order jets stay affordable). The
     radii ``R, 0.7 R, 0.7^2 R, ...`` (``radii`` of them, ``R`` the domain's inner radius) are
     searched for the first whose certificate radius ``rho`` reaches ``0.7 R``
-    (:func:`first_true`: 8 Hessian bounds instead of 16 on the card and 14-15 on two 6-state
+    (:func:`_first_true`: 8 Hessian bounds instead of 16 on the card and 14-15 on two 6-state
     quadrotors, the same radius); where none does, every radius is tried and the largest
     ``rho`` kept."""
     c64 = copy.deepcopy(ctrl).cpu().double()
@@ -191,7 +191,7 @@ def local_certificate(system, ctrl, splits: int | None = None, radii: int = 30) 
         return math.isfinite(M) and min(Rs[k], margin / (p_norm * M) if M > 0 else Rs[k]) * _SAFETY >= 0.7 * Rs[k]
 
     if margin > 0:
-        k = first_true(holds, len(Rs))
+        k = _first_true(holds, len(Rs))
         if k is not None:
             R, M = Rs[k], bound_at(k)
             rho = min(R, margin / (p_norm * M) if M > 0 else R) * _SAFETY
@@ -217,7 +217,7 @@ def local_certificate(system, ctrl, splits: int | None = None, radii: int = 30) 
     return best
 
 
-def first_true(pred, n: int) -> int | None:
+def _first_true(pred, n: int) -> int | None:
     """The least ``k < n`` with ``pred(k)`` for a predicate that is false up to some index and
     true from there on, in about ``2 log2(k)`` calls: ``pred`` at 0, 1, 3, 7, ... (and at
     ``n - 1``), then bisection between the last false and the first true. ``None`` where none

@@ -26,26 +26,26 @@ def test_rigid_body_closed_form():
 
 
 def test_the_radius_search_finds_the_first_radius_the_scan_would():
-    """``first_true`` (the local certificate's search over its radii) against a scan of every
+    """``_first_true`` (the local certificate's search over its radii) against a scan of every
     index: for every length up to 40 and every switch index (or none), the same index, in at
     most about 2 log2 of it calls; and for arbitrary predicates an index where the predicate
     holds and, unless it is 0, fails just before (the radius found is one the rule accepts)."""
     import math as _math
     import random
 
-    from nlc.certificate import first_true
+    from nlc.certificate import _first_true
     for n in range(1, 41):
         for t in range(n + 1):  # false below t, true from t on (t = n: never)
             calls = []
             pred = lambda k: calls.append(k) or k >= t
-            k = first_true(pred, n)
+            k = _first_true(pred, n)
             assert k == (t if t < n else None), (n, t)
             assert len(calls) <= 2 * _math.ceil(_math.log2(t + 2)) + 2, (n, t, calls)
     rng = random.Random(0)
     for _ in range(2000):
         n = rng.randint(1, 30)
         bits = [rng.random() < 0.3 for _ in range(n)]
-        k = first_true(lambda i: bits[i], n)
+        k = _first_true(lambda i: bits[i], n)
         if k is None:
             assert not any(bits[i] for i in (0, 1, 3, 7, 15, n - 1) if i < n)
         else:
