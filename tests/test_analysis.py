@@ -163,3 +163,27 @@ def test_value_dependent_python_branch_runs_eagerly():
     step = _rk4_step(_Branchy(), lambda z: torch.zeros_like(z), 0.1, torch.tensor([[0.1]]))
     assert not isinstance(step, torch.jit.ScriptFunction)
     assert torch.equal(step(torch.tensor([[0.9]])), torch.tensor([[0.9]]) * (1 - 0.2 + 0.02 - 0.2 ** 3 / 6 + 0.2 ** 4 / 24))
+
+
+def test_lie_derivative_in_pieces_is_one_call(monkeypatch):
+    # without a graph, nlc.analysis.lie_derivative evaluates a large batch in pieces: the same V,
+    # V' and F as one call, to the rounding of the pieces' matrix products
+    import nlc.vnets as vnets
+    from nlc.analysis import lie_derivative
+    s = systems.make("paper_eq12")
+    torch.manual_seed(0)
+    v, u = vnets.make("polarnet", 2).double(), controllers.make("mlp", s).double()
+    x = s.domain.sample(50, torch.Generator().manual_seed(1), dtype=torch.float64)
+    monkeypatch.setattr(vnets, "FORWARD_CHUNK", 10**9)
+    whole = lie_derivative(v, s, u, x)
+    monkeypatch.setattr(vnets, "FORWARD_CHUNK", 7)
+    calls = []
+    grad = v.value_and_grad
+    monkeypatch.setattr(v, "value_and_grad", lambda z, **k: calls.append(len(z)) or grad(z, **k))
+    pieces = lie_derivative(v, s, u, x)
+    assert calls == [7] * 7 + [1]
+    for a, b in zip(pieces, whole):
+        torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-15)
+    calls.clear()
+    lie_derivative(v, s, u, x, create_graph=True)
+    assert calls == [50]  # a graph for training: one call
