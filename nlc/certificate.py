@@ -108,7 +108,8 @@ class Certificate:
     local: LocalCertificate
     level: float | None = None
     area_fraction: float | None = None
-    #: the uniform samples of the domain that ``area_fraction`` counts (:func:`sublevel_fraction`)
+    #: the samples behind ``area_fraction`` (:func:`sublevel_fraction`): uniform states of the domain,
+    #: or, for a flow's squared norm (PolarNet), uniform points of the ball that the flow maps onto the set
     area_samples: int | None = None
     boxes: int = 0
     wall_time_s: float = 0.0
@@ -881,11 +882,25 @@ def _ladder(spend: _Spend, problem_at, level: float, steps: int, first, v64):
 _AREA_CHUNK, _AREA_HITS, _AREA_MAX = 200_000, 1_000, 4_000_000
 
 
-def sublevel_fraction(system, v64, c: float) -> tuple[float, int]:
-    """``(fraction, samples)``: the share of uniform samples of the domain (seed 0) with
-    ``V <= c``, drawn ``_AREA_CHUNK`` at a time until ``_AREA_HITS`` of them lie in the set or
-    ``_AREA_MAX`` were drawn. An estimate (relative standard error about ``1 / sqrt(hits)``),
-    not a bound; the first round alone is the estimate of a set of 0.5% of the box or more."""
+def sublevel_fraction(system, v64, c: float, inside: bool = False) -> tuple[float, int]:
+    """``(fraction, samples)``: an estimate of the share of the domain that ``{V <= c}`` covers,
+    not a bound.
+
+    By default, the share of uniform samples of the domain (seed 0) with ``V <= c``, drawn
+    ``_AREA_CHUNK`` at a time until ``_AREA_HITS`` of them lie in the set or ``_AREA_MAX`` were
+    drawn (relative standard error about ``1 / sqrt(hits)``; the first round alone is the
+    estimate of a set of 0.5% of the box or more).
+
+    With ``inside`` (the set is proved to lie in the domain, as a certificate's is) and a V that
+    is the squared norm of a flow with a log-determinant (``psi_inverse_logdet``), the set is
+    ``Psi^{-1}`` of the ball of radius ``sqrt(c)``, and its volume is the ball's times the mean
+    of ``|det D Psi^{-1}|`` over ``_AREA_CHUNK`` uniform points of the ball (seed 0): precise for
+    a set of any size (a 6-state set of 1e-9 of the box gets a number instead of 0 hits in
+    4,000,000 samples). Used only where ``V(Psi^{-1}(z)) = ||z||^2`` holds on those points."""
+    if inside and getattr(v64, "norm_of_flow", False) and hasattr(v64, "psi_inverse_logdet") and c > 0:
+        got = _flow_fraction(system, v64, c)
+        if got is not None:
+            return got
     gen = torch.Generator().manual_seed(0)
     hits = total = 0
     while True:
@@ -897,10 +912,37 @@ def sublevel_fraction(system, v64, c: float) -> tuple[float, int]:
             return hits / total, total
 
 
+def _ball_sample(k: int, n: int, r: float, gen: torch.Generator) -> torch.Tensor:
+    """``k`` uniform points of the ball of radius ``r`` in ``R^n``: a Gaussian direction and the
+    radius ``r U^(1/n)`` (the share within ``q r`` is ``q^n``)."""
+    g = torch.randn(k, n, generator=gen, dtype=torch.float64)
+    u = torch.rand(k, generator=gen, dtype=torch.float64)
+    return g / g.norm(dim=-1, keepdim=True) * (r * u ** (1.0 / n))[:, None]
+
+
+def _flow_fraction(system, v64, c: float, n_samples: int = _AREA_CHUNK, rtol: float = 1e-6):
+    """:func:`sublevel_fraction`'s flow estimate, ``(fraction, samples)``, or ``None`` where the
+    flow's inverse does not give back V on the samples (a subclass that changed V)."""
+    from .vnets import FORWARD_CHUNK
+
+    n, r = system.n_states, math.sqrt(c)
+    z = _ball_sample(n_samples, n, r, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        parts = [v64.psi_inverse_logdet(p) for p in z.split(FORWARD_CHUNK)]
+        x, logdet = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+        zz = (z * z).sum(-1)
+        if not (torch.isfinite(logdet).all() and ((v64(x) - zz).abs() <= rtol * (1 + zz)).all()):
+            return None
+    log_mean = float(torch.logsumexp(logdet, 0)) - math.log(n_samples)
+    log_ball = 0.5 * n * math.log(math.pi) - math.lgamma(0.5 * n + 1) + n * math.log(r)
+    log_box = sum(math.log(hi - lo) for lo, hi in zip(system.domain.lower, system.domain.upper))
+    return min(1.0, math.exp(log_ball + log_mean - log_box)), n_samples
+
+
 def _certified(system, v64, loc, c, top, refuted, spend) -> Certificate:
     """The certificate of ``{V <= c}``; ``refuted``: the points where ``V' >= 0`` was found at
     the ``top`` level or the ladder's rungs, above ``c`` (the set is true but held below them)."""
-    frac, samples = sublevel_fraction(system, v64, c)
+    frac, samples = sublevel_fraction(system, v64, c, inside=True)
     held = "" if refuted is None else (f"; held below {len(refuted)} points with V' >= 0 found at or below "
                                         f"the top level {top:.4g}")
     return Certificate(certified=True, status="certified",

@@ -304,6 +304,20 @@ class PolarNet(VNet):
             z = layer.inverse(z)
         return z
 
+    def psi_inverse_logdet(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(Psi^{-1}(z), log |det D Psi^{-1}(z)|)``, ``(*, n) -> (*, n), (*,)``, for ``n >= 2``.
+        A coupling's inverse ``b = (b' - f_t(a)) exp(-f_s(a))`` is triangular with the diagonal
+        ``exp(-f_s(a))`` on the moved half, so each layer adds ``-sum f_s(a)``."""
+        check_dim(z, self.n_states, "PolarNet.psi_inverse_logdet")
+        if not self.norm_of_flow:
+            raise ParameterError("psi_inverse_logdet needs coupling layers (n_states >= 2)")
+        logdet = torch.zeros(z.shape[:-1], dtype=z.dtype, device=z.device)
+        for layer in reversed(self.flow):
+            a, _ = layer._split(z)
+            logdet = logdet - layer.f_s(a).sum(-1)
+            z = layer.inverse(z)
+        return z, logdet
+
     def _forward(self, x):
         z = self.psi(x)
         return (z * z).sum(-1)

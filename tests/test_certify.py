@@ -678,3 +678,82 @@ def test_the_certified_share_of_the_box_matches_an_ellipsoids_volume(share):
     frac, samples = sublevel_fraction(s, v, c)
     assert frac == pytest.approx(share, rel=0.1)
     assert (samples > 200_000) == (share * 200_000 < 1_000)
+
+
+def _scaling_polarnet(n, log_scales):
+    # a PolarNet whose flow is a diagonal scaling: every f_s is the constant log_scales[l] (its
+    # last bias; all weights 0) and every f_t is 0, so V = ||D x||^2 with D's product known
+    v = vnets.make("polarnet", n).double()
+    for p in v.parameters():
+        p.data.zero_()
+    for layer, k in zip(v.flow, log_scales):
+        layer.f_s.layers[-1].bias.data.fill_(k)
+    return v
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_a_flows_certified_share_is_the_ball_through_its_determinant(n):
+    """``sublevel_fraction(..., inside=True)`` for a PolarNet: against the closed form of an
+    ellipsoid (a scaling flow: the determinant is constant, so the estimate is exact), and
+    against the uniform samples' count on a trained-looking random PolarNet."""
+    import math
+    from nlc.certificate import sublevel_fraction
+    s = systems.make("nonpoly2" if n == 3 else "paper_eq12" if n == 2 else "cartpole")
+    ks = [0.3, -0.2, 0.5, 0.1]
+    v = _scaling_polarnet(n, ks)
+    x = torch.eye(n, dtype=torch.float64)
+    with torch.no_grad():
+        D = v.psi(x)
+    d = D.diagonal()  # D's diagonal: Psi(e_i) = d_i e_i
+    assert torch.allclose(D, torch.diag(d))
+    h = torch.tensor(s.domain.upper, dtype=torch.float64)
+    c = 0.25 * float((d * h).min()) ** 2  # the ellipsoid's half-axes sqrt(c) / d_i: inside the box
+    ball = math.pi ** (n / 2) / math.gamma(n / 2 + 1) * c ** (n / 2)
+    want = ball / float(d.prod()) / float((2 * h).prod())
+    frac, samples = sublevel_fraction(s, v, c, inside=True)
+    assert samples == 200_000 and frac == pytest.approx(want, rel=1e-12)
+    mc, _ = sublevel_fraction(s, v, c)  # the uniform count agrees to its error
+    assert mc == pytest.approx(want, rel=4 * math.sqrt((1 - want) / (want * 200_000)) + 0.03)
+    torch.manual_seed(3)
+    w = vnets.make("polarnet", n).double()
+    for p in w.parameters():
+        p.data += 0.2 * torch.randn_like(p)
+    lo, hi = s.domain.tensors(torch.float64)
+    edge = lo + (hi - lo) * torch.rand(20000, n, dtype=torch.float64)
+    edge[torch.arange(20000), torch.randint(0, n, (20000,))] = hi[0]  # points of the faces x_i = h_i
+    with torch.no_grad():
+        c = 0.5 * float(torch.minimum(w(edge), w(-edge)).min())
+    flow, _ = sublevel_fraction(s, w, c, inside=True)
+    mc, hits = sublevel_fraction(s, w, c)
+    assert flow == pytest.approx(mc, rel=4 / math.sqrt(mc * hits))
+
+
+def test_a_flows_share_falls_back_to_samples_where_v_is_not_its_norm():
+    # a subclass that changes V keeps psi_inverse_logdet: V(Psi^{-1}(z)) != ||z||^2 sends the
+    # estimate back to the uniform count
+    from nlc.certificate import sublevel_fraction
+
+    class Doubled(vnets.PolarNet):
+        def _forward(self, x):
+            return 2 * super()._forward(x)
+
+    s = systems.make("paper_eq12")
+    v = Doubled(2).double()
+    assert sublevel_fraction(s, v, 0.05, inside=True) == sublevel_fraction(s, v, 0.05)
+
+
+@pytest.mark.parametrize("n", [2, 3, 6])
+def test_the_ball_samples_are_uniform(n):
+    # _ball_sample: inside the ball, the share within q r is q^n (to 4 binomial standard errors),
+    # and every coordinate's mean is 0 and its variance r^2 / (n + 2)
+    import math
+    from nlc.certificate import _ball_sample
+    k, r = 200_000, 1.7
+    z = _ball_sample(k, n, r, torch.Generator().manual_seed(0))
+    norm = z.norm(dim=-1)
+    assert float(norm.max()) <= r * (1 + 1e-12)
+    for q in (0.3, 0.6, 0.9):
+        p = q ** n
+        assert float((norm <= q * r).double().mean()) == pytest.approx(p, abs=4 * math.sqrt(p * (1 - p) / k) + 1e-4)
+    assert float(z.mean(0).abs().max()) <= 4 * r / math.sqrt(k)
+    torch.testing.assert_close(z.var(0), torch.full((n,), r * r / (n + 2), dtype=torch.float64), rtol=0.02, atol=0)

@@ -200,6 +200,20 @@ def test_polarnet_inverse_round_trip(n):
     torch.testing.assert_close(v.psi_inverse(v.psi(x)), x, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("n", [2, 3, 5])
+def test_polarnet_inverse_logdet_is_the_jacobians(n):
+    # psi_inverse_logdet against log |det| of autograd's Jacobian of psi_inverse, point by point
+    v = build("polarnet", n)
+    for p in v.parameters():
+        p.data += 0.3 * torch.randn_like(p)
+    z = torch.randn(6, n, dtype=torch.float64)
+    x, logdet = v.psi_inverse_logdet(z)
+    torch.testing.assert_close(x, v.psi_inverse(z), rtol=0, atol=0)
+    for i in range(6):
+        J = torch.autograd.functional.jacobian(lambda w: v.psi_inverse(w[None])[0], z[i])
+        torch.testing.assert_close(logdet[i], torch.linalg.slogdet(J)[1], rtol=1e-10, atol=1e-10)
+
+
 @pytest.mark.parametrize("ns", ["affine", "interval"])
 @pytest.mark.parametrize("n", [2, 3, 6])
 def test_polarnet_preimage_encloses_the_inverse_flow(n, ns):
