@@ -6,8 +6,9 @@ For each finished cell (``benchmarks.cells``) under the folders given whose summ
 ``certified`` and whose networks are on disk: ``--samples`` states drawn uniformly from the
 domain and kept where ``V <= level`` (the certified level); where that finds too few (a 6-state
 set can be 1e-8 of the box) and V is a PolarNet, ``Psi^{-1}`` of uniform points of the ball
-``|z|^2 <= level`` instead (``{V <= level}`` is that image; the states are then not uniform in
-the set, the ``sampled`` column says which). They are simulated with the cell's controller
+``|z|^2 <= level`` instead (``{V <= level}`` is that image), each kept with probability
+``|det D Psi^{-1}|`` over the largest drawn, so that they are uniform in the set too (the
+``sampled`` column says which way). They are simulated with the cell's controller
 (``nlc.analysis.simulate``, RK4, saturated as the system says). One markdown row per cell: how
 many converged to within ``--tol`` of the origin by ``--t-final`` s, and how many left the
 domain (none may: the certified set is forward invariant). A certificate promises convergence,
@@ -87,14 +88,18 @@ def main(argv=None) -> int:
 
 def _flow_states(system, vnet, level: float, samples: int, gen):
     """``samples`` states of ``{V <= level}`` as ``Psi^{-1}`` of uniform points of the ball
-    ``|z| <= sqrt(level)``, kept where they lie in the domain and ``V <= level`` in float64."""
+    ``|z| <= sqrt(level)``, each kept with probability ``|det D Psi^{-1}(z)|`` over the largest
+    drawn (the map's density: the kept states are uniform in the set, up to that largest
+    determinant standing for the supremum) and where it lies in the domain with ``V <= level``
+    in float64."""
     import torch
-    n = system.n_states
-    z = torch.randn(4 * samples, n, generator=gen, dtype=torch.float64)
-    radius = level ** 0.5 * torch.rand(4 * samples, 1, generator=gen, dtype=torch.float64).pow(1.0 / n)
+    n, k = system.n_states, 8 * samples
+    z = torch.randn(k, n, generator=gen, dtype=torch.float64)
+    radius = level ** 0.5 * torch.rand(k, 1, generator=gen, dtype=torch.float64).pow(1.0 / n)
+    u = torch.rand(k, generator=gen, dtype=torch.float64)
     with torch.no_grad():
-        x = vnet.psi_inverse(z / z.norm(dim=-1, keepdim=True) * radius)
-        keep = system.domain.contains(x) & (vnet(x) <= level)
+        x, logdet = vnet.psi_inverse_logdet(z / z.norm(dim=-1, keepdim=True) * radius)
+        keep = (torch.log(u) <= logdet - logdet.max()) & system.domain.contains(x) & (vnet(x) <= level)
     return x[keep][:samples]
 
 

@@ -449,3 +449,28 @@ def test_simulate_certifieds_flow_states_lie_in_the_set():
         values = v(x)
     assert len(x) == 200 and bool(system.domain.contains(x).all())
     assert float(values.max()) <= level and float(values.max()) > 0.5 * level
+
+
+def test_simulate_certifieds_flow_states_are_uniform_in_the_set():
+    """The flow's states are kept with probability ``|det D Psi^{-1}|`` over the largest drawn,
+    so they are uniform in the set: on a PolarNet whose determinant varies 100-fold over the
+    set, their share in ``{V <= 0.3 c}`` is the flow's volume ratio (0.153), not the ball's
+    0.3 that unweighted images of the ball give."""
+    import math
+    import torch
+    import nlc
+    import systems
+    from benchmarks.simulate_certified import _flow_states
+    from nlc.certificate import sublevel_fraction
+    system = systems.make("paper_eq12")
+    torch.manual_seed(3)
+    v = nlc.vnets.make("polarnet", 2).double()
+    for p in v.parameters():
+        p.data += 0.5 * torch.randn_like(p)
+    c = 0.9428941126138101  # its set spans |x1| <= 0.61, |x2| <= 0.05: inside the unit box
+    want = sublevel_fraction(system, v, 0.3 * c, inside=True)[0] / sublevel_fraction(system, v, c, inside=True)[0]
+    x = _flow_states(system, v, c, 2000, torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        share = float((v(x) <= 0.3 * c).double().mean())
+    assert len(x) == 2000 and 0.14 < want < 0.17
+    assert share == pytest.approx(want, abs=4 * math.sqrt(want * (1 - want) / 2000))
