@@ -90,8 +90,8 @@ class _Frame:
 
 def _broadcast_shapes(*shapes) -> torch.Size:
     """``torch.broadcast_shapes`` on the shapes' tuples, in Python: torch 2.13's imports
-    ``torch.fx.experimental.symbolic_shapes`` and with it sympy on its first call, 0.8 s of a
-    process that no other part of a certificate needs (tests/test_affine.py compares the two)."""
+    ``torch.fx.experimental.symbolic_shapes`` and with it sympy on its first call, 0.5-0.8 s of
+    a process that no other part of a certificate needs (tests/test_affine.py compares the two)."""
     out = [1] * max((len(s) for s in shapes), default=0)
     for s in shapes:
         for i, d in enumerate(s, len(out) - len(s)):

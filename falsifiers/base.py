@@ -202,7 +202,7 @@ class Problem:
                 fx = self.system.f(x, self.controller(x))
                 # J_f^T grad V as the gradient of a scalar: the same numbers as grad_outputs=g
                 # (the product's backward multiplies g by 1), without the import of sympy that
-                # torch's first grad_outputs check costs a process (0.8 s, benchmarks/README.md)
+                # torch's first grad_outputs check costs a process (0.5-0.8 s, benchmarks/README.md)
                 (jf_g,) = torch.autograd.grad((fx * g).sum(), x)
                 fx = fx.detach()
                 dvdot = (H @ fx.unsqueeze(-1)).squeeze(-1) + jf_g

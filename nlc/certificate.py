@@ -895,7 +895,7 @@ def sublevel_fraction(system, v64, c: float, inside: bool = False) -> tuple[floa
     is the squared norm of a flow with a log-determinant (``psi_inverse_logdet``), the set is
     ``Psi^{-1}`` of the ball of radius ``sqrt(c)``, and its volume is the ball's times the mean
     of ``|det D Psi^{-1}|`` over ``_AREA_CHUNK`` uniform points of the ball (seed 0): precise for
-    a set of any size (a 6-state set of 1e-9 of the box gets a number instead of 0 hits in
+    a set of any size (a 6-state set of 1.2e-16 of its box gets a number instead of 0 hits in
     4,000,000 samples). Used only where ``V(Psi^{-1}(z)) = ||z||^2`` holds on those points."""
     if inside and getattr(v64, "norm_of_flow", False) and hasattr(v64, "psi_inverse_logdet") and c > 0:
         got = _flow_fraction(system, v64, c)

@@ -190,8 +190,14 @@ class _Coupling(nn.Module):
         return self._join(a, m), self._join(a1, m1), self._join(a2, m2)
 
     def inverse(self, z):
+        return self.inverse_logdet(z)[0]
+
+    def inverse_logdet(self, z):
+        """``(inverse(z), log |det D inverse(z)|)``: the inverse is triangular, with the diagonal
+        ``exp(-f_s(a))`` on the moved half and 1 on the kept one."""
         a, b = self._split(z)
-        return self._join(a, (b - self.f_t(a)) * torch.exp(-self.f_s(a)))
+        s = self.f_s(a)
+        return self._join(a, (b - self.f_t(a)) * torch.exp(-s)), -s.sum(-1)
 
     def symbolic(self, y, ops):
         a, b = self._split(y, ops)
@@ -313,9 +319,8 @@ class PolarNet(VNet):
             raise ParameterError("psi_inverse_logdet needs coupling layers (n_states >= 2)")
         logdet = torch.zeros(z.shape[:-1], dtype=z.dtype, device=z.device)
         for layer in reversed(self.flow):
-            a, _ = layer._split(z)
-            logdet = logdet - layer.f_s(a).sum(-1)
-            z = layer.inverse(z)
+            z, step = layer.inverse_logdet(z)
+            logdet = logdet + step
         return z, logdet
 
     def _forward(self, x):
