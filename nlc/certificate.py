@@ -880,6 +880,10 @@ def _ladder(spend: _Spend, problem_at, level: float, steps: int, first, v64):
 #: the samples in the set that end the estimate, and the most samples drawn. A 4-state set of
 #: 5e-5 of the box holds 10 of 200,000 samples (a relative error of 30%); with 1,000 hits it is 3%
 _AREA_CHUNK, _AREA_HITS, _AREA_MAX = 200_000, 1_000, 4_000_000
+#: the ball's points of a flow's estimate (:func:`sublevel_fraction`): a relative standard error of
+#: 7e-6 to 7e-5 on the card, the cart-pole example and a 6-state quadrotor, in less time than
+#: one round of the uniform count (0.10-0.16 s against 0.18-0.24 s: an inverse and a forward pass)
+_FLOW_SAMPLES = 50_000
 
 
 def sublevel_fraction(system, v64, c: float, inside: bool = False) -> tuple[float, int]:
@@ -894,7 +898,7 @@ def sublevel_fraction(system, v64, c: float, inside: bool = False) -> tuple[floa
     With ``inside`` (the set is proved to lie in the domain, as a certificate's is) and a V that
     is the squared norm of a flow with a log-determinant (``psi_inverse_logdet``), the set is
     ``Psi^{-1}`` of the ball of radius ``sqrt(c)``, and its volume is the ball's times the mean
-    of ``|det D Psi^{-1}|`` over ``_AREA_CHUNK`` uniform points of the ball (seed 0): precise for
+    of ``|det D Psi^{-1}|`` over ``_FLOW_SAMPLES`` uniform points of the ball (seed 0): precise for
     a set of any size (a 6-state set of 1.2e-16 of its box gets a number instead of 0 hits in
     4,000,000 samples). Used only where ``V(Psi^{-1}(z)) = ||z||^2`` holds on those points."""
     if inside and getattr(v64, "norm_of_flow", False) and hasattr(v64, "psi_inverse_logdet") and c > 0:
@@ -920,7 +924,7 @@ def _ball_sample(k: int, n: int, r: float, gen: torch.Generator) -> torch.Tensor
     return g / g.norm(dim=-1, keepdim=True) * (r * u ** (1.0 / n))[:, None]
 
 
-def _flow_fraction(system, v64, c: float, n_samples: int = _AREA_CHUNK, rtol: float = 1e-6):
+def _flow_fraction(system, v64, c: float, n_samples: int = _FLOW_SAMPLES, rtol: float = 1e-6):
     """:func:`sublevel_fraction`'s flow estimate, ``(fraction, samples)``, or ``None`` where the
     flow's inverse does not give back V on the samples (a subclass that changed V)."""
     from .vnets import FORWARD_CHUNK

@@ -711,7 +711,7 @@ def test_a_flows_certified_share_is_the_ball_through_its_determinant(n):
     ball = math.pi ** (n / 2) / math.gamma(n / 2 + 1) * c ** (n / 2)
     want = ball / float(d.prod()) / float((2 * h).prod())
     frac, samples = sublevel_fraction(s, v, c, inside=True)
-    assert samples == 200_000 and frac == pytest.approx(want, rel=1e-12)
+    assert samples == 50_000 and frac == pytest.approx(want, rel=1e-12)
     mc, _ = sublevel_fraction(s, v, c)  # the uniform count agrees to its error
     assert mc == pytest.approx(want, rel=4 * math.sqrt((1 - want) / (want * 200_000)) + 0.03)
     torch.manual_seed(3)
