@@ -9,7 +9,10 @@ conservatism (certified / simulated), the verifier's boxes and the run's wall ti
 whose certified volume reaches it. ``--exact`` adds, for cells whose networks are on disk and
 whose V is a quadratic form ``x^T P x`` (checked on samples), the certified ellipsoid's volume
 in closed form, ``|B_n| c^(n/2) / sqrt(det P)``, beside the sampled estimate (which every cell
-of a grid draws from the same samples, so their errors are alike).
+of a grid draws from the same samples, so their errors are alike), and for cells whose V is a
+PolarNet the flow's estimate of the certified set's volume (``nlc.certificate.flow_fraction``:
+the ball's volume times the mean ``|det D Psi^{-1}|``, precise where uniform samples of a 6-state
+box see nothing; summaries made before it keep their sample counts).
 """
 from __future__ import annotations
 
@@ -55,11 +58,28 @@ def ellipsoid_volume(cell_dir: Path, level: float) -> float | None:
     return ball * level ** (n / 2) / math.sqrt(float(torch.linalg.det(P)))
 
 
+def flow_volume(cell_dir: Path, level: float) -> float | None:
+    """The flow's estimate of the volume of ``{V <= level}`` where the cell's V is a PolarNet
+    (``psi_inverse_logdet``) and ``level`` is certified (so the set lies in the domain);
+    ``None`` otherwise (no networks on disk, or another V)."""
+    from nlc.certificate import flow_fraction
+    from nlc.rundir import load_run
+
+    if not (cell_dir / "vnet.pt").is_file():
+        return None
+    _, system, vnet, _ = load_run(cell_dir)
+    v = vnet.double()
+    if not (getattr(v, "norm_of_flow", False) and hasattr(v, "psi_inverse_logdet")):
+        return None
+    got = flow_fraction(system, v, level)
+    return None if got is None else got[0] * system.domain.volume()
+
+
 def table(summaries: list[dict], reference: float | None = None, exact: Path | None = None) -> str:
-    """The rows; ``exact``: the grid's folder, whose cells' ellipsoid volumes get a column."""
-    extra = " exact volume (quadratic V) |" if exact else ""
+    """The rows; ``exact``: the grid's folder, whose cells' ellipsoid and flow volumes get columns."""
+    extra = " exact volume (quadratic V) | flow volume (PolarNet) |" if exact else ""
     out = ["| cell | status | certified volume |" + extra + " of the box | simulated converging | certified / "
-           "simulated | verifier boxes | wall time s |", "|" + " --- |" * (8 + bool(exact))]
+           "simulated | verifier boxes | wall time s |", "|" + " --- |" * (8 + 2 * bool(exact))]
     reached = 0
     for s in summaries:
         vol, frac, sim = s.get("certified_volume"), s.get("certified_area_fraction"), s.get("simulated_roa_fraction")
@@ -68,8 +88,10 @@ def table(summaries: list[dict], reference: float | None = None, exact: Path | N
         reached += vol is not None and reference is not None and vol >= reference
         col = ""
         if exact:
-            e = None if s.get("certified_level") is None else ellipsoid_volume(exact / s["cell"], s["certified_level"])
-            col = f" {'-' if e is None else f'{e:.4g}'} |"
+            level = s.get("certified_level")
+            e = None if level is None else ellipsoid_volume(exact / s["cell"], level)
+            f = None if level is None else flow_volume(exact / s["cell"], level)
+            col = f" {'-' if e is None else f'{e:.4g}'} | {'-' if f is None else f'{f:.4g}'} |"
         out.append(f"| {Path(s['cell']).name} | {s['status']} | {'-' if vol is None else f'{vol:.4g}'} |{col} "
                    f"{'-' if frac is None else f'{frac:.3g}'} | {'-' if sim is None else f'{sim:.3f}'} | {ratio} | "
                    f"{'-' if boxes is None else f'{boxes:,}'} | {s['wall_time_s']:.0f} |")
@@ -83,7 +105,8 @@ def main(argv=None) -> int:
     p.add_argument("folders", nargs="+")
     p.add_argument("--reference", type=float, help="a certified volume to compare with (same units)")
     p.add_argument("--exact", action="store_true",
-                   help="the closed-form volume of cells whose V is a quadratic form (needs their networks)")
+                   help="the closed-form volume of cells whose V is a quadratic form and the flow's volume "
+                        "estimate of PolarNet cells (needs their networks)")
     a = p.parse_args(argv)
     if a.exact and len(a.folders) != 1:
         p.error("--exact reads the networks of one folder's cells: give one folder")

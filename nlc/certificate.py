@@ -58,7 +58,8 @@ from .lqr import LMIError, lyapunov_matrix
 from .premises import check_preimage, check_premises
 
 __all__ = ["LocalCertificate", "Certificate", "CertifySettings", "COORDINATES", "BoundaryProof", "SublevelHull",
-           "local_certificate", "certify", "resolve_coordinates", "whitening_form"]
+           "local_certificate", "certify", "resolve_coordinates", "whitening_form", "sublevel_fraction",
+           "flow_fraction"]
 
 #: what :func:`certify` splits boxes of: ``auto`` is ``state`` up to 3 states, ``whitened`` above
 COORDINATES = ("auto", "state", "whitened")
@@ -902,7 +903,7 @@ def sublevel_fraction(system, v64, c: float, inside: bool = False) -> tuple[floa
     a set of any size (a 6-state set of 1.2e-16 of its box gets a number instead of 0 hits in
     4,000,000 samples). Used only where ``V(Psi^{-1}(z)) = ||z||^2`` holds on those points."""
     if inside and getattr(v64, "norm_of_flow", False) and hasattr(v64, "psi_inverse_logdet") and c > 0:
-        got = _flow_fraction(system, v64, c)
+        got = flow_fraction(system, v64, c)
         if got is not None:
             return got
     gen = torch.Generator().manual_seed(0)
@@ -924,9 +925,11 @@ def _ball_sample(k: int, n: int, r: float, gen: torch.Generator) -> torch.Tensor
     return g / g.norm(dim=-1, keepdim=True) * (r * u ** (1.0 / n))[:, None]
 
 
-def _flow_fraction(system, v64, c: float, n_samples: int = _FLOW_SAMPLES, rtol: float = 1e-6):
-    """:func:`sublevel_fraction`'s flow estimate, ``(fraction, samples)``, or ``None`` where the
-    flow's inverse does not give back V on the samples (a subclass that changed V)."""
+def flow_fraction(system, v64, c: float, n_samples: int = _FLOW_SAMPLES, rtol: float = 1e-6):
+    """:func:`sublevel_fraction`'s flow estimate for a float64 V with ``psi_inverse_logdet``
+    (PolarNet): ``(fraction, samples)``, or ``None`` where the flow's inverse does not give back
+    V on the samples (a subclass that changed V). The volume is the whole set's, so it is the
+    set's share of the domain only where ``{V <= c}`` lies in the domain: a certified level's."""
     from .vnets import FORWARD_CHUNK
 
     n, r = system.n_states, math.sqrt(c)

@@ -415,6 +415,45 @@ def test_regions_exact_volume_is_the_ellipsoids_and_only_for_a_quadratic_v(tmp_p
     assert ellipsoid_volume(tmp_path, 4.1) is None  # that ellipsoid leaves the box
 
 
+@pytest.mark.parametrize("vnet", ["polarnet", "quadratic"])
+def test_regions_flow_volume_is_a_scaling_flows_ellipse_and_only_for_polarnet(tmp_path, vnet, capsys):
+    """``flow_volume`` of a saved cell whose PolarNet is a diagonal scaling (every f_s a constant,
+    every f_t 0): the ellipse ``pi c / (d1 d2)``; ``None`` for another V; and ``--exact``
+    tabulates it in its own column, beside the same ellipse's closed form."""
+    import math
+    from benchmarks import regions
+    from nlc.components import build
+    from nlc.config import RunConfig
+
+    config = RunConfig.from_dict({"system": {"name": "paper_eq12"}, "vnet": {"name": vnet},
+                                  "controller": {"name": "linear", "params": {}}})
+    system, v, u, _ = build(config)
+    if vnet == "polarnet":
+        for p in v.parameters():
+            p.data.zero_()
+        for layer, k in zip(v.flow, [0.3, -0.2, 0.5, 0.1]):
+            layer.f_s.layers[-1].bias.data.fill_(k)
+    cell = tmp_path / "grid" / "cell"
+    cell.mkdir(parents=True)
+    (cell / "config.json").write_text(json.dumps(config.to_dict()))
+    torch.save(v.state_dict(), cell / "vnet.pt")
+    torch.save(u.state_dict(), cell / "controller.pt")
+    got = regions.flow_volume(cell, 0.05)
+    if vnet != "polarnet":
+        assert got is None
+        return
+    with torch.no_grad():
+        d = v.double().psi(torch.eye(2, dtype=torch.float64)).diagonal()
+    assert got == pytest.approx(math.pi * 0.05 / float(d.prod()), rel=1e-6)  # weights stored in float32
+    summary = {"status": "certified", "certified_level": 0.05, "certified_volume": 0.2, "certified_area_fraction": 0.05,
+               "simulated_roa_fraction": 0.5, "wall_time_s": 1.0, "certificate": {"boxes": 10}}
+    (tmp_path / "grid" / "cells.jsonl").write_text(json.dumps({"cell": "cell", "summary": summary}) + "\n")
+    assert regions.main([str(tmp_path / "grid"), "--exact"]) == 0
+    out = capsys.readouterr().out
+    # a scaling flow's V is a quadratic form too: both columns, computed two ways, agree
+    assert "flow volume (PolarNet)" in out and f"| {got:.4g} | {got:.4g} |" in out
+
+
 def test_fossil_problems_run_on_fossils_boxes_and_tabulate(tmp_path, capsys):
     from benchmarks import fossil
     assert fossil.main(["--problems", "nonpoly0", "--vnets", "quadratic", "--seeds", "0", "--out", str(tmp_path)]) == 0
