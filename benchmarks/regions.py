@@ -68,10 +68,7 @@ def flow_volume(cell_dir: Path, level: float) -> float | None:
     if not (cell_dir / "vnet.pt").is_file():
         return None
     _, system, vnet, _ = load_run(cell_dir)
-    v = vnet.double()
-    if not (getattr(v, "norm_of_flow", False) and hasattr(v, "psi_inverse_logdet")):
-        return None
-    got = flow_fraction(system, v, level)
+    got = flow_fraction(system, vnet.double(), level)
     return None if got is None else got[0] * system.domain.volume()
 
 

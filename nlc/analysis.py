@@ -27,7 +27,7 @@ def lie_derivative(vnet, system: System, controller, x: torch.Tensor, create_gra
     """``(V(x), V'(x) = grad V(x) . f(x, u(x)), f(x, u(x)))``, shapes ``(*,), (*,), (*, n)``.
     Without a graph, a large CPU batch is evaluated in pieces of ``nlc.vnets.FORWARD_CHUNK``
     states (the same function, cache-sized; ``VNet.forward`` does the same)."""
-    if not create_graph and x.dim() == 2 and len(x) > 2 * vnets.FORWARD_CHUNK and x.device.type == "cpu":
+    if not create_graph and vnets.in_pieces(x):
         parts = [lie_derivative(vnet, system, controller, p) for p in x.split(vnets.FORWARD_CHUNK)]
         return tuple(torch.cat(t) for t in zip(*parts))
     v, g = vnet.value_and_grad(x, create_graph=create_graph)

@@ -902,10 +902,9 @@ def sublevel_fraction(system, v64, c: float, inside: bool = False) -> tuple[floa
     of ``|det D Psi^{-1}|`` over ``_FLOW_SAMPLES`` uniform points of the ball (seed 0): precise for
     a set of any size (a 6-state set of 1.2e-16 of its box gets a number instead of 0 hits in
     4,000,000 samples). Used only where ``V(Psi^{-1}(z)) = ||z||^2`` holds on those points."""
-    if inside and getattr(v64, "norm_of_flow", False) and hasattr(v64, "psi_inverse_logdet") and c > 0:
-        got = flow_fraction(system, v64, c)
-        if got is not None:
-            return got
+    got = flow_fraction(system, v64, c) if inside else None
+    if got is not None:
+        return got
     gen = torch.Generator().manual_seed(0)
     hits = total = 0
     while True:
@@ -927,10 +926,14 @@ def _ball_sample(k: int, n: int, r: float, gen: torch.Generator) -> torch.Tensor
 
 def flow_fraction(system, v64, c: float, n_samples: int = _FLOW_SAMPLES, rtol: float = 1e-6):
     """:func:`sublevel_fraction`'s flow estimate for a float64 V with ``psi_inverse_logdet``
-    (PolarNet): ``(fraction, samples)``, or ``None`` where the flow's inverse does not give back
-    V on the samples (a subclass that changed V). The volume is the whole set's, so it is the
-    set's share of the domain only where ``{V <= c}`` lies in the domain: a certified level's."""
+    (PolarNet): ``(fraction, samples)``, or ``None`` for another V, for ``c <= 0``, and where the
+    flow's inverse does not give back V on the samples (a subclass that changed V). The volume is
+    the whole set's, so it is the set's share of the domain only where ``{V <= c}`` lies in the
+    domain: a certified level's."""
     from .vnets import FORWARD_CHUNK
+
+    if not (getattr(v64, "norm_of_flow", False) and hasattr(v64, "psi_inverse_logdet") and c > 0):
+        return None
 
     n, r = system.n_states, math.sqrt(c)
     z = _ball_sample(n_samples, n, r, torch.Generator().manual_seed(0))

@@ -27,7 +27,7 @@ from nlc_registry import ParameterError, Registry
 from .nets import MLP, check_dim, positive_int, tanh
 
 __all__ = ["VNet", "PolarNet", "MonotoneMap", "MLPV", "LyapunovNet", "QuadraticForm", "SumOfTwoETH",
-           "Quadratic", "names", "make", "register"]
+           "Quadratic", "names", "make", "register", "FORWARD_CHUNK", "in_pieces"]
 
 _REGISTRY: Registry["VNet"] = Registry("V network")
 register = _REGISTRY.register
@@ -55,6 +55,12 @@ def parameters(name: str) -> dict:
 #: "V in cache-sized pieces"). The numbers are the same up to the rounding of matrix products,
 #: whose blocking depends on the number of rows anyway (tests/test_vnets.py: 1e-13)
 FORWARD_CHUNK = 8192
+
+
+def in_pieces(x: torch.Tensor) -> bool:
+    """Whether a batch ``(N, n)`` is evaluated in pieces of :data:`FORWARD_CHUNK` rows where no
+    graph is built: on the CPU, with more than twice that many rows."""
+    return x.dim() == 2 and len(x) > 2 * FORWARD_CHUNK and x.device.type == "cpu"
 
 
 class VNet(nn.Module):
@@ -87,8 +93,7 @@ class VNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         check_dim(x, self.n_states, type(self).__name__)
-        if (x.dim() == 2 and len(x) > 2 * FORWARD_CHUNK and x.device.type == "cpu"
-                and not torch.is_grad_enabled()):
+        if not torch.is_grad_enabled() and in_pieces(x):
             # V is a function of each row alone: the same function, in cache-sized pieces
             return torch.cat([self._forward(part) for part in x.split(FORWARD_CHUNK)])
         return self._forward(x)

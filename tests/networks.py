@@ -21,3 +21,15 @@ def perturbed_networks(vname: str, cname: str, system: str = "paper_appendix", s
         if gain is not None and hasattr(u, "K"):
             u.K.mul_(gain)
     return sys_, v, u
+
+
+def scaling_polarnet(n: int, log_scales, v=None):
+    """A PolarNet (``v``, or a new float64 one) whose flow is a diagonal scaling: every weight 0,
+    each coupling's ``f_s`` the constant ``log_scales[l]`` (its last bias) and ``f_t`` 0, so ``V =
+    ||D x||^2`` with ``D = Psi(I)`` diagonal."""
+    v = vnets.make("polarnet", n).double() if v is None else v
+    for p in v.parameters():
+        p.data.zero_()
+    for layer, k in zip(v.flow, log_scales):
+        layer.f_s.layers[-1].bias.data.fill_(k)
+    return v

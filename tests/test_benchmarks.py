@@ -424,15 +424,13 @@ def test_regions_flow_volume_is_a_scaling_flows_ellipse_and_only_for_polarnet(tm
     from benchmarks import regions
     from nlc.components import build
     from nlc.config import RunConfig
+    from tests.networks import scaling_polarnet
 
     config = RunConfig.from_dict({"system": {"name": "paper_eq12"}, "vnet": {"name": vnet},
                                   "controller": {"name": "linear", "params": {}}})
     system, v, u, _ = build(config)
     if vnet == "polarnet":
-        for p in v.parameters():
-            p.data.zero_()
-        for layer, k in zip(v.flow, [0.3, -0.2, 0.5, 0.1]):
-            layer.f_s.layers[-1].bias.data.fill_(k)
+        scaling_polarnet(2, [0.3, -0.2, 0.5, 0.1], v)
     cell = tmp_path / "grid" / "cell"
     cell.mkdir(parents=True)
     (cell / "config.json").write_text(json.dumps(config.to_dict()))

@@ -12,6 +12,7 @@ from nlc.analysis import simulate
 from nlc.certificate import certify, local_certificate
 from nlc.lqr import lyapunov_lmi
 from nlc.verify import main as verify_main
+from tests.networks import scaling_polarnet
 
 
 def test_rigid_body_closed_form():
@@ -680,17 +681,6 @@ def test_the_certified_share_of_the_box_matches_an_ellipsoids_volume(share):
     assert (samples > 200_000) == (share * 200_000 < 1_000)
 
 
-def _scaling_polarnet(n, log_scales):
-    # a PolarNet whose flow is a diagonal scaling: every f_s is the constant log_scales[l] (its
-    # last bias; all weights 0) and every f_t is 0, so V = ||D x||^2 with D's product known
-    v = vnets.make("polarnet", n).double()
-    for p in v.parameters():
-        p.data.zero_()
-    for layer, k in zip(v.flow, log_scales):
-        layer.f_s.layers[-1].bias.data.fill_(k)
-    return v
-
-
 @pytest.mark.parametrize("n", [2, 3, 4])
 def test_a_flows_certified_share_is_the_ball_through_its_determinant(n):
     """``sublevel_fraction(..., inside=True)`` for a PolarNet: against the closed form of an
@@ -700,7 +690,7 @@ def test_a_flows_certified_share_is_the_ball_through_its_determinant(n):
     from nlc.certificate import sublevel_fraction
     s = systems.make("nonpoly2" if n == 3 else "paper_eq12" if n == 2 else "cartpole")
     ks = [0.3, -0.2, 0.5, 0.1]
-    v = _scaling_polarnet(n, ks)
+    v = scaling_polarnet(n, ks)
     x = torch.eye(n, dtype=torch.float64)
     with torch.no_grad():
         D = v.psi(x)
