@@ -9,7 +9,9 @@ The default bound (``relaxation="affine"``) is a linear relaxation: ``V`` and ``
 propagated as first-order Taylor models over the box (``falsifiers.affine``: every value is
 ``c + a . (x - x0) + [-e, e]``), so is ``F = f(x, u(x))``, and ``V' = grad V . F`` is one more
 product of such models; its maximum on the box is ``c + |a| . h + e`` in closed form,
-intersected with the interval enclosure the models carry alongside. The older interval forms stay available
+intersected with the interval enclosure the models carry alongside. ``relaxation="crown"`` adds,
+where V is a tanh MLP, backward bounds of V and of ``grad V . F`` as whole expressions
+(``falsifiers.crown``) and keeps the tighter. The older interval forms stay available
 (``relaxation="centred"``: the tighter of the two below; ``"natural"``: the first alone):
 
 - natural: ``sum_i [dV/dx_i](X) [F_i](X)`` with ``[dV/dx]`` from first-order jets;
@@ -42,6 +44,7 @@ import torch
 from nlc_registry import ParameterError
 from .base import Falsifier, Problem, Result, Status, register
 from .affine import AFFINE, AFFINE_JET, Affine, _frame as _affine_frame, _pad, dot
+from .crown import chain_lie_upper, chain_value, tanh_chain
 from .interval import _EPS, _TINY, INTERVAL, Interval, Jet, JetOps, _up, nan_to
 
 __all__ = ["DEFAULT_MAX_BOXES", "RELAXATIONS", "Relaxation", "register_relaxation", "relaxation_named",
@@ -318,6 +321,62 @@ def _affine_bounds(problem: Problem, lo, hi):
         hi_v[wide] = torch.minimum(hi_v[wide], v2.hi)
         value = Interval(lo_v, hi_v)
         sens = torch.where(wide[:, None], math.nan, sens)
+    return upper, value, sens
+
+
+def _crown_value(problem: Problem, lo, hi) -> Interval:
+    """The linear relaxation's enclosure of V intersected, where V's symbolic form is a tanh
+    MLP chain (``falsifiers.crown.tanh_chain``), with the chain's backward bound."""
+    value = _affine_value(problem, lo, hi)
+    chain = tanh_chain(problem.vnet)
+    return value if chain is None else _tighter(value, chain_value(chain, _state(problem, lo, hi)))
+
+
+@register_relaxation("crown", _crown_value,
+                     "affine, and where V is a tanh MLP also backward propagation (CROWN) of V and of grad V . F")
+def _crown_violation(problem: Problem, lo, hi):
+    """The linear relaxation's bounds, and where V is a tanh MLP chain the tighter of them and
+    ``falsifiers.crown``'s backward bounds: of ``V' = grad V . F`` on the boxes the linear
+    relaxation does not prove (a chain with an output tail, such as a sigmoid, keeps the linear
+    relaxation's ``V'``), and of V where its enclosure can decide a box."""
+    upper, value, sens = _affine_bounds(problem, lo, hi)
+    chain = tanh_chain(problem.vnet)
+    if chain is None:
+        return upper, value, sens
+    todo = ~(upper < 0)
+    if not chain.tail:
+        # V' by backward propagation through grad V . F, and V from the same ranges, on the
+        # boxes the linear relaxation left (the others are proved)
+        if bool(todo.any()):
+            X = _state(problem, lo[todo], hi[todo])
+            lie, part = chain_lie_upper(chain, X, _closed_loop(problem, X), value=True)
+            margin = _margin(problem.condition, X, AFFINE)
+            lie = nan_to(_up(lie + (margin.hi if isinstance(margin, Affine) else margin)), math.inf)
+            upper, vlo, vhi = upper.clone(), value.lo.clone(), value.hi.clone()
+            upper[todo] = torch.minimum(upper[todo], lie)
+            vlo[todo] = torch.maximum(vlo[todo], part.lo)
+            vhi[todo] = torch.minimum(vhi[todo], part.hi)
+            value = Interval(vlo, vhi)
+        return upper, value, sens
+    # V's enclosure decides a box only where V' is not proved below 0 and the enclosure holds a
+    # threshold the search compares it with (the level, the inner level, 0 where positivity is
+    # asked): the backward bound is computed on those boxes alone, and the others keep the
+    # linear relaxation's (an enclosure too)
+    region = problem.region
+    could = problem.condition.check_positivity & ~(value.lo > 0)
+    if region.level is not None:
+        could = could | ((value.lo <= region.level) & (value.hi > region.level))
+    if region.inner_level is not None:
+        could = could | ((value.hi >= region.inner_level) & (value.lo < region.inner_level))
+    need = ~(upper < 0) & could
+    if bool(need.all()):
+        return upper, _tighter(value, chain_value(chain, _state(problem, lo, hi))), sens
+    if bool(need.any()):
+        part = chain_value(chain, _state(problem, lo[need], hi[need]))
+        vlo, vhi = value.lo.clone(), value.hi.clone()
+        vlo[need] = torch.maximum(vlo[need], part.lo)
+        vhi[need] = torch.minimum(vhi[need], part.hi)
+        value = Interval(vlo, vhi)
     return upper, value, sens
 
 
@@ -693,8 +752,10 @@ class IntervalVerifier(Falsifier):
             :func:`default_splits` (8 up to 3 states, 2 above), the search then splitting the
             boxes that are undecided.
         relaxation: how a box is bounded, one of :data:`RELAXATIONS`: ``"affine"`` (default,
-            the linear relaxation), ``"centred"`` (the tighter of the centred and the natural
-            interval forms), ``"natural"``. Measured in ``benchmarks/README.md``.
+            the linear relaxation), ``"crown"`` (the linear relaxation and, where V is a tanh
+            MLP, backward bounds of V and V': ``falsifiers.crown``), ``"centred"`` (the tighter
+            of the centred and the natural interval forms), ``"natural"``. Measured in
+            ``benchmarks/README.md``.
         branching: ``"widest"`` (default) splits a box along its widest side (relative to the
             domain); ``"sensitivity"`` along the axis whose split is estimated to take the
             most off its bound (the linear relaxation's ``Affine.sensitivity``: the slopes'

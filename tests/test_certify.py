@@ -359,7 +359,7 @@ def test_nlc_verify_scheduler_errors(tmp_path, capsys):
     assert verify_main([str(tmp_path), "--scheduler", "tcp://127.0.0.1:9", "--scheduler-timeout", "0.5"]) == 2
     assert "could not reach the Dask scheduler" in capsys.readouterr().err
     assert verify_main([str(tmp_path), "--jobs", "2", "--scheduler", "tcp://127.0.0.1:9"]) == 2
-    assert verify_main([str(tmp_path), "--relaxation", "crown"]) == 2
+    assert verify_main([str(tmp_path), "--relaxation", "zonotope"]) == 2
 
 
 @pytest.mark.parametrize("relaxation", ["affine", "centred"])

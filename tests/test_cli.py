@@ -317,7 +317,7 @@ def test_an_unstabilisable_linearisation_says_which_mode(tmp_path):
 
 
 def test_the_verifier_settings_of_a_run_are_checked_before_it_starts(tmp_path, capsys, monkeypatch):
-    assert main(["--system", "paper_eq12", "--set", "verify_relaxation=crown", "--out", str(tmp_path), *TINY]) == 2
+    assert main(["--system", "paper_eq12", "--set", "verify_relaxation=zonotope", "--out", str(tmp_path), *TINY]) == 2
     err = capsys.readouterr().err
     assert "verify_relaxation" in err and "affine" in err and not list(tmp_path.iterdir())  # nothing written
     assert main(["--system", "paper_eq12", "--set", "verify_branching=best", "--out", str(tmp_path), *TINY]) == 2

@@ -17,6 +17,7 @@ import nlc.vnets as vnets
 import falsifiers
 import systems
 from falsifiers import Condition, Problem, Region, Status
+from falsifiers.crown import tanh_chain
 from falsifiers.exact import EXACT, ExactInterval, is_exact_zero
 from falsifiers.interval import Interval, Jet, JetOps
 from falsifiers.verify import bound_value, bound_violation
@@ -376,16 +377,18 @@ def test_bounds_enclose_dense_samples(vname, cname):
     c = torch.rand(24, 2, generator=gen, dtype=torch.float64) * 1.6 - 0.8
     w = torch.rand(24, 2, generator=gen, dtype=torch.float64) * 0.2
     lo, hi = c - w, c + w
-    upper, value = bound_violation(prob, lo, hi)
-    vb = bound_value(prob, lo, hi)
     x = lo[:, None] + (hi - lo)[:, None] * torch.rand(24, 2000, 2, generator=gen, dtype=torch.float64)
     flat = x.reshape(-1, 2)
     with torch.no_grad():
         vv = v(flat).reshape(24, -1)
     viol = prob.violation(flat).detach().reshape(24, -1)
-    assert (viol <= upper[:, None]).all()
-    for enc in (value, vb):
-        assert ((vv >= enc.lo[:, None]) & (vv <= enc.hi[:, None])).all()
+    # the backward bounds too where V is a tanh MLP (elsewhere "crown" is "affine")
+    for relaxation in ("affine", "crown") if tanh_chain(v) is not None else ("affine",):
+        upper, value = bound_violation(prob, lo, hi, relaxation)
+        vb = bound_value(prob, lo, hi, relaxation)
+        assert (viol <= upper[:, None]).all(), relaxation
+        for enc in (value, vb):
+            assert ((vv >= enc.lo[:, None]) & (vv <= enc.hi[:, None])).all(), relaxation
 
 
 def test_python_flint_agrees_where_installed():
