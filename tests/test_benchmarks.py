@@ -304,6 +304,13 @@ def test_bound_tightness_prints_a_row_per_run_and_a_sound_bound(capsys):
     assert row.startswith("| paper_eq12__cegis__polarnet__s0 | state | 0.5 | 0.05 |") and row.endswith("| yes |")
     assert f"| {r['proved']}/8 | {r['negative']}/8 |" in row
     assert bound_tightness.main([card + "-missing"]) == 2
+    # --value: V's enclosure, at least as wide as the sampled range and holding every sample
+    w = bound_tightness.tightness(card, 0.5, 0.05, 8, 200, "auto", "affine", value=True)
+    assert w["encloses"] and w["width"] >= 1
+    capsys.readouterr()
+    assert bound_tightness.main([card, "--boxes", "8", "--samples", "200", "--value", "--relaxation", "crown"]) == 0
+    row = capsys.readouterr().out.strip().splitlines()[2]
+    assert row.startswith("| paper_eq12__cegis__polarnet__s0 | crown | state | 0.3 | 0.01 |") and row.endswith("| yes |")
 
 
 def test_gpu_check_compares_devices_and_refuses_a_missing_one(capsys):
