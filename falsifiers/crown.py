@@ -227,21 +227,30 @@ def _tanh_lines(l, u, slopes=None):
     concave, convex = l >= 0, u <= 0
     t_lo, t_up = _curvature_lines(l, u, p, s_lo, s_up, lambda v: INTERVAL.tanh(Interval(v, v)),
                                   lambda T: 1.0 - INTERVAL.square(T), concave, convex)
-    across = ~(concave | convex)
-    if bool(across.any()):
-        # across 0: one stacked call for both lines of the entries there
-        la, ua = l[across], u[across]
-        z = Interval(torch.cat([la, la]), torch.cat([ua, ua]))
+    def remainder(z, s):  # tanh(v) - s v on z
         zero = torch.zeros_like(z.lo)
-        rem, ok = _tanh_remainder(z, zero, Interval(zero, zero), torch.cat([s_lo[across], s_up[across]]))
-        k = la.shape[0]
-        T = INTERVAL.tanh(Interval(la, ua))  # where a remainder is not proved: tanh's range, slope 0
-        ok_lo, ok_up = ok[:k], ok[k:]
-        s_lo, s_up, t_lo, t_up = s_lo.clone(), s_up.clone(), t_lo.clone(), t_up.clone()
-        s_lo[across] = torch.where(ok_lo, s_lo[across], 0.0)
-        t_lo[across] = torch.where(ok_lo, rem.lo[:k], T.lo)
-        s_up[across] = torch.where(ok_up, s_up[across], 0.0)
-        t_up[across] = torch.where(ok_up, rem.hi[k:], T.hi)
+        return _tanh_remainder(z, zero, Interval(zero, zero), s)
+
+    return _lines_across(l, u, (s_lo, t_lo, s_up, t_up), ~(concave | convex), remainder, INTERVAL.tanh)
+
+
+def _lines_across(l, u, lines, across, remainder, enclose):
+    """``lines`` with the intercepts of the entries ``across`` (where ``f`` changes curvature)
+    from ``remainder(z, s) -> (R, ok)``, ``R`` enclosing ``f(v) - s v`` over ``z`` where ``ok``
+    (one stacked call for both lines); where not ``ok``, slope 0 and ``enclose(z)``, ``f``'s
+    interval enclosure on the range."""
+    if not bool(across.any()):
+        return lines
+    s_lo, t_lo, s_up, t_up = (v.clone() for v in lines)
+    la, ua = l[across], u[across]
+    k = la.shape[0]
+    rem, ok = remainder(Interval(torch.cat([la, la]), torch.cat([ua, ua])), torch.cat([s_lo[across], s_up[across]]))
+    f = enclose(Interval(la, ua))
+    ok_lo, ok_up = ok[:k], ok[k:]
+    s_lo[across] = torch.where(ok_lo, s_lo[across], 0.0)
+    t_lo[across] = torch.where(ok_lo, rem.lo[:k], f.lo)
+    s_up[across] = torch.where(ok_up, s_up[across], 0.0)
+    t_up[across] = torch.where(ok_up, rem.hi[k:], f.hi)
     return s_lo, t_lo, s_up, t_up
 
 
@@ -420,21 +429,14 @@ def _dtanh_lines(l, u, slopes=None):
         return INTERVAL.tanh(Interval(p, p)) * F * -2.0
 
     t_lo, t_up = _curvature_lines(l, u, p, s_lo, s_up, at, slope_of, concave, convex)
-    across = ~(concave | convex)
-    if bool(across.any()):
-        la, ua = l[across], u[across]
-        z = Interval(torch.cat([la, la]), torch.cat([ua, ua]))
+
+    def remainder(z, s):  # f(v) - s v = 1 + (f(v) - f(0) - s v) on z
         zero, one = torch.zeros_like(z.lo), torch.ones_like(z.lo)
-        rem, ok = _dtanh_remainder(z, zero, Interval(one, one), torch.cat([s_lo[across], s_up[across]]))
-        k = la.shape[0]
-        f = 1.0 - INTERVAL.square(INTERVAL.tanh(Interval(la, ua)))
-        ok_lo, ok_up = ok[:k], ok[k:]
-        s_lo, s_up, t_lo, t_up = s_lo.clone(), s_up.clone(), t_lo.clone(), t_up.clone()
-        s_lo[across] = torch.where(ok_lo, s_lo[across], 0.0)
-        t_lo[across] = torch.where(ok_lo, _down(1.0 + rem.lo[:k]), f.lo)
-        s_up[across] = torch.where(ok_up, s_up[across], 0.0)
-        t_up[across] = torch.where(ok_up, _up(1.0 + rem.hi[k:]), f.hi)
-    return s_lo, t_lo, s_up, t_up
+        rem, ok = _dtanh_remainder(z, zero, Interval(one, one), s)
+        return Interval(_down(1.0 + rem.lo), _up(1.0 + rem.hi)), ok
+
+    return _lines_across(l, u, (s_lo, t_lo, s_up, t_up), ~(concave | convex), remainder,
+                         lambda z: 1.0 - INTERVAL.square(INTERVAL.tanh(z)))
 
 
 def _maxabs(a, b):

@@ -352,11 +352,9 @@ def _crown_violation(problem: Problem, lo, hi):
             lie, part = chain_lie_upper(chain, X, _closed_loop(problem, X), value=True)
             margin = _margin(problem.condition, X, AFFINE)
             lie = nan_to(_up(lie + (margin.hi if isinstance(margin, Affine) else margin)), math.inf)
-            upper, vlo, vhi = upper.clone(), value.lo.clone(), value.hi.clone()
+            upper = upper.clone()
             upper[todo] = torch.minimum(upper[todo], lie)
-            vlo[todo] = torch.maximum(vlo[todo], part.lo)
-            vhi[todo] = torch.minimum(vhi[todo], part.hi)
-            value = Interval(vlo, vhi)
+            value = _tighter_on(value, todo, part)
         return upper, value, sens
     # V's enclosure decides a box only where V' is not proved below 0 and the enclosure holds a
     # threshold the search compares it with (the level, the inner level, 0 where positivity is
@@ -372,12 +370,16 @@ def _crown_violation(problem: Problem, lo, hi):
     if bool(need.all()):
         return upper, _tighter(value, chain_value(chain, _state(problem, lo, hi))), sens
     if bool(need.any()):
-        part = chain_value(chain, _state(problem, lo[need], hi[need]))
-        vlo, vhi = value.lo.clone(), value.hi.clone()
-        vlo[need] = torch.maximum(vlo[need], part.lo)
-        vhi[need] = torch.minimum(vhi[need], part.hi)
-        value = Interval(vlo, vhi)
+        value = _tighter_on(value, need, chain_value(chain, _state(problem, lo[need], hi[need])))
     return upper, value, sens
+
+
+def _tighter_on(value: Interval, mask, part: Interval) -> Interval:
+    """``value`` intersected with ``part`` on the boxes of ``mask`` (``part`` holds those only)."""
+    lo, hi = value.lo.clone(), value.hi.clone()
+    lo[mask] = torch.maximum(lo[mask], part.lo)
+    hi[mask] = torch.minimum(hi[mask], part.hi)
+    return Interval(lo, hi)
 
 
 @register_relaxation("affine+centred", _both_values, "the tighter of affine and centred on each box")

@@ -257,6 +257,16 @@ def _field(x, ops, M):
     return lin + (AFFINE.sin(x) if ops is not None else torch.sin(x)) * 0.3
 
 
+def _sampled_lie(chain, lo, hi, field, samples, seed):
+    """``grad V . F`` of the chain at ``samples`` uniform points of each box, ``(B, samples)``;
+    ``field(points)`` is ``F`` in torch."""
+    B, n = lo.shape
+    pts = lo[:, None] + (hi - lo)[:, None] * torch.rand(B, samples, n, generator=GEN(seed), dtype=torch.float64)
+    pts = pts.reshape(-1, n).requires_grad_(True)
+    (g,) = torch.autograd.grad(_evaluate(chain, pts).sum(), pts)
+    return (g * field(pts.detach())).sum(-1).reshape(B, -1)
+
+
 @pytest.mark.parametrize("sizes,half_width", [((2, 8, 1), 0.3), ((2, 16, 16, 1), 0.05), ((3, 32, 32, 1), 0.2),
                                               ((4, 64, 64, 1), 0.5), ((3, 16, 16, 16, 1), 0.1)])
 def test_the_lie_derivative_bound_lies_above_dense_samples(sizes, half_width):
@@ -267,10 +277,7 @@ def test_the_lie_derivative_bound_lies_above_dense_samples(sizes, half_width):
     lo, hi = _boxes(48, n, half_width, GEN(11), spread=1.5)
     X = Affine.variables(lo, hi)
     upper = chain_lie_upper(chain, X, _field(X, AFFINE, M))
-    pts = (lo[:, None] + (hi - lo)[:, None] * torch.rand(48, 1500, n, generator=GEN(12), dtype=torch.float64))
-    pts = pts.reshape(-1, n).requires_grad_(True)
-    (g,) = torch.autograd.grad(_evaluate(chain, pts).sum(), pts)
-    lie = (g * _field(pts.detach(), None, M)).sum(-1).reshape(48, -1)
+    lie = _sampled_lie(chain, lo, hi, lambda p: _field(p, None, M), 1500, 12)
     assert (lie <= upper[:, None]).all()
     assert torch.isfinite(upper).all()
     # and not vacuous: within some sampled ranges of the sampled maximum on most boxes
@@ -289,10 +296,7 @@ def test_the_lie_derivative_bound_of_steep_networks_lies_above_dense_samples():
             lo, hi = _boxes(32, 2, half_width, GEN(seed))
             X = Affine.variables(lo, hi)
             upper = chain_lie_upper(chain, X, _field(X, AFFINE, M))
-            pts = lo[:, None] + (hi - lo)[:, None] * torch.rand(32, 3000, 2, generator=GEN(seed + 1), dtype=torch.float64)
-            pts = pts.reshape(-1, 2).requires_grad_(True)
-            (g,) = torch.autograd.grad(_evaluate(chain, pts).sum(), pts)
-            lie = (g * _field(pts.detach(), None, M)).sum(-1).reshape(32, -1)
+            lie = _sampled_lie(chain, lo, hi, lambda p: _field(p, None, M), 3000, seed + 1)
             assert (lie <= upper[:, None]).all(), (seed, half_width)
 
 
@@ -336,10 +340,7 @@ def test_a_linear_lie_derivative_is_bounded_outward_against_exact_rationals(hidd
     X = Affine.variables(lo, hi)
     upper = chain_lie_upper(chain, X, AFFINE.linear(X, M) if field == "Mx" else X)
     if hidden:  # a sampled check only: the exact extreme is not at a corner
-        pts = (lo[:, None] + (hi - lo)[:, None] * torch.rand(B, 500, n, generator=GEN(15), dtype=torch.float64))
-        pts = pts.reshape(-1, n).requires_grad_(True)
-        (g,) = torch.autograd.grad(_evaluate(chain, pts).sum(), pts)
-        lie = (g * (pts.detach() @ torch.as_tensor(M).T)).sum(-1).reshape(B, -1)
+        lie = _sampled_lie(chain, lo, hi, lambda p: p @ torch.as_tensor(M).T, 500, 15)
         assert (lie <= upper[:, None]).all()
         return
     q = [sum(Fraction(float(w[0, i])) * Fraction(float(M[i, j])) for i in range(n)) for j in range(n)]
