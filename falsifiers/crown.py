@@ -45,7 +45,7 @@ import torch
 from .affine import AFFINE, Affine, _dtanh_remainder, _frame, _pad, _tanh_remainder, lift
 from .interval import _EPS, _TINY, INTERVAL, Interval, _down, _up, linear_along
 
-__all__ = ["TanhChain", "tanh_chain", "chain_bounds", "chain_value", "chain_lie_upper"]
+__all__ = ["TanhChain", "tanh_chain", "chain_bounds", "chain_value", "chain_lie_upper", "tail_form"]
 
 
 class TanhChain(NamedTuple):
@@ -444,10 +444,12 @@ def _maxabs(a, b):
 
 
 def chain_lie_upper(chain: TanhChain, x: Affine, F: Affine, value: bool = False):
-    """``(B,)`` upper bounds of ``V' = grad V . F`` on the boxes, for a chain without a tail
-    (``V = sum h(x)``, minus ``h(0)`` or not), the state ``x`` and the field ``F`` given as
-    affine models of one batch (``(B, n)`` each); with ``value``, the pair of them and
-    :func:`chain_value` (from the same ranges).
+    """``(B,)`` upper bounds of ``V' = grad V . F`` on the boxes, for a chain of one output
+    whose tail :func:`tail_form` reads (none, a sigmoid, a tanh: ``V = g(h(x))``, minus its value
+    at 0 or not), the state ``x`` and the field ``F`` given as affine models of one batch
+    (``(B, n)`` each); with ``value``, the pair of them and :func:`chain_value` (from the same
+    ranges). A tail ``c tanh(a y + b) + d`` is one more product, ``c a (1 - tanh(u)^2) y'``,
+    replaced by a McCormick plane at the top.
 
     ``V' = W_L (d_{L-1} * (W_{L-1} (... (d_0 * (W_0 F))))`` with ``d_k = 1 - tanh(z_k)^2``: a
     chain of products of two bounded vectors, the tangent ``tau_k`` and ``d_k``. Backwards from
@@ -461,19 +463,41 @@ def chain_lie_upper(chain: TanhChain, x: Affine, F: Affine, value: bool = False)
     the forward linear relaxation's (``falsifiers.affine``). At the input, ``xi . x + phi . F`` over the two
     models' shared slope axes is maximised in closed form. Rounding as in :func:`_chain_lower`:
     the same substitution over absolute values bounds every partial product."""
-    if chain.tail:
-        raise ValueError("chain_lie_upper bounds chains without a tail")
+    form = tail_form(chain)
+    if form is None:
+        raise ValueError("chain_lie_upper bounds chains of one output whose tail is c tanh(a y + b) + d or a y + b")
+    A, Bc, C, with_tanh = form
     W, b, ranges, lines, out = _layers(chain, x)
     L = len(W) - 1  # hidden layers
-    d_rng, t_rng, d_lines = _tangent_ranges(chain, ranges, F)
+    d_rng, t_rng, d_lines, s_rng = _tangent_ranges(chain, ranges, F)
     B = x.c.shape[0]
-    mu = W[L][0].expand(B, -1)  # on sigma_{L-1} = d_{L-1} * tau_{L-1}
-    mu_mag = mu.abs()
-    nu = nu_mag = None  # on a_k (the value chain)
     const = torch.zeros(B, dtype=torch.float64, device=x.c.device)
     const_mag = torch.zeros_like(const)
-    ops = 0
-    xi, xi_mag, phi, phi_mag = torch.zeros_like(x.c), torch.zeros_like(x.c), mu, mu_mag  # no hidden layer: W F
+    nu = nu_mag = None  # on a_k (the value chain)
+    ops = 8
+    if not with_tanh:  # V' = A y', y' = W_L sigma_{L-1}
+        mu = (A * W[L][0]).expand(B, -1)  # on sigma_{L-1} = d_{L-1} * tau_{L-1}
+        mu_mag = mu.abs()
+    else:  # V' = C A q s: q = 1 - tanh(u)^2 at u = A y + Bc, s = y' (the output's tangent)
+        u = out * A + Bc
+        K = torch.full((B, 1), C * A, dtype=torch.float64, device=x.c.device)
+        c0, c0_mag, alpha, alpha_mag, beta, beta_mag = _mccormick(K, K.abs(), 1.0 - INTERVAL.square(INTERVAL.tanh(u)), s_rng)
+        sq_lo, tq_lo, sq_up, tq_up = _dtanh_lines(u.lo, u.hi)
+        over = beta >= 0
+        coef_u = torch.where(over, beta * sq_up, beta * sq_lo)
+        const = const + c0 + torch.where(over, beta * tq_up, beta * tq_lo).sum(-1) + (coef_u * Bc).sum(-1)
+        coef_mag = beta_mag * _maxabs(sq_lo, sq_up)
+        const_mag = const_mag + c0_mag + (beta_mag * _maxabs(tq_lo, tq_up)).sum(-1) + (coef_mag * abs(Bc)).sum(-1)
+        coef_y, coef_y_mag = coef_u * A, coef_mag * abs(A)  # on the last layer's output y
+        if b[L] is not None:
+            const = const + (coef_y * b[L]).sum(-1)
+            const_mag = const_mag + (coef_y_mag * b[L].abs()).sum(-1)
+        nu, nu_mag = coef_y * W[L][0], coef_y_mag * W[L][0].abs()
+        mu, mu_mag = alpha * W[L][0], alpha_mag * W[L][0].abs()
+        ops += 24
+    # without hidden layers the last layer's input is x itself: V' = xi . x + phi . F at once
+    xi, xi_mag = (nu, nu_mag) if nu is not None else (torch.zeros_like(x.c), torch.zeros_like(x.c))
+    phi, phi_mag = mu, mu_mag
     for k in range(L - 1, -1, -1):
         c, c_mag, alpha, alpha_mag, beta, beta_mag = _mccormick(mu, mu_mag, d_rng[k], t_rng[k])
         # d_k by its lines in z_k
@@ -507,19 +531,44 @@ def chain_lie_upper(chain: TanhChain, x: Affine, F: Affine, value: bool = False)
 
 
 def _tangent_ranges(chain: TanhChain, ranges, F: Affine):
-    """``(d_ranges, tau_ranges, d_lines)`` of every hidden layer: ``d_k = 1 - tanh(z_k)^2`` as
-    its interval on ``z_k``'s range (with its lines), the tangent ``tau_k`` by its forward
-    linear relaxation from ``F`` with ``d_k`` entering as that interval (a model of ``d_k`` in x,
-    ``AFFINE.dtanh``, took 2% fewer boxes of the 4-128-128-1 certificate for 23% more time)."""
+    """``(d_ranges, tau_ranges, d_lines, out_range)`` of every hidden layer: ``d_k = 1 -
+    tanh(z_k)^2`` as its interval on ``z_k``'s range (with its lines), the tangent ``tau_k`` by
+    its forward linear relaxation from ``F`` with ``d_k`` entering as that interval (a model of
+    ``d_k`` in x, ``AFFINE.dtanh``, took 2% fewer boxes of the 4-128-128-1 certificate for 23%
+    more time), and the range of the last layer's tangent (the outputs' ``y'``)."""
     T = AFFINE.linear(F, chain.weights[0])
     d_rng, t_rng, d_lines = [], [], []
     for k, z in enumerate(ranges):
         d_lines.append(_dtanh_lines(z.lo, z.hi))
         d_rng.append(1.0 - INTERVAL.square(INTERVAL.tanh(z)))
         t_rng.append(T.interval())
-        if k < len(ranges) - 1:
-            T = AFFINE.linear(lift(d_rng[k], T.h) * T, chain.weights[k + 1])
-    return d_rng, t_rng, d_lines
+        T = AFFINE.linear(lift(d_rng[k], T.h) * T, chain.weights[k + 1])
+    return d_rng, t_rng, d_lines, T.interval()
+
+
+def tail_form(chain: TanhChain):
+    """``(a, b, c, with_tanh)``: the chain's output tail as ``g(y) = c tanh(a y + b) + d`` (or ``g(y)
+    = a y + b`` without tanh), for a chain of one output whose tail has at most one tanh and
+    whose folded constants ``a``, ``b``, ``c`` are floats exactly (a sigmoid output, ``tanh(y /
+    2) / 2 + 1/2``, is); ``None`` otherwise. What :func:`chain_lie_upper` bounds."""
+    from fractions import Fraction
+
+    if len(chain.weights[-1]) != 1:
+        return None
+    a, b, c, seen = Fraction(1), Fraction(0), Fraction(1), False
+    for op in chain.tail:
+        if op[0] == "tanh":
+            if seen:
+                return None
+            seen = True
+        elif op[0] == "mul":
+            k = Fraction(op[1])
+            a, b, c = (a, b, c * k) if seen else (a * k, b * k, c)
+        elif not seen:
+            b = b + Fraction(op[1])
+    if any(Fraction(float(v)) != v for v in (a, b, c)):
+        return None
+    return float(a), float(b), float(c), seen
 
 
 def _mccormick(mu, mu_mag, d: Interval, t: Interval):

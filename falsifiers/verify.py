@@ -44,7 +44,7 @@ import torch
 from nlc_registry import ParameterError
 from .base import Falsifier, Problem, Result, Status, register
 from .affine import AFFINE, AFFINE_JET, Affine, _frame as _affine_frame, _pad, dot
-from .crown import chain_lie_upper, chain_value, tanh_chain
+from .crown import chain_lie_upper, chain_value, tail_form, tanh_chain
 from .interval import _EPS, _TINY, INTERVAL, Interval, Jet, JetOps, _up, nan_to
 
 __all__ = ["DEFAULT_MAX_BOXES", "RELAXATIONS", "Relaxation", "register_relaxation", "relaxation_named",
@@ -336,15 +336,16 @@ def _crown_value(problem: Problem, lo, hi) -> Interval:
                      "affine, and where V is a tanh MLP also backward propagation (CROWN) of V and of grad V . F")
 def _crown_violation(problem: Problem, lo, hi):
     """The linear relaxation's bounds, and where V is a tanh MLP chain the tighter of them and
-    ``falsifiers.crown``'s backward bounds: of ``V' = grad V . F`` on the boxes the linear
-    relaxation does not prove (a chain with an output tail, such as a sigmoid, keeps the linear
-    relaxation's ``V'``), and of V where its enclosure can decide a box."""
+    ``falsifiers.crown``'s backward bounds: of ``V' = grad V . F`` (and V from the same ranges)
+    on the boxes the linear relaxation does not prove, for a chain of one output with at most a
+    sigmoid or tanh output (``falsifiers.crown.tail_form``); for other chains of V where its
+    enclosure can decide a box."""
     upper, value, sens = _affine_bounds(problem, lo, hi)
     chain = tanh_chain(problem.vnet)
     if chain is None:
         return upper, value, sens
     todo = ~(upper < 0)
-    if not chain.tail:
+    if tail_form(chain) is not None:
         # V' by backward propagation through grad V . F, and V from the same ranges, on the
         # boxes the linear relaxation left (the others are proved)
         if bool(todo.any()):

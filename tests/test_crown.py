@@ -348,3 +348,38 @@ def test_a_linear_lie_derivative_is_bounded_outward_against_exact_rationals(hidd
         most = sum(max(q[j] * Fraction(float(lo[b, j])), q[j] * Fraction(float(hi[b, j]))) for j in range(n))
         assert Fraction(float(upper[b])) >= most, b
         assert float(upper[b]) - float(most) < 1e-12 * (1.0 + sum(abs(float(v)) for v in q) * 3)
+
+
+def test_the_output_tails_whose_derivative_is_bounded_are_read_exactly():
+    from falsifiers.crown import tail_form
+    one = (np.ones((1, 2)),)
+    chain = lambda tail, w=one: TanhChain(w, (None,) * len(w), False, tail)
+    assert tail_form(chain(())) == (1.0, 0.0, 1.0, False)
+    assert tail_form(chain((("mul", 0.5), ("tanh",), ("mul", 0.5), ("add", 0.5)))) == (0.5, 0.0, 0.5, True)  # sigmoid
+    assert tail_form(chain((("tanh",),))) == (1.0, 0.0, 1.0, True)
+    assert tail_form(chain((("mul", 0.1), ("mul", 3.0), ("tanh",)))) is None  # 0.1 * 3 is no float
+    assert tail_form(chain((), (np.ones((2, 2)),))) is None  # two outputs
+
+
+@pytest.mark.parametrize("hidden", [0, 1, 2])
+@pytest.mark.parametrize("last", [torch.nn.Sigmoid, torch.nn.Tanh])
+def test_the_lie_derivative_bound_of_a_sigmoid_or_tanh_output_lies_above_dense_samples(last, hidden):
+    """The published cart-pole V's form, tanh layers and a sigmoid output (and a tanh one): its
+    ``V' = g'(y) y'`` bounded with the tail's derivative as one more product."""
+    from falsifiers.crown import chain_lie_upper
+    from nlc.external import vnet_from_torch
+    torch.manual_seed(hidden)
+    sizes = [3] + [12] * hidden + [1]
+    layers = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers += [torch.nn.Linear(a, b)] + ([torch.nn.Tanh()] if i < len(sizes) - 2 else [])
+    with torch.no_grad():
+        layers[-1].weight.mul_(4.0)  # a steep output: the tail's slope varies over a box
+    v = vnet_from_torch(torch.nn.Sequential(*layers, last()).double())
+    chain = tanh_chain(v)
+    M = np.random.default_rng(hidden).normal(0, 1.0, (3, 3))
+    lo, hi = _boxes(40, 3, 0.15, GEN(16))
+    X = Affine.variables(lo, hi)
+    upper = chain_lie_upper(chain, X, _field(X, AFFINE, M))
+    lie = _sampled_lie(chain, lo, hi, lambda p: _field(p, None, M), 2000, 17)
+    assert torch.isfinite(upper).all() and (lie <= upper[:, None]).all()
