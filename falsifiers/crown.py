@@ -466,35 +466,12 @@ def chain_lie_upper(chain: TanhChain, x: Affine, F: Affine, value: bool = False)
     form = tail_form(chain)
     if form is None:
         raise ValueError("chain_lie_upper bounds chains of one output whose tail is c tanh(a y + b) + d or a y + b")
-    A, Bc, C, with_tanh = form
     W, b, ranges, lines, out = _layers(chain, x)
     L = len(W) - 1  # hidden layers
     d_rng, t_rng, d_lines, s_rng = _tangent_ranges(chain, ranges, F)
     B = x.c.shape[0]
-    const = torch.zeros(B, dtype=torch.float64, device=x.c.device)
-    const_mag = torch.zeros_like(const)
-    nu = nu_mag = None  # on a_k (the value chain)
-    ops = 8
-    if not with_tanh:  # V' = A y', y' = W_L sigma_{L-1}
-        mu = (A * W[L][0]).expand(B, -1)  # on sigma_{L-1} = d_{L-1} * tau_{L-1}
-        mu_mag = mu.abs()
-    else:  # V' = C A q s: q = 1 - tanh(u)^2 at u = A y + Bc, s = y' (the output's tangent)
-        u = out * A + Bc
-        K = torch.full((B, 1), C * A, dtype=torch.float64, device=x.c.device)
-        c0, c0_mag, alpha, alpha_mag, beta, beta_mag = _mccormick(K, K.abs(), 1.0 - INTERVAL.square(INTERVAL.tanh(u)), s_rng)
-        sq_lo, tq_lo, sq_up, tq_up = _dtanh_lines(u.lo, u.hi)
-        over = beta >= 0
-        coef_u = torch.where(over, beta * sq_up, beta * sq_lo)
-        const = const + c0 + torch.where(over, beta * tq_up, beta * tq_lo).sum(-1) + (coef_u * Bc).sum(-1)
-        coef_mag = beta_mag * _maxabs(sq_lo, sq_up)
-        const_mag = const_mag + c0_mag + (beta_mag * _maxabs(tq_lo, tq_up)).sum(-1) + (coef_mag * abs(Bc)).sum(-1)
-        coef_y, coef_y_mag = coef_u * A, coef_mag * abs(A)  # on the last layer's output y
-        if b[L] is not None:
-            const = const + (coef_y * b[L]).sum(-1)
-            const_mag = const_mag + (coef_y_mag * b[L].abs()).sum(-1)
-        nu, nu_mag = coef_y * W[L][0], coef_y_mag * W[L][0].abs()
-        mu, mu_mag = alpha * W[L][0], alpha_mag * W[L][0].abs()
-        ops += 24
+    const, const_mag, mu, mu_mag, nu, nu_mag = _top(form, W[L][0], b[L], out, s_rng, B)
+    ops = 32
     # without hidden layers the last layer's input is x itself: V' = xi . x + phi . F at once
     xi, xi_mag = (nu, nu_mag) if nu is not None else (torch.zeros_like(x.c), torch.zeros_like(x.c))
     phi, phi_mag = mu, mu_mag
@@ -528,6 +505,33 @@ def chain_lie_upper(chain: TanhChain, x: Affine, F: Affine, value: bool = False)
     gamma = ops * _EPS / (1.0 - ops * _EPS)
     upper = _up(const + top + (2.0 * gamma * (const_mag + mag) + ops * _TINY))
     return (upper, _value(chain, out, x)) if value else upper
+
+
+def _top(form, w, bias, out: Interval, s_rng: Interval, B: int):
+    """The substitution's start at the output: ``(const, const_mag, mu, mu_mag, nu, nu_mag)``,
+    ``mu`` on the last product ``sigma_{L-1}`` and ``nu`` on the last hidden layer's value
+    ``a_{L-1}`` (``None``: nothing), for the tail ``form`` (:func:`tail_form`), the last layer's
+    weights ``w`` and bias, the range of its output ``y`` and of its tangent ``y'``."""
+    A, Bc, C, with_tanh = form
+    const = torch.zeros(B, dtype=torch.float64, device=w.device)
+    if not with_tanh:  # V' = A y', y' = w . sigma_{L-1}
+        mu = (A * w).expand(B, -1)
+        return const, torch.zeros_like(const), mu, mu.abs(), None, None
+    # V' = C A q y': q = 1 - tanh(u)^2 at u = A y + Bc, one more product (of q and y')
+    u = out * A + Bc
+    K = torch.full((B, 1), C * A, dtype=torch.float64, device=w.device)
+    c0, c0_mag, alpha, alpha_mag, beta, beta_mag = _mccormick(K, K.abs(), 1.0 - INTERVAL.square(INTERVAL.tanh(u)), s_rng)
+    sq_lo, tq_lo, sq_up, tq_up = _dtanh_lines(u.lo, u.hi)
+    over = beta >= 0
+    coef_u = torch.where(over, beta * sq_up, beta * sq_lo)
+    const = const + c0 + torch.where(over, beta * tq_up, beta * tq_lo).sum(-1) + (coef_u * Bc).sum(-1)
+    coef_mag = beta_mag * _maxabs(sq_lo, sq_up)
+    const_mag = c0_mag + (beta_mag * _maxabs(tq_lo, tq_up)).sum(-1) + (coef_mag * abs(Bc)).sum(-1)
+    coef_y, coef_y_mag = coef_u * A, coef_mag * abs(A)  # on the last layer's output y
+    if bias is not None:
+        const = const + (coef_y * bias).sum(-1)
+        const_mag = const_mag + (coef_y_mag * bias.abs()).sum(-1)
+    return const, const_mag, alpha * w, alpha_mag * w.abs(), coef_y * w, coef_y_mag * w.abs()
 
 
 def _tangent_ranges(chain: TanhChain, ranges, F: Affine):
