@@ -1,6 +1,11 @@
-import torch, sys
+"""The run directory's V and controller as nn.Sequential files: python make_models.py RUN_DIR."""
+import math
+import sys
+
+import torch
 from nlc.rundir import load_run
-_, system, v, u = load_run("/tmp/mlp128/cells/cartpole__zubov__mlp__s0")
+
+_, system, v, u = load_run(sys.argv[1])
 v = v.double(); u = u.double()
 lin = [l for l in v.h.layers]
 seq = []
@@ -25,6 +30,5 @@ U = torch.nn.Sequential(torch.nn.Linear(4, 1, bias=False)).double()
 with torch.no_grad(): U[0].weight.copy_(-u.K.double())
 print("u check", (U(x) - u(x)).abs().max().item())
 torch.save(U, "/tmp/li_U.pt")
-import math
 for h in (1e-5, 2e-5, 5e-4):
     print(h, repr(1/(1+math.exp(-h))))
