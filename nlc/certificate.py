@@ -742,7 +742,8 @@ def _below_unproved(problem: Problem, res, relaxation: str, allowance: float = m
     on all of ``{V <= c}`` outside the excluded sets; with ``V > level > c`` on the boundary
     (the attempt proved it first), the argument of step 2 holds at ``c``. ``c`` is V's least
     lower bound on the boxes left, lowered by the safety factor, after bounding V alone on
-    halves of the boxes that hold the least bound (at most ``allowance`` bounds in all)."""
+    halves of the boxes that hold the least bound (at most ``allowance`` bounds in all, or the
+    first bound of the boxes left where those are more)."""
     boxes = getattr(res, "searched", None)
     if (res is None or res.status != Status.UNKNOWN or boxes is None or not len(boxes)
             or res.stats.get("stop_reason") not in _WHOLE_FRONTIER):
@@ -757,9 +758,10 @@ def _below_unproved(problem: Problem, res, relaxation: str, allowance: float = m
     # where that is higher: it lies in the parent)
     budget, best, stale = min(_REFINE * len(b) + _REFINE_FLOOR, allowance), float(lows.min()), 0
     for _ in range(_REFINE_ROUNDS):
-        if used >= budget or stale >= 3:
+        # a round splits k boxes into 2k bounds: no more than the budget has left
+        k = min(len(lo), _REFINE_BATCH, int(max(budget - used, 0)) // 2)
+        if k == 0 or stale >= 3:
             break  # the budget is spent, or the least bound is a box's true least V (no rise thrice)
-        k = min(len(lo), _REFINE_BATCH)
         worst = torch.topk(lows, k, largest=False).indices
         keep = torch.ones(len(lo), dtype=torch.bool, device=lo.device)
         keep[worst] = False

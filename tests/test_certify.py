@@ -601,7 +601,10 @@ def test_the_boxes_left_are_refined_for_v_alone_where_their_bound_is_loose():
         least = float(v(pts).min())
     c, used = _below_unproved(prob, res, "affine")
     assert coarse < c < least and c > 0.9 * least  # 0, 0.175 and 0.180 measured
-    assert 1 < used <= 2 * (2 + 64)  # rounds while fewer than 2 x the boxes left + 64 were bounded
+    assert 1 < used <= 2 * 1 + 64  # within the budget: twice the boxes left plus 64 (127 before a round was capped)
+    # an allowance below that budget caps it too, and one below the boxes left leaves their first bound only
+    assert _below_unproved(prob, res, "affine", allowance=9)[1] <= 9
+    assert _below_unproved(prob, res, "affine", allowance=0)[1] == 1
 
 
 def test_a_top_level_stopped_by_its_budget_certifies_the_grid_level_below_its_undecided_boxes():
