@@ -266,17 +266,23 @@ def _left(lam, v):
     return (lam @ v.transpose(0, 1).reshape(w, B * n)).reshape(-1, B, n).transpose(0, 1)
 
 
+def _times(lam, v):
+    """``lam @ v`` per box, ``lam`` ``(o, w)`` (shared) or ``(B, o, w)``, ``v`` ``(B, w, n)``."""
+    return _left(lam, v) if lam.dim() == 2 else lam @ v
+
+
 def _chain_lower(lam, k: int, W, b, lines, x: Affine):
     """``(B, o)`` lower bounds of ``lam . z_k`` on the boxes, ``z_k`` the argument of layer
     ``k``'s output (``z_k = W_k a_{k-1} + b_k``, ``a_{-1} = x``), ``lam`` ``(B, o, width_k)``;
     ``lam=None`` stands for ``[I; -I]`` (``o = 2 width_k``: lower bounds of ``z_k`` and of ``-z_k``).
     ``lines[j]``: layer ``j``'s tanh lines ``(s_lo, t_lo, s_up, t_up)``, each ``(B, width_j)``.
 
-    Coefficients shared by every box (``[W_k; -W_k]`` from the identity) stay ``(o, w)``: where
-    ``o`` exceeds the next layer's input width, the lines' slopes, which differ by box, are
-    applied to the next layer's weights, ``pos (s_lo W) + neg (s_up W)``, instead of to the
-    coefficients, so no ``(B, o, w)`` tensor is made for a layer's ranges (for a 4-128-128-1
-    network, 256 x 128 entries a box against 128 x 4)."""
+    Coefficients shared by every box (``[W_k; -W_k]`` from the identity) stay ``(o, w)``. Where
+    ``o`` exceeds the next layer's input width, the lines' slopes are applied to the next
+    layer's weights, ``pos (s_lo W) + neg (s_up W)``, instead of to the coefficients: for
+    shared coefficients no ``(B, o, w)`` tensor is made for a layer's ranges (for a 4-128-128-1
+    network, 256 x 128 entries a box against 128 x 4), and for a box's own ones two batched
+    products replace the elementwise passes over it."""
     if lam is None:  # the identity: its first substitution is exact (no rounding)
         lam = torch.cat([W[k], -W[k]])
         const = torch.zeros(lam.shape[0], dtype=lam.dtype, device=lam.device) if b[k] is None else torch.cat([b[k], -b[k]])
@@ -294,10 +300,10 @@ def _chain_lower(lam, k: int, W, b, lines, x: Affine):
                 pos, neg, s_lo, s_up, s_max = pending
                 pending = None
                 if b[j] is not None:
-                    const = const + (s_lo * b[j]) @ pos.T + (s_up * b[j]) @ neg.T
-                    const_mag = const_mag + (s_max * b[j].abs()) @ mag.T
-                lam = _left(pos, s_lo.unsqueeze(-1) * W[j]) + _left(neg, s_up.unsqueeze(-1) * W[j])  # (B, o, in)
-                mag = _left(mag, s_max.unsqueeze(-1) * W[j].abs())
+                    const = const + _contract(pos, s_lo * b[j]) + _contract(neg, s_up * b[j])
+                    const_mag = const_mag + _contract(mag, s_max * b[j].abs())
+                lam = _times(pos, s_lo.unsqueeze(-1) * W[j]) + _times(neg, s_up.unsqueeze(-1) * W[j])  # (B, o, in)
+                mag = _times(mag, s_max.unsqueeze(-1) * W[j].abs())
             else:
                 if b[j] is not None:
                     const = const + lam @ b[j]
@@ -308,17 +314,11 @@ def _chain_lower(lam, k: int, W, b, lines, x: Affine):
             t_max, s_max = torch.maximum(t_lo.abs(), t_up.abs()), torch.maximum(s_lo, s_up)
             pos, neg = lam.clamp(min=0.0), lam.clamp(max=0.0)
             ops += lam.shape[-1] + 4
-            if lam.dim() == 2:
-                const = const + t_lo @ pos.T + t_up @ neg.T
-                const_mag = const_mag + t_max @ mag.T
-                if lam.shape[0] > W[j - 1].shape[1]:  # fewer entries in the scaled weights
-                    pending = (pos, neg, s_lo, s_up, s_max)
-                else:
-                    lam = pos * s_lo[:, None] + neg * s_up[:, None]
-                    mag = mag * s_max[:, None]
+            const = const + _contract(pos, t_lo) + _contract(neg, t_up)
+            const_mag = const_mag + _contract(mag, t_max)
+            if lam.shape[-2] > W[j - 1].shape[1]:  # fewer entries in the scaled weights
+                pending = (pos, neg, s_lo, s_up, s_max)
             else:
-                const = const + (pos * t_lo[:, None] + neg * t_up[:, None]).sum(-1)
-                const_mag = const_mag + (mag * t_max[:, None]).sum(-1)
                 lam = pos * s_lo[:, None] + neg * s_up[:, None]
                 mag = mag * s_max[:, None]
     # x = c + a . d + [-e, e] with |d| <= w: lam . x >= lam . c - |lam a| . w - |lam| . e
@@ -327,7 +327,7 @@ def _chain_lower(lam, k: int, W, b, lines, x: Affine):
     mag_x = x.c.abs() + x.e
     if x.a is not None:
         w = _frame(x.h).widths(x.h, m)
-        la = _left(lam, x.a) if lam.dim() == 2 else lam @ x.a  # (B, o, m)
+        la = _times(lam, x.a)  # (B, o, m)
         low = low - (la.abs() @ w.unsqueeze(-1)).squeeze(-1)
         mag_x = mag_x + (x.a.abs() @ w.unsqueeze(-1)).squeeze(-1)
     ops += x.c.shape[-1] + m + 8
