@@ -83,13 +83,16 @@ class _Traced:
                       summed=self.summed, centred=self.centred)
         return _Traced(**{**fields, **changes})
 
+    def closed(self):
+        """The value with a last tanh moved into the tail (the output's own, no hidden layer's)."""
+        return self._with(tanh_last=False, tail=(("tanh",),)) if self.tanh_last else self
+
     def then(self, op):
         """The value with the elementwise ``op`` appended to the tail (a last tanh joins it)."""
         if not self.layers or self.summed:
             raise _NotAChain
-        if self.tanh_last:
-            return self._with(tanh_last=False, tail=(("tanh",), op))
-        return self._with(tail=self.tail + (op,))
+        v = self.closed()
+        return v._with(tail=v.tail + (op,))
 
     def __mul__(self, c):
         return self.then(("mul", _number(c)))
@@ -143,9 +146,7 @@ class _ChainOps:
     def sum(self, v):
         if not isinstance(v, _Traced) or not v.layers or v.summed:
             raise _NotAChain
-        if v.tanh_last:  # a last tanh is the tail's (the tail is empty until then)
-            v = v._with(tanh_last=False, tail=(("tanh",),))
-        return v._with(summed=True)
+        return v.closed()._with(summed=True)
 
     def __getattr__(self, name):  # every other operation ends the chain
         raise _NotAChain
@@ -254,6 +255,10 @@ def _lines_across(l, u, lines, across, remainder, enclose):
     return s_lo, t_lo, s_up, t_up
 
 
+def _maxabs(a, b):
+    return torch.maximum(a.abs(), b.abs())
+
+
 def _contract(lam, v):
     """``(B, o)``: ``lam . v`` per box, ``lam`` ``(o, w)`` (shared by the boxes) or ``(B, o, w)``."""
     return v @ lam.T if lam.dim() == 2 else (lam @ v.unsqueeze(-1)).squeeze(-1)
@@ -311,7 +316,7 @@ def _chain_lower(lam, k: int, W, b, lines, x: Affine):
                 lam, mag = lam @ W[j], mag @ W[j].abs()
         if j > 0:
             s_lo, t_lo, s_up, t_up = lines[j - 1]
-            t_max, s_max = torch.maximum(t_lo.abs(), t_up.abs()), torch.maximum(s_lo, s_up)
+            t_max, s_max = _maxabs(t_lo, t_up), torch.maximum(s_lo, s_up)
             pos, neg = lam.clamp(min=0.0), lam.clamp(max=0.0)
             ops += lam.shape[-1] + 4
             const = const + _contract(pos, t_lo) + _contract(neg, t_up)
@@ -348,7 +353,7 @@ def _layers(chain: TanhChain, x: Affine):
     lines, ranges = [], []
     for k in range(len(W)):
         o = W[k].shape[0]
-        natural = linear_along(natural, chain.weights[k], chain.biases[k])
+        natural = linear_along(natural, W[k], b[k])
         both = _chain_lower(None, k, W, b, lines, x)
         lo = torch.fmax(both[:, :o], natural.lo)
         hi = torch.fmin(-both[:, o:], natural.hi)
@@ -437,10 +442,6 @@ def _dtanh_lines(l, u, slopes=None):
 
     return _lines_across(l, u, (s_lo, t_lo, s_up, t_up), ~(concave | convex), remainder,
                          lambda z: 1.0 - INTERVAL.square(INTERVAL.tanh(z)))
-
-
-def _maxabs(a, b):
-    return torch.maximum(a.abs(), b.abs())
 
 
 def chain_lie_upper(chain: TanhChain, x: Affine, F: Affine, value: bool = False):
